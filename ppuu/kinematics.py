@@ -1,0 +1,145 @@
+"""The kinematic bicycle model of the paper (eq. 1-4), batched and differentiable.
+
+State  s = (x, y, u_x, u_y, v): rear-centre position [m] in the world frame, unit heading, speed [m/s].
+Action a = (a0, a1): a0 acceleration [m/s^2], a1 turning strength [rad/s].
+
+One step of length dt [s] (DESIGN.md §4; positive a1 turns left in the y-left world frame):
+
+    x' = x + v u_x dt
+    y' = y + v u_y dt
+    v' = v + a0 dt
+    u' = unit(u + a1 dt (-u_y, u_x))
+
+Adding the orthogonal vector and normalising is a rotation of u by atan(a1 dt), so a whole horizon has
+a closed form: headings and speeds are cumulative sums (`rollout`), which is what makes a 27-iteration
+planner cheap.  `step` and `rollout` agree to float precision (tested).
+
+`inverse` recovers the actions that map consecutive states onto each other exactly; `states_from_positions`
+builds consistent states from a logged track of rear-centre positions, so that
+forward(inverse(log)) == log.
+"""
+
+from __future__ import annotations
+
+import torch
+
+DT = 0.1
+"""Time step [s] (NGSIM 10 Hz, SUMO --step-length 0.1)."""
+
+ACCEL_BOUND = 6.17
+"""|a0| bound [m/s^2] used to clip actions inferred from data (PPUU's 40 px/s^2)."""
+
+TURN_BOUND = 1.0
+"""|a1| bound [rad/s]: above any heading rate a car on I-80 reaches (lane changes stay below 0.2)."""
+
+_EPS = 1e-8
+
+
+def step(state: torch.Tensor, action: torch.Tensor, dt: float = DT) -> torch.Tensor:
+    """One Euler step.  state (..., 5), action (..., 2) -> next state (..., 5)."""
+    x, y, ux, uy, v = state.unbind(-1)
+    a0, a1 = action.unbind(-1)
+    x_next = x + v * ux * dt
+    y_next = y + v * uy * dt
+    v_next = v + a0 * dt
+    ux_raw = ux - a1 * dt * uy
+    uy_raw = uy + a1 * dt * ux
+    norm = torch.sqrt(ux_raw * ux_raw + uy_raw * uy_raw).clamp_min(_EPS)
+    return torch.stack([x_next, y_next, ux_raw / norm, uy_raw / norm, v_next], dim=-1)
+
+
+def rollout(state: torch.Tensor, actions: torch.Tensor, dt: float = DT) -> torch.Tensor:
+    """States after each action of a sequence, in closed form.
+
+    state (..., 5), actions (..., T, 2) -> states (..., T, 5): entry t is the state after actions[..., t].
+    """
+    x0, y0, ux0, uy0, v0 = state.unbind(-1)
+    a0, a1 = actions.unbind(-1)
+    theta0 = torch.atan2(uy0, ux0).unsqueeze(-1)
+    # Heading and speed *before* each step k (k = 0..T-1), then after each step.
+    dtheta = torch.atan(a1 * dt)
+    theta_after = theta0 + torch.cumsum(dtheta, dim=-1)
+    v_after = v0.unsqueeze(-1) + torch.cumsum(a0 * dt, dim=-1)
+    theta_before = torch.cat([theta0, theta_after[..., :-1]], dim=-1)
+    v_before = torch.cat([v0.unsqueeze(-1), v_after[..., :-1]], dim=-1)
+    # Positions use the heading and speed before the step (explicit Euler).  The heading vectors are
+    # rotated from (ux0, uy0) by the accumulated angle so that a zero action keeps u bit-for-bit.
+    rot_before = theta_before - theta0
+    c, s = torch.cos(rot_before), torch.sin(rot_before)
+    ux_b = ux0.unsqueeze(-1) * c - uy0.unsqueeze(-1) * s
+    uy_b = ux0.unsqueeze(-1) * s + uy0.unsqueeze(-1) * c
+    x = x0.unsqueeze(-1) + torch.cumsum(v_before * ux_b * dt, dim=-1)
+    y = y0.unsqueeze(-1) + torch.cumsum(v_before * uy_b * dt, dim=-1)
+    rot_after = theta_after - theta0
+    c, s = torch.cos(rot_after), torch.sin(rot_after)
+    ux_a = ux0.unsqueeze(-1) * c - uy0.unsqueeze(-1) * s
+    uy_a = ux0.unsqueeze(-1) * s + uy0.unsqueeze(-1) * c
+    return torch.stack([x, y, ux_a, uy_a, v_after], dim=-1)
+
+
+def rollout_stepwise(state: torch.Tensor, actions: torch.Tensor, dt: float = DT) -> torch.Tensor:
+    """Reference implementation of `rollout` by repeated `step` (used in tests)."""
+    out = []
+    for t in range(actions.shape[-2]):
+        state = step(state, actions[..., t, :], dt)
+        out.append(state)
+    return torch.stack(out, dim=-2)
+
+
+def inverse(states: torch.Tensor, dt: float = DT) -> torch.Tensor:
+    """Actions that map states[..., t, :] onto states[..., t+1, :].
+
+    states (..., T, 5) -> actions (..., T-1, 2).  Exact for headings: a1 = tan(dtheta) / dt.
+    Positions are not used; they follow from headings and speeds (see `states_from_positions`).
+    """
+    v = states[..., 4]
+    a0 = (v[..., 1:] - v[..., :-1]) / dt
+    u0 = states[..., :-1, 2:4]
+    u1 = states[..., 1:, 2:4]
+    cross = u0[..., 0] * u1[..., 1] - u0[..., 1] * u1[..., 0]
+    dot = (u0 * u1).sum(-1)
+    a1 = torch.tan(torch.atan2(cross, dot)) / dt
+    return torch.stack([a0, a1], dim=-1)
+
+
+def states_from_positions(positions: torch.Tensor, dt: float = DT, min_speed: float = 1e-3) -> torch.Tensor:
+    """Kinematic states consistent with a track of rear-centre positions.
+
+    positions (..., T, 2) [m] -> states (..., T-1, 5).  State t has speed |p[t+1]-p[t]|/dt and the heading
+    of that displacement, so stepping state t with the inverse action lands on p[t+1] exactly.  Where the
+    car stands still (speed below `min_speed` m/s) the previous heading is kept (or the next one, at the
+    start); a track that never moves faces +x.
+    """
+    disp = positions[..., 1:, :] - positions[..., :-1, :]
+    dist = torch.linalg.vector_norm(disp, dim=-1)
+    speed = dist / dt
+    moving = speed > min_speed
+    heading = disp / dist.clamp_min(_EPS).unsqueeze(-1)
+    heading = _fill_headings(heading, moving)
+    return torch.cat([positions[..., :-1, :], heading, speed.unsqueeze(-1)], dim=-1)
+
+
+def _fill_headings(heading: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:
+    """Carry the last valid heading forward over standstills (then backward for a leading standstill)."""
+    flat_h = heading.reshape(-1, heading.shape[-2], 2).clone()
+    flat_m = moving.reshape(-1, moving.shape[-1])
+    for b in range(flat_h.shape[0]):
+        idx = torch.nonzero(flat_m[b]).flatten()
+        if idx.numel() == 0:
+            flat_h[b] = torch.tensor([1.0, 0.0], dtype=heading.dtype)
+            continue
+        # Index of the most recent moving step at or before t (the first moving step for earlier t).
+        t = torch.arange(flat_m.shape[1])
+        last = torch.searchsorted(idx, t, right=True) - 1
+        src = idx[last.clamp_min(0)]
+        flat_h[b] = flat_h[b, src]
+    return flat_h.reshape(heading.shape)
+
+
+def heading_to_sumo_angle(ux: torch.Tensor | float, uy: torch.Tensor | float):
+    """SUMO angle [deg, clockwise from north] of a heading vector (DESIGN.md §4)."""
+    import math
+
+    if isinstance(ux, torch.Tensor):
+        return (90.0 - torch.rad2deg(torch.atan2(uy, ux))) % 360.0
+    return (90.0 - math.degrees(math.atan2(uy, ux))) % 360.0

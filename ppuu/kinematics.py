@@ -32,6 +32,12 @@ ACCEL_BOUND = 6.17
 TURN_BOUND = 1.0
 """|a1| bound [rad/s]: above any heading rate a car on I-80 reaches (lane changes stay below 0.2)."""
 
+ACTION_LOW = (-9.0, -TURN_BOUND)
+"""Lower action bounds (a0 [m/s^2], a1 [rad/s]) for controllers and the gymnasium action space: 9 m/s^2
+is a passenger car's emergency braking (SUMO's emergencyDecel)."""
+ACTION_HIGH = (4.5, TURN_BOUND)
+"""Upper action bounds: 4.5 m/s^2 is above any passenger car's acceleration at highway speed."""
+
 _EPS = 1e-8
 
 

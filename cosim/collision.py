@@ -1,0 +1,58 @@
+"""Oriented-box overlap between the ego and other vehicles, and what kind of crash it is.
+
+Boxes are (centre (2,), unit heading (2,), length, width) in the world frame [m].  The test is the
+separating-axis theorem on the four edge normals; it is exact for rectangles.  A crash is classified in
+the ego's frame by where the other vehicle's centre lies: beyond the ego's front edge -> "ahead",
+beyond its rear edge -> "behind", otherwise "side" (a swipe or a cut-in).  SUMO's own collision list is
+logged beside it as a cross-check; this test decides.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+KINDS = ("ahead", "behind", "side")
+
+
+def box_corners(centre: np.ndarray, heading: np.ndarray, length, width) -> np.ndarray:
+    """Corners of boxes: centre (n,2), heading (n,2), length (n,), width (n,) -> (n, 4, 2) [m]."""
+    centre = np.atleast_2d(centre)
+    heading = np.atleast_2d(heading)
+    half_l = 0.5 * np.asarray(length, dtype=float).reshape(-1, 1)
+    half_w = 0.5 * np.asarray(width, dtype=float).reshape(-1, 1)
+    fwd = heading * half_l
+    left = np.stack([-heading[:, 1], heading[:, 0]], axis=1) * half_w
+    return np.stack([centre + fwd + left, centre + fwd - left, centre - fwd - left, centre - fwd + left], 1)
+
+
+def overlaps(ego_centre, ego_heading, ego_length, ego_width, centres, headings, lengths, widths,
+             tolerance: float = 0.0) -> np.ndarray:
+    """Which of n boxes overlap the ego box by more than `tolerance` metres on every axis.  -> (n,) bool."""
+    n = len(centres)
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    ego = box_corners(np.asarray(ego_centre)[None], np.asarray(ego_heading)[None], ego_length, ego_width)[0]
+    others = box_corners(centres, headings, lengths, widths)  # (n, 4, 2)
+    eh = np.asarray(ego_heading, dtype=float)
+    axes = np.concatenate(
+        [
+            np.broadcast_to(np.stack([eh, [-eh[1], eh[0]]]), (n, 2, 2)),
+            np.stack([headings, np.stack([-headings[:, 1], headings[:, 0]], 1)], 1),
+        ],
+        axis=1,
+    )  # (n, 4 axes, 2)
+    p_ego = np.einsum("nak,ck->nac", axes, ego)  # (n, 4, 4 corners)
+    p_oth = np.einsum("nak,nck->nac", axes, others)
+    overlap = np.minimum(p_ego.max(-1), p_oth.max(-1)) - np.maximum(p_ego.min(-1), p_oth.min(-1))
+    return (overlap > tolerance).all(axis=1)
+
+
+def classify(ego_centre, ego_heading, ego_length, other_centre) -> str:
+    """"ahead", "behind" or "side" for an overlapping vehicle, from its centre in the ego's frame."""
+    d = np.asarray(other_centre, dtype=float) - np.asarray(ego_centre, dtype=float)
+    forward = float(d @ np.asarray(ego_heading, dtype=float))
+    if forward >= 0.5 * ego_length:
+        return "ahead"
+    if forward <= -0.5 * ego_length:
+        return "behind"
+    return "side"

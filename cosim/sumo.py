@@ -1,0 +1,313 @@
+"""`SumoSession`: one SUMO simulation with the project's pinned options (DESIGN.md §6).
+
+libsumo by default (in-process, fast); traci on request, which is what sumo-gui needs.  Each step the
+state of every vehicle is read into NumPy arrays (`VehicleStates`), in the world frame of DESIGN.md §4
+(SUMO network coordinates; positions are front-bumper centres, as SUMO and NGSIM report them).
+
+libsumo runs one simulation per process and a second `start` silently replaces the first
+(sumo-notes §6), so this module refuses to start a second libsumo session while one is open.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import shutil
+import subprocess
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+STEP_LENGTH = 0.1
+"""Simulation step [s] (NGSIM's 10 Hz)."""
+
+
+class SumoError(RuntimeError):
+    """SUMO is missing, the network does not load, or a session is misused."""
+
+
+_active_libsumo: SumoSession | None = None
+
+
+@dataclass(frozen=True)
+class VehicleStates:
+    """Every vehicle on the network at one step; arrays share the order of `ids`.
+
+    Positions are SUMO's (front-bumper centre, world frame, m); `heading` is the unit direction of travel.
+    """
+
+    ids: tuple[str, ...]
+    front: np.ndarray
+    """(n, 2) front-bumper centre [m]."""
+    heading: np.ndarray
+    """(n, 2) unit heading."""
+    speed: np.ndarray
+    """(n,) [m/s]."""
+    accel: np.ndarray
+    """(n,) SUMO's acceleration of the last step [m/s^2]."""
+    length: np.ndarray
+    """(n,) [m]."""
+    width: np.ndarray
+    """(n,) [m]."""
+    lane_id: tuple[str, ...]
+    """SUMO lane ids ("" when off the network)."""
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def rear(self) -> np.ndarray:
+        """(n, 2) rear-centre [m], the kinematic reference point."""
+        return self.front - self.length[:, None] * self.heading
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(n, 2) geometric centre [m]."""
+        return self.front - 0.5 * self.length[:, None] * self.heading
+
+    def index(self) -> dict[str, int]:
+        """Vehicle id -> row."""
+        return {vid: i for i, vid in enumerate(self.ids)}
+
+    @staticmethod
+    def empty() -> VehicleStates:
+        z = np.zeros((0,))
+        return VehicleStates((), np.zeros((0, 2)), np.zeros((0, 2)), z, z, z, z, ())
+
+
+@dataclass(frozen=True)
+class SumoConfig:
+    """Options of one SUMO session beyond the pinned ones."""
+
+    seed: int = 42
+    """SUMO's --seed (driver imperfection, departure randomness)."""
+    sublane_resolution: float | None = None
+    """--lateral-resolution [m]; None disables the sublane model (5-8x faster, sumo-notes §3)."""
+    lanechange_duration: float | None = 3.0
+    """--lanechange.duration [s] for LC2013 (continuous lane changes); ignored with the sublane model."""
+    car_follow_model: str = "Krauss"
+    """SUMO's default car-following model for vehicles whose type names none (Krauss, IDM, EIDM, ...)."""
+    extra_args: tuple[str, ...] = ()
+    """Further command-line options, appended last."""
+
+
+def pinned_options(config: SumoConfig) -> list[str]:
+    """The options every session uses (DESIGN.md §6)."""
+    args = [
+        "--step-length", str(STEP_LENGTH),
+        "--seed", str(config.seed),
+        "--time-to-teleport", "-1",
+        "--collision.action", "warn",
+        "--collision.mingap-factor", "0",
+        "--collision.check-junctions", "true",
+        "--no-step-log", "true",
+        "--no-warnings", "true",
+        "--duration-log.disable", "true",
+        "--carfollow.model", config.car_follow_model,
+    ]
+    if config.sublane_resolution:
+        args += ["--lateral-resolution", str(config.sublane_resolution)]
+    elif config.lanechange_duration:
+        args += ["--lanechange.duration", str(config.lanechange_duration)]
+    return args + list(config.extra_args)
+
+
+def sumo_binary(name: str = "sumo") -> str:
+    """Absolute path of a SUMO binary (not the Python wrapper), or a clear error."""
+    try:
+        import sumolib
+    except ImportError as exc:  # pragma: no cover - dependency of the project
+        raise SumoError("sumolib is not installed: pip install eclipse-sumo sumolib") from exc
+    path = sumolib.checkBinary(name)
+    if not (os.path.isabs(path) and os.path.exists(path)) and shutil.which(path) is None:
+        raise SumoError(f"SUMO binary {name!r} not found: install it with `pip install eclipse-sumo`")
+    return path
+
+
+def check_net_file(path: Path) -> None:
+    """Fail clearly on a file that is not a SUMO network (libsumo crashes the process on one)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise SumoError(f"{path}: not a valid SUMO network (XML error: {exc})") from exc
+    if root.tag != "net" or root.find("edge") is None:
+        raise SumoError(f"{path}: not a SUMO network (root <{root.tag}>, expected <net> with edges)")
+
+
+class SumoSession:
+    """One SUMO simulation.  Use as a context manager or call `start` / `close`.
+
+    `sim` is the libsumo (or traci connection) module: `sim.vehicle`, `sim.simulation`, `sim.edge`, ...
+    """
+
+    def __init__(
+        self,
+        net_file: str | Path,
+        *,
+        config: SumoConfig = SumoConfig(),
+        route_files: Sequence[str | Path] = (),
+        additional_files: Sequence[str | Path] = (),
+        backend: str = "libsumo",
+        gui: bool = False,
+    ) -> None:
+        if gui and backend == "libsumo":
+            backend = "traci"  # sumo-gui needs a socket connection
+        if backend not in ("libsumo", "traci"):
+            raise SumoError(f"unknown SUMO backend {backend!r} (expected 'libsumo' or 'traci')")
+        self.net_file = Path(net_file)
+        self.config = config
+        self.route_files = tuple(Path(p) for p in route_files)
+        self.additional_files = tuple(Path(p) for p in additional_files)
+        self.backend = backend
+        self.gui = gui
+        self.sim = None
+        self._proc: subprocess.Popen | None = None
+        self._traci_label: str | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------------
+
+    def command(self) -> list[str]:
+        """The SUMO command line (binary first)."""
+        for f in (self.net_file, *self.route_files, *self.additional_files):
+            if not f.is_file():
+                raise SumoError(f"{f}: no such file")
+        check_net_file(self.net_file)
+        cmd = [sumo_binary("sumo-gui" if self.gui else "sumo"), "-n", str(self.net_file)]
+        if self.route_files:
+            cmd += ["-r", ",".join(str(p) for p in self.route_files)]
+        if self.additional_files:
+            cmd += ["-a", ",".join(str(p) for p in self.additional_files)]
+        return cmd + pinned_options(self.config)
+
+    def start(self) -> SumoSession:
+        global _active_libsumo
+        if self.sim is not None:
+            raise SumoError("this session is already running")
+        cmd = self.command()
+        if self.backend == "libsumo":
+            if _active_libsumo is not None:
+                raise SumoError(
+                    "a libsumo simulation is already running in this process; libsumo runs one per "
+                    "process (a second start would silently replace it): close it first, or use "
+                    "processes for parallel simulations"
+                )
+            try:
+                import libsumo
+            except ImportError as exc:
+                raise SumoError("libsumo is not installed: pip install libsumo") from exc
+            try:
+                libsumo.start(cmd)
+            except Exception as exc:
+                raise SumoError(f"SUMO failed to start on {self.net_file}: {exc}") from exc
+            self.sim = libsumo
+            _active_libsumo = self
+        else:
+            self._start_traci(cmd)
+        return self
+
+    def _start_traci(self, cmd: list[str]) -> None:
+        import sumolib
+        import traci
+
+        port = sumolib.miscutils.getFreeSocketPort()
+        label = f"cosim-{id(self)}"
+        # Popen + connect avoids traci.start's 1 s sleep before its first retry (sumo-notes §6).
+        self._proc = subprocess.Popen(
+            [*cmd, "--remote-port", str(port)] + (["--start", "--quit-on-end"] if self.gui else []),
+            stdout=subprocess.DEVNULL,
+        )
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # traci prints every retry
+                traci.connect(port, proc=self._proc, label=label, waitBetweenRetries=0.01, numRetries=500)
+        except Exception as exc:
+            self._proc.kill()
+            raise SumoError(f"SUMO failed to start on {self.net_file}: {exc}") from exc
+        self._traci_label = label
+        self.sim = traci.getConnection(label)
+
+    def close(self) -> None:
+        global _active_libsumo
+        if self.sim is None:
+            return
+        try:
+            self.sim.close()
+        finally:
+            if self.backend == "libsumo":
+                _active_libsumo = None
+            if self._proc is not None:
+                self._proc.wait(timeout=10)
+            self.sim = None
+
+    def __enter__(self) -> SumoSession:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- stepping and state -----------------------------------------------------------------------
+
+    @property
+    def running(self) -> bool:
+        return self.sim is not None
+
+    def _require(self):
+        if self.sim is None:
+            raise SumoError("the SUMO session is not running (call start() first)")
+        return self.sim
+
+    def step(self) -> None:
+        self._require().simulationStep()
+
+    @property
+    def time(self) -> float:
+        """Simulation time [s]."""
+        return float(self._require().simulation.getTime())
+
+    def read_state(self, ids: Sequence[str] | None = None) -> VehicleStates:
+        """Positions, headings, speeds and sizes of the given (default: all) vehicles."""
+        veh = self._require().vehicle
+        ids = tuple(veh.getIDList()) if ids is None else tuple(ids)
+        n = len(ids)
+        if n == 0:
+            return VehicleStates.empty()
+        front = np.empty((n, 2))
+        angle = np.empty(n)
+        speed = np.empty(n)
+        accel = np.empty(n)
+        length = np.empty(n)
+        width = np.empty(n)
+        lanes = []
+        for i, vid in enumerate(ids):
+            front[i] = veh.getPosition(vid)
+            angle[i] = veh.getAngle(vid)
+            speed[i] = veh.getSpeed(vid)
+            accel[i] = veh.getAcceleration(vid)
+            length[i] = veh.getLength(vid)
+            width[i] = veh.getWidth(vid)
+            lanes.append(veh.getLaneID(vid))
+        theta = np.deg2rad(90.0 - angle)  # SUMO: degrees clockwise from north
+        heading = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        return VehicleStates(ids, front, heading, speed, accel, length, width, tuple(lanes))
+
+    def collisions(self) -> list[tuple[str, str]]:
+        """SUMO's (collider, victim) pairs of the last step (a cross-check of our own test)."""
+        return [(c.collider, c.victim) for c in self._require().simulation.getCollisions()]
+
+
+def sumo_angle(heading: np.ndarray) -> np.ndarray | float:
+    """SUMO angle [deg clockwise from north] of unit heading(s) (..., 2)."""
+    h = np.asarray(heading, dtype=float)
+    out = (90.0 - np.degrees(np.arctan2(h[..., 1], h[..., 0]))) % 360.0
+    return float(out) if out.ndim == 0 else out
+
+
+def heading_from_angle(angle_deg: float) -> tuple[float, float]:
+    theta = math.radians(90.0 - angle_deg)
+    return math.cos(theta), math.sin(theta)
+

@@ -1,0 +1,118 @@
+"""Traffic providers: each owns a set of non-ego vehicles and moves them every step (DESIGN.md §5).
+
+The episode asks every provider in turn, twice per step:
+
+* `place(frame)` before `simulationStep`: add the vehicles that enter at this frame, move or command the
+  ones it drives, remove the ones that leave;
+* `observe()` after it: the states of its vehicles as they are now (`VehicleStates`).
+
+Vehicles enter where and when the log has them, whatever drives them afterwards; which provider owns a
+vehicle is decided per vehicle (`TrafficMix`), so replayed, SUMO-driven and learned traffic can share one
+road.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from cosim.sumo import SumoSession, VehicleStates
+
+MAIN_ROUTE = ("up", "main1", "aux", "main2", "down")
+RAMP_ROUTE = ("ramp", "aux", "main2", "down")
+RAMP_GORE_X = 140.0
+"""x [m] where the ramp joins the auxiliary lane; a vehicle logged in lane 7 before it is on the ramp."""
+
+VCLASS_TYPES = {1: "moto", 2: "car", 3: "truck"}
+
+
+class TrafficProvider(Protocol):
+    """What the episode needs from a traffic provider."""
+
+    name: str
+
+    def place(self, frame: int) -> None:
+        """Add, move and remove this provider's vehicles for `frame` (before the simulation step)."""
+
+    def observe(self) -> VehicleStates:
+        """States of this provider's vehicles after the step."""
+
+    def close(self) -> None:
+        """Forget the vehicles (the session is closing)."""
+
+
+def install_routes_and_types(session: SumoSession) -> None:
+    """Routes for mainline and ramp entries and one vType per NGSIM class (idempotent per session)."""
+    sim = session.sim
+    if "main" in sim.route.getIDList():
+        return
+    sim.route.add("main", list(MAIN_ROUTE))
+    sim.route.add("ramp", list(RAMP_ROUTE))
+    for cls, name in VCLASS_TYPES.items():
+        sim.vehicletype.copy("DEFAULT_VEHTYPE", name)
+        sim.vehicletype.setVehicleClass(name, {1: "motorcycle", 2: "passenger", 3: "truck"}[cls])
+        if cls == 3:
+            sim.vehicletype.setAccel(name, 1.3)
+            sim.vehicletype.setDecel(name, 4.0)
+    sim.vehicletype.copy("DEFAULT_VEHTYPE", "ego")
+
+
+def route_for(x: float, lane: int) -> str:
+    """Route of a vehicle first seen at x [m] in NGSIM lane `lane`."""
+    return "ramp" if lane == 7 and x < RAMP_GORE_X else "main"
+
+
+def angle_of(heading: np.ndarray) -> float:
+    """SUMO angle [deg] of one unit heading."""
+    return (90.0 - math.degrees(math.atan2(heading[1], heading[0]))) % 360.0
+
+
+@dataclass(frozen=True)
+class TrafficMix:
+    """Which provider drives each logged vehicle.
+
+    `fractions` maps provider names to shares; each vehicle is assigned by a hash of (seed, vehicle id), so
+    the assignment is stable under changes of the episode list and identical across processes.
+    """
+
+    fractions: tuple[tuple[str, float], ...] = (("replay", 1.0),)
+    """(provider name, share) pairs; shares are normalised."""
+    seed: int = 0
+    """Seed of the per-vehicle assignment."""
+
+    @staticmethod
+    def parse(text: str, seed: int = 0) -> TrafficMix:
+        """'replay', 'sumo' or a mix such as 'replay:0.5,sumo:0.5'."""
+        parts = []
+        for item in text.split(","):
+            name, _, share = item.partition(":")
+            name = name.strip()
+            if name not in ("replay", "sumo"):
+                raise ValueError(f"traffic: unknown provider {name!r} (expected replay or sumo)")
+            parts.append((name, float(share) if share else 1.0))
+        total = sum(s for _, s in parts)
+        if total <= 0:
+            raise ValueError(f"traffic: shares must add up to a positive number in {text!r}")
+        return TrafficMix(tuple((n, s / total) for n, s in parts), seed)
+
+    def assign(self, vehicle_ids: Sequence[int]) -> dict[int, str]:
+        out = {}
+        edges = np.cumsum([s for _, s in self.fractions])
+        for vid in vehicle_ids:
+            # A small integer hash (splitmix-like), stable across processes unlike hash().
+            h = (int(vid) * 0x9E3779B97F4A7C15 + self.seed * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+            h ^= h >> 31
+            u = (h % 1_000_003) / 1_000_003
+            k = int(np.searchsorted(edges, u, side="right"))
+            out[int(vid)] = self.fractions[min(k, len(self.fractions) - 1)][0]
+        return out
+
+    @property
+    def label(self) -> str:
+        if len(self.fractions) == 1:
+            return self.fractions[0][0]
+        return ",".join(f"{n}:{s:.2f}" for n, s in self.fractions)

@@ -1,0 +1,75 @@
+"""The log as seen by the simulation: per-frame lookup of every tracked vehicle.
+
+Built once from `cosim.ngsim.to_tracks` output; a frame's rows are one contiguous slice, so providers,
+the oracle predictor and the episode find "who is where at frame f" without Python loops over vehicles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FrameSlice:
+    """Vehicles of the log at one frame; arrays share one order."""
+
+    vehicle_id: np.ndarray
+    """(n,) int64 NGSIM ids."""
+    front: np.ndarray
+    """(n, 2) front-bumper centre [m]."""
+    heading: np.ndarray
+    """(n, 2) unit heading."""
+    speed: np.ndarray
+    """(n,) [m/s]."""
+    length: np.ndarray
+    """(n,) [m]."""
+    width: np.ndarray
+    """(n,) [m]."""
+    first: np.ndarray
+    """(n,) bool: the vehicle's first logged frame."""
+    last: np.ndarray
+    """(n,) bool: the vehicle's last logged frame."""
+
+
+class LogIndex:
+    """All tracks of a slot, sorted by frame for slicing."""
+
+    def __init__(self, tracks: Sequence) -> None:
+        if not tracks:
+            raise ValueError("the log has no usable vehicle tracks")
+        self.tracks = {int(t.vehicle_id): t for t in tracks}
+        frames = np.concatenate([t.frames for t in tracks])
+        vid = np.concatenate([np.full(len(t.frames), t.vehicle_id, dtype=np.int64) for t in tracks])
+        front = np.concatenate([t.front for t in tracks])
+        heading = np.concatenate([t.heading for t in tracks])
+        speed = np.concatenate([t.speed for t in tracks])
+        length = np.concatenate([np.full(len(t.frames), t.length) for t in tracks])
+        width = np.concatenate([np.full(len(t.frames), t.width) for t in tracks])
+        first = np.concatenate([np.arange(len(t.frames)) == 0 for t in tracks])
+        last = np.concatenate([np.arange(len(t.frames)) == len(t.frames) - 1 for t in tracks])
+        order = np.lexsort((vid, frames))
+        self.frames = frames[order]
+        self._cols = dict(
+            vehicle_id=vid[order], front=front[order], heading=heading[order], speed=speed[order],
+            length=length[order], width=width[order], first=first[order], last=last[order],
+        )
+        self.first_frame = int(self.frames[0])
+        self.last_frame = int(self.frames[-1])
+
+    def at(self, frame: int, vehicle_ids: np.ndarray | None = None) -> FrameSlice:
+        """The log's vehicles at `frame`, optionally restricted to a sorted id array."""
+        lo, hi = np.searchsorted(self.frames, [frame, frame + 1])
+        cols = {k: v[lo:hi] for k, v in self._cols.items()}
+        if vehicle_ids is not None:
+            keep = np.isin(cols["vehicle_id"], vehicle_ids)
+            cols = {k: v[keep] for k, v in cols.items()}
+        return FrameSlice(**cols)
+
+    def track(self, vehicle_id: int):
+        try:
+            return self.tracks[int(vehicle_id)]
+        except KeyError:
+            raise KeyError(f"vehicle {vehicle_id} is not in the log") from None

@@ -1,0 +1,74 @@
+"""Replay: vehicles follow their (smoothed) logged positions through `moveToXY`.
+
+Each vehicle enters at its first logged frame and position, is moved to its logged front-bumper position
+and heading every step (keepRoute 2, or 6 on nets with an HOV restriction, so the exact x, y is kept), with
+`setPreviousSpeed` so that SUMO drivers behind it see its true speed, and is removed after its last frame.
+Speed mode and lane-change mode 0: SUMO does not steer it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cosim.sumo import SumoSession, VehicleStates
+from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
+from cosim.traffic.log import LogIndex
+
+
+def sumo_id(vehicle_id: int) -> str:
+    return str(int(vehicle_id))
+
+
+class ReplayProvider:
+    """Owns the logged vehicles in `vehicle_ids` and replays them."""
+
+    name = "replay"
+
+    def __init__(self, session: SumoSession, log: LogIndex, vehicle_ids, *, keep_route: int = 2) -> None:
+        self.session = session
+        self.log = log
+        self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
+        self.keep_route = keep_route
+        self.active: set[int] = set()
+        self._current = None
+        install_routes_and_types(session)
+
+    def place(self, frame: int) -> None:
+        veh = self.session.sim.vehicle
+        rows = self.log.at(frame, self.vehicle_ids)
+        present = set(rows.vehicle_id.tolist())
+        for vid in self.active - present:  # log ended (or a gap): the vehicle leaves
+            veh.remove(sumo_id(vid))
+        for i, vid in enumerate(rows.vehicle_id.tolist()):
+            sid = sumo_id(vid)
+            if vid not in self.active:
+                track = self.log.track(vid)
+                x, y = rows.front[i]
+                lane = int(track.lane[0]) if len(track.lane) else 0
+                veh.add(sid, route_for(x, lane), typeID=VCLASS_TYPES.get(int(track.v_class), "car"),
+                        depart="now", departSpeed="0")
+                veh.setLength(sid, float(rows.length[i]))
+                veh.setWidth(sid, float(rows.width[i]))
+                veh.setSpeedMode(sid, 0)
+                veh.setLaneChangeMode(sid, 0)
+            x, y = rows.front[i]
+            veh.moveToXY(sid, "", -1, float(x), float(y), angle=angle_of(rows.heading[i]),
+                         keepRoute=self.keep_route)
+            veh.setPreviousSpeed(sid, float(rows.speed[i]))
+        self.active = present
+        self._current = rows
+
+    def observe(self) -> VehicleStates:
+        """The states we placed: identical to SUMO's after the step (replay fidelity is tested)."""
+        rows = self._current
+        if rows is None or len(rows.vehicle_id) == 0:
+            return VehicleStates.empty()
+        n = len(rows.vehicle_id)
+        return VehicleStates(
+            tuple(sumo_id(v) for v in rows.vehicle_id), rows.front, rows.heading, rows.speed,
+            np.zeros(n), rows.length, rows.width, ("",) * n,
+        )
+
+    def close(self) -> None:
+        self.active = set()
+        self._current = None

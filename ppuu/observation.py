@@ -1,0 +1,66 @@
+"""What a controller sees: the batched observation of DESIGN.md §5.
+
+One `Observation` holds n agents (the ego, or many learned-traffic vehicles).  Rasters and states are the
+last `CONTEXT` frames, oldest first.  The neighbour arrays describe the other vehicles around each agent at
+the current frame in the world frame, for planners whose environment predictors extrapolate them; the
+oracle future is the log's, present only where the traffic replays the log.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CONTEXT = 20
+"""Context frames (2 s at 10 Hz)."""
+
+
+@dataclass(frozen=True)
+class Neighbours:
+    """Other vehicles around each agent, padded to m per agent.  World frame, geometric centres."""
+
+    centre: np.ndarray
+    """(n, m, 2) [m]."""
+    heading: np.ndarray
+    """(n, m, 2) unit."""
+    speed: np.ndarray
+    """(n, m) [m/s]."""
+    length: np.ndarray
+    """(n, m) [m]."""
+    width: np.ndarray
+    """(n, m) [m]."""
+    valid: np.ndarray
+    """(n, m) bool: False for padding."""
+
+
+@dataclass(frozen=True)
+class Observation:
+    """The batched input of `Controller.act`."""
+
+    rasters: np.ndarray
+    """(n, CONTEXT, 4, 117, 24) uint8: lanes, vehicles, off-road, ego footprint."""
+    states: np.ndarray
+    """(n, CONTEXT, 5) float32: rear-centre x, y [m], unit heading, speed [m/s]; last row = now."""
+    length: np.ndarray
+    """(n,) [m]."""
+    width: np.ndarray
+    """(n,) [m]."""
+    lane_offset: np.ndarray
+    """(n,) lateral offset [m, + left] of the rear-centre from its lane's centre line (0 off-road)."""
+    lane_heading: np.ndarray
+    """(n, 2) unit direction of that lane at the agent."""
+    neighbours: Neighbours
+    """The surrounding vehicles now."""
+    expert_action: np.ndarray | None = None
+    """(n, 2) the log's own next action (a0 [m/s^2], a1 [rad/s]) where the agent has a log."""
+    oracle_future: Neighbours | None = None
+    """The log's future of the neighbours: arrays (n, T, m, ...) for t+1..t+T (replay traffic only)."""
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    @property
+    def state(self) -> np.ndarray:
+        """(n, 5) the current kinematic state."""
+        return self.states[:, -1]

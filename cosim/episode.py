@@ -56,6 +56,8 @@ class EpisodeConfig:
     """SUMO options (the seed is overwritten by the episode key's)."""
     keep_route: int = 2
     """moveToXY keepRoute for externally driven vehicles (6 on nets with an HOV restriction)."""
+    gui: bool = False
+    """Run sumo-gui (through traci) to watch the episode."""
     record_frames: bool = False
     """Keep every step's raster and the vehicle boxes (for videos); costs memory."""
 
@@ -131,17 +133,51 @@ class Episode:
         self.track = self.log.track(key.vehicle_id)
         self.start_frame = int(self.track.frames[0] if key.start_frame is None else key.start_frame)
         self.trace = EpisodeTrace() if config.record_frames else None
+        self._steps = 0
+        self._costs: list[dict] = []
+        self._speeds: list[float] = []
+        self._ms_ctrl = 0.0
+        self._ms_loop = 0.0
+        self._sumo_collisions = 0
+        self._x_takeover: float | None = None
+        self._final_x = float("nan")
+        self._collision = ("", "")
+        self.context_rasters: deque = deque(maxlen=CONTEXT)
+        """The last CONTEXT ego rasters (4, 117, 24) uint8, oldest first."""
+        self.context_states: deque = deque(maxlen=CONTEXT)
+        """The last CONTEXT ego states (5,) float32."""
 
     def run(self) -> EpisodeResult:
-        t_start = time.perf_counter()
+        """Run to the end with the episode's controller."""
+        self.controller.reset(1)
+        loop = self.steps()
         try:
-            return self._run(t_start)
+            obs = next(loop)
+            while True:
+                t0 = time.perf_counter()
+                action = self.controller.act(obs)
+                self._ms_ctrl += (time.perf_counter() - t0) * 1e3
+                obs = loop.send(action)
+        except StopIteration as stop:
+            return self._result(stop.value)
         except Exception as exc:  # the batch survives a failed episode: the record carries the error
-            return self._result("error", t_start, error=f"{type(exc).__name__}: {exc}")
+            loop.close()
+            return self._result("error", error=f"{type(exc).__name__}: {exc}")
+
+    @property
+    def last_costs(self) -> dict:
+        """PPUU costs of the last controlled step (empty before the first)."""
+        return self._costs[-1] if self._costs else {}
+
+    def result(self, outcome: str) -> EpisodeResult:
+        """The record of an episode driven from outside (the gymnasium env)."""
+        return self._result(outcome)
 
     # -- the loop ---------------------------------------------------------------------------------
 
-    def _run(self, t_start: float) -> EpisodeResult:
+    def steps(self):
+        """The loop as a generator: yields an `Observation` whenever an action is due, receives the
+        action (n=1, shape (1, 2)) through `send`, and returns the outcome (StopIteration.value)."""
         key, cfg, log, track = self.key, self.config, self.log, self.track
         first = int(track.frames[0])
         k0 = self.start_frame - first
@@ -150,40 +186,25 @@ class Episode:
         ego_log = log_states(track.rear)  # (T-1, 5): state at track.frames[i]
         ego_actions = log_actions(ego_log)  # (T-2, 2): action at track.frames[i]
         mix = TrafficMix.parse(key.traffic, seed=key.seed)
-        # Only vehicles alive during the episode's frames need a provider.
-        others = [v for v in log.tracks if v != key.vehicle_id]
-        assign = mix.assign(others)
+        assign = mix.assign([v for v in log.tracks if v != key.vehicle_id])
         sumo_cfg = SumoConfig(**{**cfg.sumo.__dict__, "seed": key.seed})
-        self._steps = 0
-        self._costs = []
-        self._speeds = []
-        self._ms_ctrl = 0.0
-        self._sumo_collisions = 0
-        self._x_takeover = None
-        self._final_x = float("nan")
-        self._collision = ("", "")
-        with SumoSession(self.world.net_file, config=sumo_cfg) as session:
+        with SumoSession(self.world.net_file, config=sumo_cfg, gui=cfg.gui) as session:
             providers = []
-            by_name = {}
-            for name in ("replay", "sumo"):
+            for name, cls in (("replay", ReplayProvider), ("sumo", SumoProvider)):
                 ids = [v for v, p in assign.items() if p == name]
                 if ids:
-                    cls = ReplayProvider if name == "replay" else SumoProvider
                     kwargs = {"keep_route": cfg.keep_route} if name == "replay" else {}
-                    by_name[name] = cls(session, log, ids, **kwargs)
-                    providers.append(by_name[name])
+                    providers.append(cls(session, log, ids, **kwargs))
             ego = EgoVehicle(session, track.length, track.width, keep_route=cfg.keep_route)
-            self.controller.reset(1)
-            rasters: deque = deque(maxlen=CONTEXT)
-            states: deque = deque(maxlen=CONTEXT)
+            rasters = self.context_rasters
+            states = self.context_states
             horizon = int(getattr(self.controller, "horizon", 0))
             needs_oracle = bool(getattr(self.controller, "needs_oracle", False))
-            if needs_oracle and "sumo" in by_name:
+            if needs_oracle and any(p.name != "replay" for p in providers):
                 raise ValueError("the oracle predictor needs replay traffic (the log's future)")
             frame = self.start_frame
             step = 0
             action = None
-            self._ms_loop = 0.0
             while True:
                 t_step = time.perf_counter()
                 i = frame - first
@@ -192,10 +213,12 @@ class Episode:
                     ego.apply(action)
                 else:
                     if i >= len(ego_log):
-                        return self._result("log_exhausted", t_start)
+                        return "log_exhausted"
                     ego.state = ego_log[i].copy()
-                if frame > log.last_frame:
-                    return self._result("log_exhausted", t_start)
+                if frame >= log.last_frame - 1:
+                    # The log's last two frames carry no action (states come from displacements), so the
+                    # expert, and the oracle's future, end here.
+                    return "log_exhausted"
                 for p in providers:
                     p.place(frame)
                 ego.place()
@@ -217,32 +240,28 @@ class Episode:
                     self._speeds.append(float(ego.state[4]))
                     self._costs.append(self.world.step_costs(raster, ego.length, ego.width, ego.state[4]))
                     self._final_x = float(ego.front[0])
+                    self._ms_loop += (time.perf_counter() - t_step) * 1e3
                 if outcome is not None:
-                    return self._result(outcome, t_start)
+                    return outcome
                 if self._steps >= cfg.max_steps:
-                    return self._result("timeout", t_start)
+                    return "timeout"
                 if step + 1 >= CONTEXT:
                     if self._x_takeover is None:
                         self._x_takeover = float(ego.front[0])
                     nb, nb_ids = neighbours_of(ego.centre, world_state)
-                    expert = ego_actions[i][None] if i < len(ego_actions) else None
-                    future = oracle_future(log, nb_ids, frame, horizon) if needs_oracle else None
                     lane_offset, lane_heading = self.world.lane_frame(ego.state[None, :2])
                     obs = Observation(
                         rasters=np.stack(rasters)[None], states=np.stack(states)[None],
                         length=np.array([ego.length]), width=np.array([ego.width]),
                         lane_offset=lane_offset, lane_heading=lane_heading, neighbours=nb,
-                        expert_action=expert, oracle_future=future,
+                        expert_action=ego_actions[i][None] if i < len(ego_actions) else None,
+                        oracle_future=oracle_future(log, nb_ids, frame, horizon) if needs_oracle else None,
                     )
-                    t0 = time.perf_counter()
-                    action = np.asarray(self.controller.act(obs), dtype=np.float64)
-                    self._ms_ctrl += (time.perf_counter() - t0) * 1e3
+                    action = np.asarray((yield obs), dtype=np.float64)
                     if action.shape != (1, 2) or not np.all(np.isfinite(action)):
                         raise ValueError(f"controller {key.controller!r} returned a bad action {action!r} "
                                          f"(expected a finite array of shape (1, 2))")
                     action = action[0]
-                if controlled:
-                    self._ms_loop += (time.perf_counter() - t_step) * 1e3
                 frame += 1
                 step += 1
 
@@ -270,14 +289,12 @@ class Episode:
             return "success"
         return None
 
-    def _result(self, outcome: str, t_start: float, error: str = "") -> EpisodeResult:
-        steps = getattr(self, "_steps", 0)
-        loop_ms = getattr(self, "_ms_loop", 0.0)
-        costs = getattr(self, "_costs", [])
+    def _result(self, outcome: str, error: str = "") -> EpisodeResult:
+        steps = self._steps
+        costs = self._costs
         mean = (lambda k: float(np.mean([c[k] for c in costs]))) if costs else (lambda k: 0.0)
-        x0 = getattr(self, "_x_takeover", None)
-        final_x = getattr(self, "_final_x", float("nan"))
-        kind, other = getattr(self, "_collision", ("", ""))
+        x0, final_x = self._x_takeover, self._final_x
+        kind, other = self._collision
         return EpisodeResult(
             slot=self.key.slot, vehicle_id=int(self.key.vehicle_id), controller=self.key.controller,
             traffic=self.key.traffic, seed=int(self.key.seed), start_frame=self.start_frame,
@@ -287,8 +304,8 @@ class Episode:
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,
             mean_speed=float(np.mean(self._speeds)) if steps else 0.0,
             cost_proximity=mean("proximity"), cost_lane=mean("lane"), cost_offroad=mean("offroad"),
-            ms_per_step=loop_ms / max(steps, 1), ms_controller=getattr(self, "_ms_ctrl", 0.0) / max(steps, 1),
-            sumo_collisions=getattr(self, "_sumo_collisions", 0),
+            ms_per_step=(self._ms_loop + self._ms_ctrl) / max(steps, 1),
+            ms_controller=self._ms_ctrl / max(steps, 1), sumo_collisions=self._sumo_collisions,
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
         )
 

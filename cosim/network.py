@@ -117,6 +117,7 @@ def build_network(sources_dir: str | Path, out_file: str | Path, hov: bool = Fal
             raise NetworkError(
                 f"netconvert failed on {sources_dir} (exit {proc.returncode}):\n{proc.stderr.strip()}"
             )
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the net is an ordinary shared file
         os.replace(tmp, out_file)
     finally:
         if os.path.exists(tmp):
@@ -180,6 +181,18 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 def _ngsim_lane_from_y(y: float, width: float = LANE_WIDTH) -> int:
     """NGSIM lane of a lateral position on this road: k = ceil(-y / w), anything right of lane 6 -> 7."""
     return int(min(RAMP_LANE, max(1, math.ceil(-y / width - 1e-9))))
+
+
+def _halfway(points: np.ndarray) -> np.ndarray:
+    """The point halfway along a polyline (N, 2) -> (2,)."""
+    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    total = seg_len.sum()
+    if total <= 0.0:
+        return points[0]
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    j = min(int(np.searchsorted(cum, 0.5 * total, side="right")) - 1, len(seg_len) - 1)
+    t = (0.5 * total - cum[j]) / seg_len[j] if seg_len[j] > 0 else 0.0
+    return points[j] + t * (points[j + 1] - points[j])
 
 
 def _offset_polyline(points: np.ndarray, d: float) -> np.ndarray:
@@ -259,8 +272,7 @@ class RoadMap:
             internal = edge.getFunction() == "internal"
             for lane in edge.getLanes():
                 centre = np.asarray(lane.getShape(), dtype=np.float64)[:, :2]
-                mid = centre[len(centre) // 2] if len(centre) % 2 else centre[len(centre) // 2 - 1 :
-                                                                                len(centre) // 2 + 1].mean(0)
+                mid = _halfway(centre)
                 width = float(lane.getWidth())
                 lanes.append(
                     LaneInfo(
@@ -288,6 +300,34 @@ class RoadMap:
     def _build_pieces(self) -> None:
         """One rectangle per centre-line segment: origin, unit direction, extent along, half-width."""
         p0, unit, lo, hi, half_w, owner = [], [], [], [], [], []
+        # First and last direction of each lane, to find where one lane continues another.
+        ends = []
+        for lane in self.lanes:
+            seg = np.diff(lane.centre, axis=0)
+            seg_len = np.linalg.norm(seg, axis=1)
+            ok = np.flatnonzero(seg_len > 1e-6)
+            ends.append(None if len(ok) == 0 else (seg[ok[0]] / seg_len[ok[0]],
+                                                   seg[ok[-1]] / seg_len[ok[-1]]))
+
+        def overhang(u: np.ndarray, v: np.ndarray, width: float) -> float:
+            # The miter overhang w/2 * tan(turn/2): lengthening both rectangles by it at a bend
+            # leaves no notch on the outside of the bend.
+            turn = math.acos(max(-1.0, min(1.0, float(u @ v))))
+            return 0.5 * width * math.tan(0.5 * turn)
+
+        def joint(k: int, at_start: bool, u: np.ndarray) -> float:
+            # Largest overhang against the lanes that end where lane k starts (or start where it ends).
+            point = self.lanes[k].centre[0 if at_start else -1]
+            best = 0.0
+            for m, other in enumerate(self.lanes):
+                if m == k or ends[m] is None:
+                    continue
+                q = other.centre[-1 if at_start else 0]
+                if np.hypot(*(q - point)) < 0.01:
+                    v = ends[m][1] if at_start else ends[m][0]
+                    best = max(best, overhang(u, v, self.lanes[k].width))
+            return best
+
         for k, lane in enumerate(self.lanes):
             pts = lane.centre
             seg = np.diff(pts, axis=0)
@@ -296,13 +336,13 @@ class RoadMap:
             for j in keep:
                 u = seg[j] / seg_len[j]
                 ext = [0.0, 0.0]
-                # Lengthen at interior bends by the miter overhang (w/2 * tan(turn/2)) so the union
-                # of the two rectangles has no notch on the outside of the bend.
                 for side, nb in ((0, j - 1), (1, j + 1)):
-                    if 0 <= nb < len(seg) and seg_len[nb] > 1e-6:
-                        v = seg[nb] / seg_len[nb]
-                        turn = math.acos(max(-1.0, min(1.0, float(u @ v))))
-                        ext[side] = 0.5 * lane.width * math.tan(0.5 * turn)
+                    if 0 <= nb < len(seg) and seg_len[nb] > 1e-6:  # a bend inside the lane
+                        ext[side] = overhang(u, seg[nb] / seg_len[nb], lane.width)
+                if j == keep[0]:  # where this lane continues another one
+                    ext[0] = max(ext[0], joint(k, True, u))
+                if j == keep[-1]:
+                    ext[1] = max(ext[1], joint(k, False, u))
                 p0.append(pts[j])
                 unit.append(u)
                 lo.append(-ext[0])

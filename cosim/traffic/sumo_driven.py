@@ -29,14 +29,17 @@ class SumoProvider:
         self.log = log
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
         self._entered: set[int] = set()
-        self._pending_release: list[str] = []
+        self._pending_release: list[tuple[str, float]] = []
         self.driving: list[str] = []
         install_routes_and_types(session)
 
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
-        for sid in self._pending_release:  # inserted last step: hand over to SUMO's models
-            if sid in self._alive:
+        alive = self._alive if self._pending_release else set()
+        for sid, speed in self._pending_release:  # inserted last step: hand over to SUMO's models
+            if sid in alive:
+                # A speed set before insertion is lost; set it now that the vehicle is on the road.
+                veh.setPreviousSpeed(sid, speed)
                 veh.setSpeedMode(sid, DEFAULT_SPEED_MODE)
                 veh.setLaneChangeMode(sid, DEFAULT_LANE_CHANGE_MODE)
                 veh.setSpeed(sid, -1)
@@ -58,9 +61,7 @@ class SumoProvider:
             veh.setSpeedMode(sid, 0)
             veh.setLaneChangeMode(sid, 0)
             veh.moveToXY(sid, "", -1, float(x), float(y), angle=angle_of(rows.heading[i]), keepRoute=1)
-            veh.setPreviousSpeed(sid, float(rows.speed[i]))
-            veh.setSpeed(sid, float(rows.speed[i]))
-            self._pending_release.append(sid)
+            self._pending_release.append((sid, float(rows.speed[i])))
 
     @property
     def _alive(self) -> set[str]:

@@ -1,0 +1,637 @@
+"""Recorded SUMO traffic on the I-80 net, written as NGSIM-format slot files.
+
+The real NGSIM I-80 files cannot be downloaded here, so SUMO produces stand-ins with the same format,
+the same 10 Hz sampling, the same study area and a congestion pattern like the real slots':
+
+- demand: Poisson arrivals per mainline lane plus the Powell Street on-ramp (`SlotSpec`), a vehicle mix
+  of cars, trucks and motorcycles with NGSIM-like sizes (`VehicleMix`), written as a SUMO route file by
+  `write_demand` (deterministic for a seed);
+- congestion comes from a downstream bottleneck, a lower speed limit on the `down` buffer edge
+  (sumo-notes §3), scheduled per slot, so queues spill back through the merge as on the real road;
+- the session uses the pinned options of DESIGN.md §6 (`cosim.sumo.SumoSession`) with LC2013 and a 3 s
+  lane-change duration, so every lane change is continuous;
+- after a warm-up, every vehicle whose front bumper is inside the study area x in [0, 503] m (the ramp
+  included) is written every 0.1 s, with NGSIM's Preceding / Following / Space_Headway /
+  Time_Headway computed from the recorded positions.
+
+Conversions (NGSIM is in feet, positions are the front-bumper centre):
+Local_X = -y / 0.3048, Local_Y = x / 0.3048, Global_X = GLOBAL_ORIGIN_FT[0] + Local_X,
+Global_Y = GLOBAL_ORIGIN_FT[1] + Local_Y (a fixed translation, not the real State Plane frame),
+Global_Time = slot start (epoch ms, 2005-04-13, the day of the NGSIM I-80 collection) + 100 ms per frame.
+
+`default_slot_path()` returns a short recording that exists, recording it once into a cache directory
+the first time (deterministic: the file name carries a hash of everything that determines its content).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import fcntl
+import hashlib
+import json
+import math
+import os
+import subprocess
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cosim.network import DEFAULT_NET, RAMP_LANE, REPO_ROOT, RoadMap
+from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
+
+FT = 0.3048
+"""Metres per foot."""
+GLOBAL_ORIGIN_FT = (6042000.0, 2133000.0)
+"""(Global_X, Global_Y) [ft] of the world origin: a fixed offset in the range of the real I-80 files'
+California State Plane coordinates, so that Global_* columns look plausible.  Not a real projection."""
+NO_HEADWAY_S = 9999.99
+"""Time_Headway written when there is no leader or the vehicle stands still (NGSIM's convention)."""
+HALTING_SPEED = 0.1
+"""Speed [m/s] below which a vehicle counts as halting (SUMO's threshold)."""
+DEFAULT_SEED = 1
+"""Seed of the bundled short recording."""
+DEFAULT_MINUTES = 2.0
+"""Length of the bundled short recording [min]."""
+CACHE_ENV = "I80_COSIM_CACHE"
+"""Environment variable overriding the cache directory of `default_slot_path`."""
+
+_MAIN_ROUTE = ("up", "main1", "aux", "main2", "down")
+_RAMP_ROUTE = ("ramp", "aux", "main2", "down")
+_BOTTLENECK_EDGE = "down"
+_BOTTLENECK_EVERY = 10  # steps between updates of the bottleneck's speed limit (1 s)
+_MIN_BOTTLENECK_SPEED = 0.5  # [m/s]; a limit of 0 would stop the downstream edge for good
+_VCLASS_CODE = {"motorcycle": 1, "passenger": 2, "truck": 3}
+
+
+# -- specifications ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class VehicleMix:
+    """Vehicle classes, their shares and sizes (NGSIM I-80: about 94 % autos, 4 % trucks, 2 % motos)."""
+
+    car_share: float = 0.94
+    """Share of passenger cars (NGSIM v_Class 2)."""
+    truck_share: float = 0.04
+    """Share of trucks (v_Class 3)."""
+    moto_share: float = 0.02
+    """Share of motorcycles (v_Class 1)."""
+    car_length: tuple[float, float, float, float] = (4.5, 0.45, 3.6, 5.8)
+    """Car length [m]: (mean, standard deviation, min, max) of a clipped normal."""
+    car_width: tuple[float, float, float, float] = (1.8, 0.08, 1.6, 2.05)
+    """Car width [m]: (mean, standard deviation, min, max) of a clipped normal."""
+    truck_length: tuple[float, float] = (10.0, 16.0)
+    """Truck length [m]: (min, max) of a uniform distribution."""
+    truck_width: float = 2.5
+    """Truck width [m]."""
+    moto_length: float = 2.2
+    """Motorcycle length [m]."""
+    moto_width: float = 0.8
+    """Motorcycle width [m]."""
+    car_tau: tuple[float, float, float, float] = (1.4, 0.2, 1.0, 1.9)
+    """Car desired time headway [s] (Krauss tau): (mean, sd, min, max).  NGSIM I-80 jams carry about
+    16 m per vehicle at 6 m/s, which SUMO's default tau of 1 s (12.5 m) undercuts."""
+    truck_tau: float = 1.6
+    """Truck desired time headway [s]."""
+    moto_tau: float = 1.2
+    """Motorcycle desired time headway [s]."""
+    types_per_class: tuple[int, int, int] = (24, 6, 2)
+    """Number of vTypes (sampled sizes) for cars, trucks, motorcycles; SUMO draws a type per vehicle."""
+
+
+@dataclass(frozen=True)
+class SlotSpec:
+    """One recorded slot: demand, bottleneck schedule and warm-up."""
+
+    name: str
+    """NGSIM-style slot name "HHMM-HHMM" (4 pm clock, e.g. "0500-0515" = 17:00-17:15 local time)."""
+    lane_flow_vph: tuple[float, float, float, float, float, float]
+    """Mean arrival rate per mainline lane [veh/h], NGSIM lanes 1 (HOV, left) .. 6 (right)."""
+    ramp_flow_vph: float
+    """Mean arrival rate on the Powell Street on-ramp [veh/h]."""
+    bottleneck: tuple[tuple[float, float], ...]
+    """Schedule of the downstream bottleneck: (time [s] since the simulation start, speed limit [m/s]
+    of the `down` edge from then on).  Empty: no bottleneck (29.06 m/s throughout)."""
+    warmup_s: float
+    """Simulated time [s] before the first recorded frame (the network fills, queues form)."""
+    wave_amplitude: float = 0.0
+    """Amplitude [m/s] of a sinusoidal swing of the bottleneck's speed limit around the schedule:
+    stop-and-go waves arriving from downstream, as on the real road.  0: a steady bottleneck."""
+    wave_period_s: float = 120.0
+    """Period [s] of that swing."""
+    mix: VehicleMix = field(default_factory=VehicleMix)
+    """Vehicle classes and sizes."""
+
+    def start_epoch_ms(self) -> int:
+        """Global_Time [ms since 1970, UTC] of the slot start: 2005-04-13, pm clock, PDT (UTC-7)."""
+        hh, mm = int(self.name[:2]), int(self.name[2:4])
+        start = _dt.datetime(2005, 4, 13, 12 + hh, mm, tzinfo=_dt.timezone(_dt.timedelta(hours=-7)))
+        return int(start.timestamp() * 1000)
+
+
+SLOTS: dict[str, SlotSpec] = {
+    # Moderate flow at first; the bottleneck appears with the first frame and tightens twice, so a
+    # queue builds up through the merge during the slot (the real 0400-0415 slot is the transition
+    # into congestion).
+    "0400-0415": SlotSpec(
+        name="0400-0415",
+        lane_flow_vph=(1400.0, 1400.0, 1350.0, 1300.0, 1250.0, 1200.0),
+        ramp_flow_vph=600.0,
+        bottleneck=((120.0, 16.0), (360.0, 12.0), (600.0, 10.0)),
+        warmup_s=120.0,
+        wave_amplitude=6.0,
+        wave_period_s=150.0,
+    ),
+    # Stop-and-go through the merge from the first frame: the queue has formed during the warm-up.
+    "0500-0515": SlotSpec(
+        name="0500-0515",
+        lane_flow_vph=(1550.0,) * 6,
+        ramp_flow_vph=900.0,
+        bottleneck=((0.0, 11.0),),
+        warmup_s=300.0,
+        wave_amplitude=8.0,
+        wave_period_s=150.0,
+    ),
+    # The heaviest congestion: a tighter bottleneck and more ramp traffic.
+    "0515-0530": SlotSpec(
+        name="0515-0530",
+        lane_flow_vph=(1550.0,) * 6,
+        ramp_flow_vph=1000.0,
+        bottleneck=((0.0, 8.5),),
+        warmup_s=300.0,
+        wave_amplitude=7.0,
+        wave_period_s=150.0,
+    ),
+}
+"""The three I-80 slots, with growing congestion."""
+
+
+@dataclass(frozen=True)
+class TrackingNoise:
+    """Position noise that mimics video tracking: per vehicle, an AR(1) process per axis."""
+
+    lateral_sd_ft: float = 0.3
+    """Standard deviation of the Local_X error [ft]."""
+    longitudinal_sd_ft: float = 1.0
+    """Standard deviation of the Local_Y error [ft]."""
+    correlation_s: float = 1.0
+    """Correlation time [s] of the error (AR(1) coefficient exp(-0.1 / correlation_s) per frame)."""
+
+
+# -- demand --------------------------------------------------------------------------------------
+
+
+def _clipped_normal(rng: np.random.Generator, mean: float, sd: float, lo: float, hi: float,
+                    n: int) -> np.ndarray:
+    return np.clip(rng.normal(mean, sd, n), lo, hi)
+
+
+def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
+    """The SUMO route file (vTypes, routes, Poisson flows) of a slot, as text.  Deterministic in seed.
+
+    end_s [s] is the simulation time at which the flows stop.
+    """
+    mix = spec.mix
+    shares = np.array([mix.car_share, mix.truck_share, mix.moto_share])
+    if (shares < 0).any() or shares.sum() <= 0:
+        raise ValueError(f"slot {spec.name}: vehicle shares must be >= 0 and not all 0, got {shares}")
+    shares = shares / shares.sum()
+    if len(spec.lane_flow_vph) != 6 or min(spec.lane_flow_vph) < 0 or spec.ramp_flow_vph < 0:
+        raise ValueError(f"slot {spec.name}: need 6 non-negative lane flows and a ramp flow")
+    rng = np.random.default_rng([seed, 0x1800])  # sizes only; SUMO's own --seed draws the rest
+    n_car, n_truck, n_moto = mix.types_per_class
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
+             f"<!-- I-80 demand of slot {spec.name}, seed {seed} (cosim/record.py) -->", "<routes>"]
+    lines.append('    <vTypeDistribution id="mix">')
+    car_l = _clipped_normal(rng, *mix.car_length, n_car)
+    car_w = _clipped_normal(rng, *mix.car_width, n_car)
+    car_tau = _clipped_normal(rng, *mix.car_tau, n_car)
+    for i in range(n_car):
+        lines.append(
+            f'        <vType id="car{i:02d}" vClass="passenger" length="{car_l[i]:.2f}" '
+            f'width="{car_w[i]:.2f}" minGap="2.0" accel="2.6" decel="4.5" emergencyDecel="9.0" '
+            f'sigma="0.5" tau="{car_tau[i]:.2f}" speedFactor="normc(1.0,0.1,0.8,1.2)" '
+            f'probability="{shares[0] / n_car:.6f}"/>'
+        )
+    truck_l = rng.uniform(*mix.truck_length, n_truck)
+    for i in range(n_truck):
+        lines.append(
+            f'        <vType id="truck{i:02d}" vClass="truck" length="{truck_l[i]:.2f}" '
+            f'width="{mix.truck_width:.2f}" minGap="2.5" accel="1.3" decel="4.0" emergencyDecel="7.0" '
+            f'sigma="0.5" tau="{mix.truck_tau:.2f}" maxSpeed="27.0" speedFactor="normc(0.95,0.05,0.8,1.1)" '
+            f'probability="{shares[1] / n_truck:.6f}"/>'
+        )
+    for i in range(n_moto):
+        lines.append(
+            f'        <vType id="moto{i:02d}" vClass="motorcycle" length="{mix.moto_length:.2f}" '
+            f'width="{mix.moto_width:.2f}" minGap="1.5" accel="3.5" decel="6.0" emergencyDecel="9.0" '
+            f'sigma="0.5" tau="{mix.moto_tau:.2f}" speedFactor="normc(1.05,0.1,0.8,1.25)" '
+            f'probability="{shares[2] / n_moto:.6f}"/>'
+        )
+    lines.append("    </vTypeDistribution>")
+    lines.append(f'    <route id="main" edges="{" ".join(_MAIN_ROUTE)}"/>')
+    lines.append(f'    <route id="ramp" edges="{" ".join(_RAMP_ROUTE)}"/>')
+    for ngsim_lane, q in enumerate(spec.lane_flow_vph, start=1):
+        if q > 0:
+            lines.append(
+                f'    <flow id="lane{ngsim_lane}" type="mix" route="main" begin="0" end="{end_s:.1f}" '
+                f'period="exp({q / 3600.0:.6f})" departLane="{6 - ngsim_lane}" departSpeed="max" '
+                f'departPos="base"/>'
+            )
+    if spec.ramp_flow_vph > 0:
+        lines.append(
+            f'    <flow id="ramp" type="mix" route="ramp" begin="0" end="{end_s:.1f}" '
+            f'period="exp({spec.ramp_flow_vph / 3600.0:.6f})" departLane="0" departSpeed="max" '
+            f'departPos="base"/>'
+        )
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+# -- recording -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """A recorded slot: NGSIM rows plus the provenance written to the JSON sidecar."""
+
+    rows: np.ndarray
+    """(n,) structured array of `cosim.ngsim.NGSIM_DTYPE`, sorted by (vehicle_id, frame_id)."""
+    meta: dict
+    """Provenance and summary (JSON-serialisable)."""
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def code_version() -> str:
+    """`git describe --always --dirty` of the repository, or the package version outside git."""
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"], cwd=REPO_ROOT, capture_output=True,
+            text=True, timeout=10,
+        )
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        from importlib.metadata import version
+
+        return "i80-cosim " + version("i80-cosim")
+    except Exception:  # noqa: BLE001 - provenance is best effort outside an install
+        return "unknown"
+
+
+class _Columns:
+    """Per-frame column blocks, concatenated once at the end."""
+
+    NAMES = ("vehicle_id", "frame_id", "x", "y", "length", "width", "v_class", "speed", "accel",
+             "lane_id", "preceding", "following", "space_headway", "time_headway")
+
+    def __init__(self) -> None:
+        self.blocks: dict[str, list[np.ndarray]] = {k: [] for k in self.NAMES}
+
+    def add(self, **cols: np.ndarray) -> None:
+        for k in self.NAMES:
+            self.blocks[k].append(cols[k])
+
+    def finish(self) -> dict[str, np.ndarray]:
+        return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in self.blocks.items()}
+
+
+def _neighbours(vid: np.ndarray, lane: np.ndarray, front: np.ndarray, speed: np.ndarray):
+    """Preceding / following ids (0 if none) in the same NGSIM lane, front-to-front spacing to the
+    preceding vehicle [m] (0 if none) and time headway [s] (NO_HEADWAY_S if none or standing)."""
+    n = len(vid)
+    prec = np.zeros(n, dtype=np.int64)
+    foll = np.zeros(n, dtype=np.int64)
+    spacing = np.zeros(n)
+    if n > 1:
+        order = np.lexsort((front[:, 0], lane))  # by lane, then along the road
+        same = lane[order][1:] == lane[order][:-1]
+        ahead, behind = order[1:][same], order[:-1][same]
+        prec[behind] = vid[ahead]
+        foll[ahead] = vid[behind]
+        spacing[behind] = np.linalg.norm(front[ahead] - front[behind], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        headway = np.where((prec > 0) & (speed > 0), spacing / speed, NO_HEADWAY_S)
+    return prec, foll, spacing, np.minimum(headway, NO_HEADWAY_S)
+
+
+def record(
+    spec: SlotSpec | str,
+    minutes: float = 15.0,
+    seed: int = DEFAULT_SEED,
+    *,
+    net_file: str | Path = DEFAULT_NET,
+    noise: TrackingNoise | None = None,
+    progress: bool | Callable[[int, int], None] = False,
+) -> Recording:
+    """Simulate a slot and return its NGSIM rows.
+
+    spec: a SlotSpec or the name of one in SLOTS.  minutes: recorded duration (after the warm-up).
+    seed: SUMO's --seed and the seed of the vehicle sizes and the noise.  noise: optional tracking
+    noise (off by default).  progress: True for a tqdm bar, or a callback (frames done, total).
+    """
+    from cosim.ngsim import NGSIM_DTYPE
+
+    spec = SLOTS[spec] if isinstance(spec, str) else spec
+    if minutes <= 0:
+        raise ValueError(f"minutes must be positive, got {minutes}")
+    net_file = Path(net_file)
+    roadmap = RoadMap.load(net_file)
+    x0, x1 = roadmap.x_range
+    n_frames = int(round(minutes * 60.0 / STEP_LENGTH))
+    warmup_steps = int(round(spec.warmup_s / STEP_LENGTH))
+    end_s = spec.warmup_s + n_frames * STEP_LENGTH
+    schedule = sorted(spec.bottleneck)
+    noise_rng = np.random.default_rng([seed, 0x401E])
+
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=warmup_steps + n_frames, desc=f"record {spec.name}", unit="step")
+    tick = progress if callable(progress) else None
+
+    cols = _Columns()
+    ngsim_of: dict[str, int] = {}  # SUMO id -> NGSIM id of its current stay in the study area
+    last_seen: dict[str, int] = {}
+    static: dict[str, tuple[int, float, float]] = {}  # SUMO id -> (v_class, length, width)
+    noise_state: dict[int, np.ndarray] = {}
+    next_id = 1
+    sumo_collisions = 0
+    inserted = 0
+    max_pending = 0
+    halting_steps = 0
+    counts_per_frame = np.zeros(n_frames, dtype=np.int64)
+
+    with tempfile.TemporaryDirectory(prefix="i80-demand-") as tmp:
+        demand = Path(tmp) / f"{spec.name}.rou.xml"
+        demand.write_text(demand_xml(spec, end_s, seed))
+        demand_sha = _sha256_file(demand)
+        session = SumoSession(net_file, config=SumoConfig(seed=seed), route_files=[demand])
+        with session:
+            sim = session.sim
+            veh = sim.vehicle
+            options = session.command()[1:]
+            version = sim.getVersion()[1]
+            for step in range(warmup_steps + n_frames):
+                if schedule and step % _BOTTLENECK_EVERY == 0:
+                    sim.edge.setMaxSpeed(_BOTTLENECK_EDGE, bottleneck_speed(spec, step * STEP_LENGTH))
+                session.step()
+                inserted += sim.simulation.getDepartedNumber()
+                sumo_collisions += sim.simulation.getCollidingVehiclesNumber()
+                if bar is not None:
+                    bar.update(1)
+                frame = step - warmup_steps + 1  # NGSIM frames count from 1
+                if frame < 1:
+                    continue
+                max_pending = max(max_pending, len(sim.simulation.getPendingVehicles()))
+                if tick is not None:
+                    tick(frame, n_frames)
+                ids = veh.getIDList()
+                if not ids:
+                    continue
+                pos = np.array([veh.getPosition(v) for v in ids], dtype=np.float64)
+                keep = np.flatnonzero((pos[:, 0] >= x0) & (pos[:, 0] <= x1))
+                if len(keep) == 0:
+                    continue
+                sids = [ids[i] for i in keep]
+                front = pos[keep]
+                vid = np.empty(len(sids), dtype=np.int64)
+                for j, s in enumerate(sids):
+                    # A vehicle that left the area and came back starts a new NGSIM id, so every
+                    # id's frames are continuous.
+                    if s not in ngsim_of or last_seen.get(s) != frame - 1:
+                        ngsim_of[s] = next_id
+                        next_id += 1
+                    last_seen[s] = frame
+                    vid[j] = ngsim_of[s]
+                    if s not in static:
+                        static[s] = (
+                            _VCLASS_CODE.get(sim.vehicletype.getVehicleClass(veh.getTypeID(s)), 2),
+                            veh.getLength(s), veh.getWidth(s),
+                        )
+                speed = np.array([veh.getSpeed(s) for s in sids])
+                accel = np.array([veh.getAcceleration(s) for s in sids])
+                info = np.array([static[s] for s in sids])
+                if noise is not None:
+                    front = front + _noise_step(noise, noise_rng, vid, noise_state)
+                lane, _, on_road = roadmap.locate(front)
+                for j in np.flatnonzero(~on_road):  # noise can push a front bumper off the paint
+                    lane[j] = roadmap.sumo_lane_to_ngsim(veh.getLaneID(sids[j]))
+                prec, foll, spacing, headway = _neighbours(vid, lane, front, speed)
+                cols.add(
+                    vehicle_id=vid, frame_id=np.full(len(vid), frame, dtype=np.int64),
+                    x=front[:, 0], y=front[:, 1], length=info[:, 1], width=info[:, 2],
+                    v_class=info[:, 0].astype(np.int64), speed=speed, accel=accel,
+                    lane_id=lane, preceding=prec, following=foll, space_headway=spacing,
+                    time_headway=headway,
+                )
+                counts_per_frame[frame - 1] = len(vid)
+                halting_steps += int((speed < HALTING_SPEED).sum())
+            pending_end = len(sim.simulation.getPendingVehicles())
+    if bar is not None:
+        bar.close()
+
+    c = cols.finish()
+    order = np.lexsort((c["frame_id"], c["vehicle_id"]))
+    c = {k: v[order] for k, v in c.items()}
+    rows = np.zeros(len(order), dtype=NGSIM_DTYPE)
+    uid, inverse, n_per = np.unique(c["vehicle_id"], return_inverse=True, return_counts=True)
+    rows["vehicle_id"] = c["vehicle_id"]
+    rows["frame_id"] = c["frame_id"]
+    rows["total_frames"] = n_per[inverse]
+    rows["global_time"] = spec.start_epoch_ms() + (c["frame_id"] - 1) * int(round(STEP_LENGTH * 1000))
+    rows["local_x"] = -c["y"] / FT
+    rows["local_y"] = c["x"] / FT
+    rows["global_x"] = GLOBAL_ORIGIN_FT[0] + rows["local_x"]
+    rows["global_y"] = GLOBAL_ORIGIN_FT[1] + rows["local_y"]
+    rows["v_length"] = c["length"] / FT
+    rows["v_width"] = c["width"] / FT
+    rows["v_class"] = c["v_class"]
+    rows["v_vel"] = c["speed"] / FT
+    rows["v_acc"] = c["accel"] / FT
+    rows["lane_id"] = c["lane_id"]
+    rows["preceding"] = c["preceding"]
+    rows["following"] = c["following"]
+    rows["space_headway"] = c["space_headway"] / FT
+    rows["time_headway"] = c["time_headway"]
+
+    n_rows = len(rows)
+    mean_count = float(counts_per_frame.mean()) if n_frames else 0.0
+    n_lanes = 6
+    study_km = (x1 - x0) / 1000.0
+    classes = {name: int(np.unique(c["vehicle_id"][c["v_class"] == code]).size)
+               for name, code in (("motorcycle", 1), ("auto", 2), ("truck", 3))}
+    meta = {
+        "format": "NGSIM trajectories (US-101/I-80 column layout), feet, 10 Hz",
+        "slot": spec.name,
+        "spec": dataclasses.asdict(spec),
+        "seed": seed,
+        "minutes": minutes,
+        "frames": n_frames,
+        "warmup_s": spec.warmup_s,
+        "first_frame": 1,
+        "global_time_start_ms": spec.start_epoch_ms(),
+        "sumo_version": version,
+        "sumo_options": options,
+        "network": {"file": net_file.name, "sha256": _sha256_file(net_file)},
+        "demand_sha256": demand_sha,
+        "noise": dataclasses.asdict(noise) if noise is not None else None,
+        "frame_conventions": {
+            "local_x_ft": "-y / 0.3048 (y: SUMO/world lateral, 0 = left edge of lane 1)",
+            "local_y_ft": "x / 0.3048 (x: SUMO/world longitudinal, 0 = study-area entry)",
+            "global_origin_ft": list(GLOBAL_ORIGIN_FT),
+            "position": "front-bumper centre",
+        },
+        "code_version": code_version(),
+        "counts": {
+            "vehicles": int(uid.size),
+            "rows": n_rows,
+            "classes": classes,
+            "inserted_total": inserted,
+            "pending_max": max_pending,
+            "pending_at_end": pending_end,
+            "sumo_collisions": sumo_collisions,
+            "ramp_vehicles": int(np.unique(c["vehicle_id"][c["lane_id"] == RAMP_LANE]).size),
+        },
+        "summary": {
+            "mean_speed_mps": float(c["speed"].mean()) if n_rows else 0.0,
+            "halting_share": halting_steps / n_rows if n_rows else 0.0,
+            "mean_vehicles_in_area": mean_count,
+            "density_veh_per_km_lane": mean_count / (study_km * n_lanes),
+            "flow_veh_per_h": _exit_flow(c, x1, minutes),
+        },
+    }
+    return Recording(rows=rows, meta=meta)
+
+
+def bottleneck_speed(spec: SlotSpec, t: float) -> float:
+    """Speed limit [m/s] of the bottleneck edge at simulation time t [s] (29.06 before the schedule)."""
+    base = 29.06
+    for t_from, v in sorted(spec.bottleneck):
+        if t_from <= t + 1e-9:
+            base = v
+    if spec.wave_amplitude > 0 and spec.bottleneck and t >= min(spec.bottleneck)[0]:
+        base += spec.wave_amplitude * math.sin(2.0 * math.pi * t / spec.wave_period_s)
+    return float(min(29.06, max(_MIN_BOTTLENECK_SPEED, base)))
+
+
+def _noise_step(noise: TrackingNoise, rng: np.random.Generator, vid: np.ndarray,
+                state: dict[int, np.ndarray]) -> np.ndarray:
+    """One frame of the AR(1) tracking error [m], (n, 2) in world (x, y), for vehicles `vid`."""
+    rho = math.exp(-STEP_LENGTH / noise.correlation_s) if noise.correlation_s > 0 else 0.0
+    sd = np.array([noise.longitudinal_sd_ft, noise.lateral_sd_ft]) * FT
+    eps = rng.standard_normal((len(vid), 2)) * sd
+    out = np.empty((len(vid), 2))
+    for j, v in enumerate(vid):
+        prev = state.get(int(v))
+        # A new vehicle starts from the stationary distribution; later frames follow the AR(1).
+        e = eps[j] if prev is None else rho * prev + math.sqrt(1.0 - rho * rho) * eps[j]
+        state[int(v)] = e
+        out[j] = e
+    return out
+
+
+def _exit_flow(c: dict[str, np.ndarray], x_exit: float, minutes: float) -> float:
+    """Vehicles whose last recorded position is within 30 m of the exit, per hour."""
+    if len(c["vehicle_id"]) == 0:
+        return 0.0
+    last = np.r_[c["vehicle_id"][1:] != c["vehicle_id"][:-1], True]
+    exited = int((c["x"][last] > x_exit - 30.0).sum())
+    return exited * 60.0 / minutes
+
+
+# -- files ---------------------------------------------------------------------------------------
+
+
+def slot_file_names(slot: str) -> tuple[str, str]:
+    """(trajectories file, sidecar) names of a slot, NGSIM style."""
+    return f"trajectories-{slot}.txt", f"trajectories-{slot}.json"
+
+
+def write_recording(rec: Recording, out_dir: str | Path, stem: str | None = None) -> tuple[Path, Path]:
+    """Write rec as out_dir/<stem>.txt (NGSIM format) and out_dir/<stem>.json (provenance), both
+    atomically.  stem defaults to "trajectories-<slot>"."""
+    from cosim.ngsim import write_ngsim
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = stem or f"trajectories-{rec.meta['slot']}"
+    txt, sidecar = out_dir / f"{stem}.txt", out_dir / f"{stem}.json"
+    write_ngsim(txt, rec.rows)
+    meta = dict(rec.meta, trajectories_sha256=_sha256_file(txt))
+    fd, tmp = tempfile.mkstemp(prefix=sidecar.name + ".", suffix=".tmp", dir=out_dir)
+    with os.fdopen(fd, "w") as f:
+        json.dump(meta, f, indent=2, sort_keys=True)
+        f.write("\n")
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, sidecar)
+    return txt, sidecar
+
+
+def cache_dir() -> Path:
+    """Where `default_slot_path` keeps recordings: $I80_COSIM_CACHE or ~/.cache/i80-cosim."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env) if env else Path.home() / ".cache" / "i80-cosim"
+
+
+def _recording_key(spec: SlotSpec, minutes: float, seed: int, net_file: Path) -> str:
+    """Hash of everything that determines a recording's bytes: spec, duration, seed, net, this module's
+    code and SUMO's version."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        sumo_version = version("libsumo")
+    except PackageNotFoundError:  # pragma: no cover - libsumo is a dependency
+        sumo_version = "unknown"
+    h = hashlib.sha256()
+    h.update(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
+    h.update(f"{minutes!r}|{seed}".encode())
+    h.update(_sha256_file(net_file).encode())
+    h.update(Path(__file__).read_bytes())
+    ngsim_src = Path(__file__).with_name("ngsim.py")
+    if ngsim_src.is_file():  # the writer's formatting decides the bytes too
+        h.update(ngsim_src.read_bytes())
+    h.update(sumo_version.encode())
+    return h.hexdigest()[:12]
+
+
+def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
+                      seed: int = DEFAULT_SEED, net_file: str | Path = DEFAULT_NET) -> Path:
+    """Path of a recorded slot file that exists, recording it into `cache_dir()` on first use.
+
+    The file name carries a hash of what determines its content, so a change of the code, the net or
+    SUMO records a fresh file instead of reusing a stale one.  Concurrent callers (a process pool)
+    wait on a lock instead of recording twice.  The default 2-minute slot takes about 20-40 s once.
+    """
+    spec = SLOTS[slot]
+    net_file = Path(net_file)
+    key = _recording_key(spec, minutes, seed, net_file)
+    out_dir = cache_dir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = f"trajectories-{slot}-{minutes:g}min-seed{seed}-{key}"
+    path = out_dir / f"{stem}.txt"
+    if path.is_file() and (out_dir / f"{stem}.json").is_file():
+        return path
+    with open(out_dir / f"{stem}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not (path.is_file() and (out_dir / f"{stem}.json").is_file()):
+                rec = record(spec, minutes=minutes, seed=seed, net_file=net_file)
+                write_recording(rec, out_dir, stem=stem)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return path

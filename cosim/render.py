@@ -1,0 +1,63 @@
+"""Ego rasters from SUMO's state: the `RoadMap` rasterised once, vehicles from `VehicleStates`.
+
+A thin feeder of ppuu.raster: it turns the road map into a `StaticMap` (lane markings and drivable area,
+built once per net and cached) and SUMO's front-bumper positions into the rasteriser's geometric-centre
+boxes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cosim.network import RoadMap
+from cosim.sumo import VehicleStates
+from ppuu.raster import Rasteriser, StaticMap
+
+MAP_MARGIN = 45.0
+"""The static map covers the drivable area plus this margin [m]: an ego sees 36.1 m ahead and behind."""
+
+
+def static_map_of(roadmap: RoadMap) -> StaticMap:
+    """Rasterise the road map (about a second; do it once per process)."""
+    x0, y0, x1, y1 = roadmap.bounds
+    m = MAP_MARGIN
+    return StaticMap.build([(mk.points, mk.kind) for mk in roadmap.markings], list(roadmap.drivable),
+                           bounds=(x0 - m, x1 + m, y0 - m / 3, y1 + m / 3))
+
+
+def boxes_of(states: VehicleStates) -> torch.Tensor:
+    """(n, 6) float32 rasteriser boxes (centre x, y, heading, length, width) of SUMO vehicles."""
+    if len(states) == 0:
+        return torch.zeros((0, 6), dtype=torch.float32)
+    arr = np.column_stack([states.centre, states.heading, states.length, states.width])
+    return torch.from_numpy(arr.astype(np.float32))
+
+
+class EgoRenderer:
+    """Renders ego observations from SUMO's state."""
+
+    def __init__(self, roadmap: RoadMap, static_map: StaticMap | None = None) -> None:
+        self.roadmap = roadmap
+        self.static_map = static_map if static_map is not None else static_map_of(roadmap)
+        self.rasteriser = Rasteriser(self.static_map)
+
+    def render(self, centres: np.ndarray, headings: np.ndarray, lengths: np.ndarray, widths: np.ndarray,
+               others: VehicleStates, exclude=None) -> np.ndarray:
+        """(n, 4, 117, 24) uint8 rasters of n egos (geometric centres (n, 2) [m], unit headings (n, 2),
+        sizes (n,) [m]) among `others` (which should not contain the egos, or pass `exclude`)."""
+        out = self.rasteriser.render(
+            torch.as_tensor(np.asarray(centres, dtype=np.float32)),
+            torch.as_tensor(np.asarray(headings, dtype=np.float32)),
+            torch.as_tensor(np.asarray(lengths, dtype=np.float32)),
+            torch.as_tensor(np.asarray(widths, dtype=np.float32)),
+            boxes_of(others), exclude=exclude,
+        )
+        return out.numpy()
+
+    def render_one(self, centre, heading, length: float, width: float, others: VehicleStates) -> np.ndarray:
+        """(4, 117, 24) uint8 raster of one ego."""
+        h = np.asarray(heading, dtype=np.float64)
+        h = h / np.linalg.norm(h)
+        return self.render(np.asarray(centre)[None], h[None], np.array([length]), np.array([width]),
+                           others)[0]

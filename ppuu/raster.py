@@ -1,0 +1,954 @@
+"""The ego-centred rasteriser: a static world-frame road map plus oriented vehicle boxes in, rasters out.
+
+Pure torch (no SUMO), batched over any number of egos at once, so that the co-simulation, the dataset
+and the planners' environment predictors (which render predicted futures, n = egos x T) share one
+renderer.  Outputs carry no gradient (rendering runs under `torch.no_grad`).
+
+Geometry (ppuu/raster_spec.py, DESIGN.md §4).  The world frame has x along the road, y to the left.
+An ego is given by its geometric centre c (x, y) [m] and unit heading u (u_x, u_y); its left normal is
+n = (-u_y, u_x).  Pixel (i, j) of its raster has its centre at the world point
+
+    c + f_i u + l_j n,    f_i = (ROWS/2 - i - 0.5) p,    l_j = (COLS/2 - j - 0.5) p,
+
+with p = 0.617 m: row 0 lies ahead, column 0 on the ego's left, row 58 and the boundary between
+columns 11 and 12 pass through the centre.  Channels (raster_spec.CH_*): 0 lane markings, 1 other
+vehicles, 2 off-road, 3 the ego's own footprint.  Every channel is a pixel's *area coverage*.
+
+Anti-aliasing.  A pixel's value is the fraction of its area the feature covers (a box filter of width
+p), so that lines a quarter of a pixel wide stay visible and nothing flickers when the ego moves by a
+fraction of a pixel: the summed intensity of a feature is invariant to sub-pixel shifts.
+
+* Static map (`StaticMap`): lane markings and the drivable area are rasterised once onto a fine world
+  grid (cell p/4 = 0.154 m) with exact area coverage per cell (markings: lateral strip overlap times
+  the painted fraction along the line; the drivable area: scan-line fill with exact horizontal
+  coverage on 4 sub-scan-lines per cell), then filtered with a box of width p in x and y.  The
+  filtered map holds at every point the coverage of a p x p pixel centred there (axis-aligned in the
+  world, which for highway headings of a few degrees is the ego's pixel), and `render_static` samples
+  it bilinearly at the pixel centres (`grid_sample`, `align_corners=False`, fine cell k centred at
+  x_min + (k + 0.5) cell).
+* Lane markings are painted `MapConfig.line_width` = 0.15 m wide; coverage is multiplied by
+  `line_gain` = p / line_width (4.11, close to PPUU's x4) and clamped to 1, so the lane channel reads
+  "how much of one line crosses this pixel": a line centred on a pixel column reads 1.0, a line on a
+  column boundary 0.5 + 0.5, and a line's intensity summed across it is 1 per row at any sub-pixel
+  offset.  (A larger gain would make the straddling case brighter, but then the centred case
+  saturates and the sum starts to depend on the offset, which is the flicker this design removes.)
+  Dashed lines: 3 m painted, 9 m gap (US standard), painted where s mod 12 m < 3 m, s being the arc
+  length along the polyline counted from the world x of its first vertex (for lines along +x: where
+  x mod 12 < 3).
+* Vehicles (`render_vehicles`): oriented rectangles with a separable box-filter coverage in the
+  vehicle's own frame (dx along its heading, dy across, in metres; phi its angle to the ego):
+
+      cov = ramp(L/2 - |dx|) * ramp(W/2 - |dy|),   ramp(e) = clamp(e / r + 1/2, 0, min(size / r, 1)),
+      r = p (|cos phi| + |sin phi|)  (the extent of a pixel projected onto a box axis),
+
+  which is exact for boxes aligned with the ego (r = p) and sums to the box's area within 1% at any
+  angle (with r = p it would be 2.5% off at 45 degrees).  Each vehicle is evaluated only over the
+  pixels of its own bounding window (ragged rows x a fixed number of columns, no Python loop over
+  vehicles) and scatter-added into the raster; overlapping vehicles combine by clamp(sum, 1), which
+  is exact for vehicles that touch without overlapping.
+
+Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5) (round half up).  On CUDA, `index_add_`
+uses atomics, so float sums may differ in the last bit between runs; on CPU all results are
+deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ppuu.raster_spec import CH_EGO, CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC, RasterSpec
+
+BOX_FIELDS = ("x", "y", "ux", "uy", "length", "width")
+"""Columns of a vehicle box tensor (..., 6): geometric centre x, y [m], unit heading u_x, u_y (world
+frame), length and width [m]."""
+
+LINE_KINDS = ("solid", "dashed")
+
+_HEADING_TOL = 1e-3
+"""How far |u| may be from 1 before a heading is rejected (float32 round trips stay far below)."""
+
+_MAX_FINE_CELLS = 64_000_000
+"""Refuse fine map grids above this many cells (about 0.5 GB at float32 for two channels)."""
+
+
+@dataclass(frozen=True)
+class LaneMarking:
+    """One painted lane marking in the world frame."""
+
+    points: np.ndarray
+    """Polyline vertices (N, 2) [m], N >= 2, world frame."""
+    kind: str = "solid"
+    """"solid" or "dashed" (3 m painted, 9 m gap)."""
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """How a `StaticMap` is rasterised."""
+
+    fine_factor: int = 4
+    """Fine world-grid cells per raster pixel edge (cell = pixel / fine_factor; 4 -> 0.154 m)."""
+    line_width: float = 0.15
+    """Painted width of a lane marking [m]."""
+    line_gain: float | None = None
+    """Multiplier on the lane markings' area coverage before clamping to 1; None = pixel / line_width,
+    so that one line crossing a pixel fully reads 1."""
+    dash_length: float = 3.0
+    """Painted length of a dash [m]."""
+    dash_gap: float = 9.0
+    """Gap between dashes [m]."""
+    sub_scanlines: int = 4
+    """Scan lines per fine cell row for the drivable-area fill (vertical anti-aliasing)."""
+    chunk_length: float = 8.0
+    """Marking segments are painted in pieces of at most this length [m] (keeps bounding boxes tight)."""
+
+
+class StaticMap:
+    """The road, pre-filtered on a fine world grid: lane markings and off-road.
+
+    `channels` (2, H, W) float32 holds, at fine cell (r, k) centred on the world point
+    (x0 + (k + 0.5) cell, y0 + (r + 0.5) cell), (x0, y0) = `origin`: channel 0 the lane-marking
+    intensity, channel 1 the off-road coverage of a raster pixel centred there.  The outermost ring of
+    cells lies just outside `bounds` and holds "no marking, off-road"; sampling clamps to it
+    (`padding_mode="border"`), so everything beyond the bounds reads off-road: the bounds must cover
+    all that any ego can see (its position +- 37 m).  Build it with `StaticMap.build`.
+    """
+
+    def __init__(
+        self,
+        channels: torch.Tensor,
+        origin: tuple[float, float],
+        cell: float,
+        spec: RasterSpec = DEFAULT_SPEC,
+        config: MapConfig | None = None,
+    ):
+        if channels.ndim != 3 or channels.shape[0] != 2 or min(channels.shape[1:]) < 3:
+            raise ValueError(f"StaticMap channels must be (2, H >= 3, W >= 3), got {channels.shape}")
+        self.channels = channels
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.cell = float(cell)
+        self.spec = spec
+        self.config = config or MapConfig()
+        # The ego-frame pixel grid never changes, only the pose, and the sampling grid is affine in the
+        # pixel offsets: grid[e, p, d] = sum_k [f_p, l_p, 1]_k A[e, k, d].  Written as one matrix
+        # product (n, 6) @ (6, rows * cols * 2), it comes out in grid_sample's layout directly.
+        forward, left = spec.pixel_offsets(dtype=channels.dtype, device=channels.device)
+        ones = torch.ones(spec.rows * spec.cols, dtype=channels.dtype, device=channels.device)
+        terms = torch.stack(
+            [forward.repeat_interleave(spec.cols), left.repeat(spec.rows), ones]
+        )  # (3, rows * cols)
+        basis = torch.zeros((3, 2, spec.rows * spec.cols, 2), dtype=channels.dtype)
+        basis = basis.to(channels.device)
+        basis[:, 0, :, 0] = terms
+        basis[:, 1, :, 1] = terms
+        self._grid_basis = basis.view(6, -1)
+        self._byte_ready: torch.Tensor | None = None
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) [m] covered by the fine grid inside its outer ring."""
+        h, w = self.channels.shape[1:]
+        x0, y0 = self.origin
+        c = self.cell
+        return (x0 + c, x0 + (w - 1) * c, y0 + c, y0 + (h - 1) * c)
+
+    @property
+    def device(self) -> torch.device:
+        return self.channels.device
+
+    def to(self, device: torch.device | str) -> StaticMap:
+        """A copy of the map on another device."""
+        return StaticMap(self.channels.to(device), self.origin, self.cell, self.spec, self.config)
+
+    def byte_ready(self) -> torch.Tensor:
+        """255 * channels + 0.5 (cached): bilinear sampling commutes with this affine map, so samples
+        of it only need truncating to become the uint8 raster (round half up)."""
+        if self._byte_ready is None:
+            self._byte_ready = self.channels * 255.0 + 0.5
+        return self._byte_ready
+
+    @classmethod
+    def build(
+        cls,
+        markings: Sequence[LaneMarking | tuple[np.ndarray, str]],
+        drivable: Sequence[np.ndarray],
+        bounds: tuple[float, float, float, float],
+        spec: RasterSpec = DEFAULT_SPEC,
+        config: MapConfig | None = None,
+    ) -> StaticMap:
+        """Rasterise and pre-filter world-frame road geometry.
+
+        markings: lane markings, `LaneMarking` or (points (N, 2) [m], kind) pairs.
+        drivable: drivable-area polygons, each (N, 2) [m] (either orientation, closed or not); the
+            drivable area is their union, off-road is everything else.
+        bounds: (x_min, x_max, y_min, y_max) [m] of the world area to cover.
+        """
+        config = config or MapConfig()
+        _check_config(config, spec)
+        x_min, x_max, y_min, y_max = _check_bounds(bounds)
+        cell = spec.pixel / config.fine_factor
+        # One ring cell on each side, outside the bounds.
+        w = int(math.ceil((x_max - x_min) / cell - 1e-9)) + 2
+        h = int(math.ceil((y_max - y_min) / cell - 1e-9)) + 2
+        if w * h > _MAX_FINE_CELLS:
+            raise ValueError(
+                f"bounds {bounds} need a {h} x {w} fine grid (> {_MAX_FINE_CELLS} cells); "
+                "cover a smaller area or lower MapConfig.fine_factor"
+            )
+        lines = [_check_marking(m, k) for k, m in enumerate(markings)]
+        polys = [_check_polygon(p, k) for k, p in enumerate(drivable)]
+        x0, y0 = x_min - cell, y_min - cell
+
+        lanes = np.zeros((h, w), dtype=np.float64)
+        for points, kind in lines:
+            _paint_polyline(lanes, points, kind == "dashed", x0, y0, cell, config)
+        np.clip(lanes, 0.0, 1.0, out=lanes)
+        road = _fill_polygons(polys, x0, y0, cell, h, w, config.sub_scanlines)
+
+        fine = torch.from_numpy(np.stack([lanes, road]))[None]  # (1, 2, H, W) float64
+        taps = torch.from_numpy(_box_taps(config.fine_factor))
+        k = taps.numel()
+        fine = F.conv2d(fine, taps.view(1, 1, 1, k).expand(2, 1, 1, k), padding=(0, k // 2), groups=2)
+        fine = F.conv2d(fine, taps.view(1, 1, k, 1).expand(2, 1, k, 1), padding=(k // 2, 0), groups=2)
+        gain = config.line_gain if config.line_gain is not None else spec.pixel / config.line_width
+        fine = fine[0]
+        fine[0].mul_(gain)
+        fine.clamp_(0.0, 1.0)
+        fine[1] = 1.0 - fine[1]  # drivable -> off-road
+        for ring in (fine[:, 0], fine[:, -1], fine[:, :, 0], fine[:, :, -1]):
+            ring[0] = 0.0
+            ring[1] = 1.0
+        return cls(fine.to(torch.float32).contiguous(), (x0, y0), cell, spec, config)
+
+
+# ----------------------------------------------------------------------------------------------
+# Building the static map (NumPy, float64, once)
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_config(config: MapConfig, spec: RasterSpec) -> None:
+    if not isinstance(config.fine_factor, int) or config.fine_factor < 1:
+        raise ValueError(f"MapConfig.fine_factor must be an integer >= 1, got {config.fine_factor}")
+    if not config.line_width > 0:
+        raise ValueError(f"MapConfig.line_width must be > 0 m, got {config.line_width}")
+    if config.line_gain is not None and not config.line_gain > 0:
+        raise ValueError(f"MapConfig.line_gain must be > 0 or None, got {config.line_gain}")
+    if not (config.dash_length > 0 and config.dash_gap >= 0):
+        raise ValueError(
+            f"MapConfig.dash_length must be > 0 and dash_gap >= 0 m, got "
+            f"{config.dash_length}, {config.dash_gap}"
+        )
+    if config.sub_scanlines < 1:
+        raise ValueError(f"MapConfig.sub_scanlines must be >= 1, got {config.sub_scanlines}")
+    if not config.chunk_length > 0:
+        raise ValueError(f"MapConfig.chunk_length must be > 0 m, got {config.chunk_length}")
+
+
+def _check_bounds(bounds) -> tuple[float, float, float, float]:
+    try:
+        x_min, x_max, y_min, y_max = (float(b) for b in bounds)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"bounds must be (x_min, x_max, y_min, y_max) in m, got {bounds!r}") from err
+    if not all(math.isfinite(b) for b in (x_min, x_max, y_min, y_max)):
+        raise ValueError(f"bounds must be finite, got {bounds!r}")
+    if not (x_max > x_min and y_max > y_min):
+        raise ValueError(f"bounds need x_max > x_min and y_max > y_min, got {bounds!r}")
+    return x_min, x_max, y_min, y_max
+
+
+def _check_marking(marking, index: int) -> tuple[np.ndarray, str]:
+    if isinstance(marking, LaneMarking):
+        points, kind = marking.points, marking.kind
+    else:
+        try:
+            points, kind = marking
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"markings[{index}]: expected a LaneMarking or (points, kind), got {type(marking)}"
+            ) from err
+    if kind not in LINE_KINDS:
+        raise ValueError(f"markings[{index}]: kind must be one of {LINE_KINDS}, got {kind!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+        raise ValueError(f"markings[{index}]: points must be (N >= 2, 2) in m, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"markings[{index}]: points contain NaN or inf")
+    # Paint in the direction of increasing x so the dash phase counts from x = 0 along the road.
+    if pts[-1, 0] < pts[0, 0]:
+        pts = pts[::-1].copy()
+    return pts, kind
+
+
+def _check_polygon(polygon, index: int) -> np.ndarray:
+    pts = np.asarray(polygon, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"drivable[{index}]: polygon must be (N, 2) in m, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"drivable[{index}]: polygon contains NaN or inf")
+    if pts.shape[0] > 1 and np.array_equal(pts[0], pts[-1]):
+        pts = pts[:-1]
+    if pts.shape[0] < 3:
+        raise ValueError(f"drivable[{index}]: polygon needs >= 3 distinct vertices, got {pts.shape[0]}")
+    x, y = pts[:, 0], pts[:, 1]
+    area2 = float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    if area2 == 0.0:
+        raise ValueError(f"drivable[{index}]: polygon has zero area")
+    # Counter-clockwise for all, so that the union is where the winding number is positive.
+    return pts if area2 > 0 else pts[::-1].copy()
+
+
+def _box_taps(factor: int) -> np.ndarray:
+    """Weights of a box of width `factor` cells centred on a cell centre, on piecewise-constant cells.
+
+    Even factors give half weights at both ends (4 -> [.5, 1, 1, 1, .5] / 4); the weights sum to 1.
+    """
+    half = factor / 2.0
+    m = np.arange(-factor, factor + 1, dtype=np.float64)
+    w = np.clip(np.minimum(m + 0.5, half) - np.maximum(m - 0.5, -half), 0.0, None) / factor
+    return w[w > 0]
+
+
+def _dash_cumulative(s: np.ndarray, dash: float, gap: float) -> np.ndarray:
+    """Painted length of a dashed line between arc length 0 and s (painted where s mod period < dash)."""
+    period = dash + gap
+    return np.floor(s / period) * dash + np.minimum(np.mod(s, period), dash)
+
+
+def _paint_polyline(
+    acc: np.ndarray,
+    points: np.ndarray,
+    dashed: bool,
+    x_min: float,
+    y_min: float,
+    cell: float,
+    config: MapConfig,
+) -> None:
+    """Add a marking's exact per-cell area fraction to `acc` (H, W).
+
+    Coverage of a cell = (lateral overlap of the cell's extent with the painted strip) x (painted length
+    along the line within the cell's extent), both in units of the cell edge: exact for axis-aligned
+    lines.  Consecutive pieces split the line into disjoint intervals, so their sum has no seams.
+    """
+    h, w = acc.shape
+    half_w = config.line_width / 2.0
+    s_start = points[0, 0]
+    seg = np.diff(points, axis=0)
+    lengths = np.hypot(seg[:, 0], seg[:, 1])
+    s_vertex = s_start + np.concatenate([[0.0], np.cumsum(lengths)])
+    margin = half_w + cell
+    for a, d, length, s_a in zip(points[:-1], seg, lengths, s_vertex[:-1], strict=True):
+        if length <= 0.0:
+            continue
+        t = d / length
+        nrm = np.array([-t[1], t[0]])
+        pieces = max(1, int(math.ceil(length / config.chunk_length)))
+        edges = np.linspace(0.0, length, pieces + 1)
+        for t0, t1 in zip(edges[:-1], edges[1:], strict=True):
+            p0, p1 = a + t * t0, a + t * t1
+            k0 = max(int(math.floor((min(p0[0], p1[0]) - margin - x_min) / cell)), 0)
+            k1 = min(int(math.ceil((max(p0[0], p1[0]) + margin - x_min) / cell)), w)
+            r0 = max(int(math.floor((min(p0[1], p1[1]) - margin - y_min) / cell)), 0)
+            r1 = min(int(math.ceil((max(p0[1], p1[1]) + margin - y_min) / cell)), h)
+            if k1 <= k0 or r1 <= r0:
+                continue
+            xc = x_min + (np.arange(k0, k1) + 0.5) * cell - a[0]
+            yc = y_min + (np.arange(r0, r1) + 0.5) * cell - a[1]
+            along = yc[:, None] * t[1] + xc[None, :] * t[0]
+            across = yc[:, None] * nrm[1] + xc[None, :] * nrm[0]
+            lat = np.minimum(across + cell / 2, half_w) - np.maximum(across - cell / 2, -half_w)
+            lo = np.maximum(along - cell / 2, t0)
+            hi = np.minimum(along + cell / 2, t1)
+            if dashed:
+                hi = np.maximum(hi, lo)
+                lon = _dash_cumulative(s_a + hi, config.dash_length, config.dash_gap)
+                lon -= _dash_cumulative(s_a + lo, config.dash_length, config.dash_gap)
+            else:
+                lon = hi - lo
+            acc[r0:r1, k0:k1] += np.clip(lat, 0.0, None) * np.clip(lon, 0.0, None) / (cell * cell)
+
+
+def _fill_polygons(
+    polys: list[np.ndarray], x_min: float, y_min: float, cell: float, h: int, w: int, sub: int
+) -> np.ndarray:
+    """Area coverage (H, W) of the union of counter-clockwise polygons on the fine grid.
+
+    `sub` horizontal scan lines per cell row; on each, the inside intervals (winding number > 0, so
+    shared edges of adjacent polygons leave no seam) cover cells with their exact horizontal overlap.
+    """
+    n_lines = h * sub
+    lines, xs, dirs = [], [], []
+    for pts in polys:
+        q = np.roll(pts, -1, axis=0)
+        ya, yb = pts[:, 1], q[:, 1]
+        # Scan line k lies at y_min + (k + 0.5) cell / sub; an edge crosses those with y in
+        # [min(ya, yb), max(ya, yb)) (half-open, so a vertex is counted once).
+        lo = np.clip(np.ceil((np.minimum(ya, yb) - y_min) / cell * sub - 0.5), 0, n_lines)
+        hi = np.clip(np.ceil((np.maximum(ya, yb) - y_min) / cell * sub - 0.5), 0, n_lines)
+        counts = (hi - lo).astype(np.int64)
+        if counts.sum() == 0:
+            continue
+        edge = np.repeat(np.arange(len(pts)), counts)
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        k = lo[edge].astype(np.int64) + np.arange(counts.sum()) - first
+        y = y_min + (k + 0.5) * cell / sub
+        xa, xb = pts[edge, 0], q[edge, 0]
+        y0, y1 = ya[edge], yb[edge]
+        xs.append(xa + (y - y0) * (xb - xa) / (y1 - y0))
+        # Sweeping +x on a counter-clockwise polygon, a downward edge enters it.
+        dirs.append(np.where(y1 < y0, 1, -1))
+        lines.append(k)
+    cov = np.zeros((h, w), dtype=np.float64)
+    if not lines:
+        return cov
+    line = np.concatenate(lines)
+    x = np.concatenate(xs)
+    direction = np.concatenate(dirs)
+    order = np.lexsort((x, line))
+    line, x, direction = line[order], x[order], direction[order]
+    # Every scan line's directions sum to zero, so one running sum restarts at each line by itself.
+    inside = np.cumsum(direction)[:-1] > 0
+    a, b, row = x[:-1][inside], x[1:][inside], line[:-1][inside] // sub
+    # Coverage of cell k by [a, b] is R_k(b) - R_k(a) with R_k(u) = clamp(u - k, 0, 1) (u in cells):
+    # a step of height 1 below floor(u) (suffix sums) plus the fraction at floor(u).
+    u = np.clip((np.concatenate([a, b]) - x_min) / cell, 0.0, w)
+    weight = np.concatenate([-np.ones_like(a), np.ones_like(b)])
+    rows = np.concatenate([row, row])
+    i = np.minimum(np.floor(u).astype(np.int64), w)
+    frac = u - i
+    step = np.zeros((h, w + 1))
+    part = np.zeros((h, w + 1))
+    np.add.at(step, (rows, i), weight)
+    np.add.at(part, (rows, i), weight * frac)
+    below = np.cumsum(step[:, ::-1], axis=1)[:, ::-1]  # below[:, k] = sum of steps at i >= k
+    cov = (below[:, 1:] + part[:, :w]) / sub
+    return np.clip(cov, 0.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering (torch, batched)
+# ----------------------------------------------------------------------------------------------
+
+
+def _check_poses(centres: torch.Tensor, headings: torch.Tensor, what: str = "ego") -> int:
+    if centres.ndim != 2 or centres.shape[1] != 2:
+        raise ValueError(f"{what} centres must be (n, 2) [m], got {tuple(centres.shape)}")
+    if headings.shape != centres.shape:
+        raise ValueError(
+            f"{what} headings must be (n, 2) like the centres {tuple(centres.shape)}, "
+            f"got {tuple(headings.shape)}"
+        )
+    _check_unit(headings, f"{what} headings")
+    return centres.shape[0]
+
+
+def _check_unit(headings: torch.Tensor, what: str) -> None:
+    if headings.numel() == 0:
+        return
+    err = (headings.square().sum(-1) - 1.0).abs().max()
+    if not bool(err <= 2 * _HEADING_TOL):  # also catches NaN
+        raise ValueError(f"{what} must be unit vectors (u_x, u_y); max | |u|^2 - 1 | = {float(err)}")
+
+
+@torch.no_grad()
+def render_static(static_map: StaticMap, centres: torch.Tensor, headings: torch.Tensor) -> torch.Tensor:
+    """Lane markings and off-road as seen by each ego.
+
+    centres (n, 2) [m] geometric centres, headings (n, 2) unit, world frame
+    -> (n, 2, rows, cols) float in [0, 1]: [:, 0] lane markings, [:, 1] off-road.
+    """
+    _check_poses(centres, headings)
+    return _sample_static(static_map.channels, static_map, centres, headings).transpose(0, 1).clone()
+
+
+def _sample_static(
+    channels: torch.Tensor, static_map: StaticMap, centres: torch.Tensor, headings: torch.Tensor
+) -> torch.Tensor:
+    """(2, n, rows, cols): `channels` (a map's, or its byte-ready copy) at each ego's pixel centres."""
+    spec = static_map.spec
+    n = centres.shape[0]
+    h, w = channels.shape[1:]
+    dtype, device = channels.dtype, channels.device
+    centres = centres.to(dtype=dtype, device=device)
+    headings = headings.to(dtype=dtype, device=device)
+    # grid_sample's normalised coordinates (align_corners=False): -1 and +1 are the outer edges of the
+    # first and last fine cells.  The grid is affine in (f_i, l_j): one batched matmul builds it.
+    sx, sy = 2.0 / (w * static_map.cell), 2.0 / (h * static_map.cell)
+    ux, uy = headings[:, 0], headings[:, 1]
+    affine = torch.stack(
+        [
+            ux * sx,
+            uy * sy,
+            -uy * sx,
+            ux * sy,
+            (centres[:, 0] - static_map.origin[0]) * sx - 1.0,
+            (centres[:, 1] - static_map.origin[1]) * sy - 1.0,
+        ],
+        dim=1,
+    )  # (n, 6): the (3, 2) matrix A of each ego, row-major
+    grid = affine @ static_map._grid_basis  # (n, rows * cols * 2)
+    sampled = F.grid_sample(
+        channels.unsqueeze(0),
+        grid.view(1, n * spec.rows, spec.cols, 2),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    )
+    return sampled.view(2, n, spec.rows, spec.cols)
+
+
+def _splat_boxes(
+    target: torch.Tensor,
+    ego_stride: int,
+    ego_idx: torch.Tensor,
+    ego_centres: torch.Tensor,
+    ego_headings: torch.Tensor,
+    boxes: torch.Tensor,
+    spec: RasterSpec,
+    scale: float = 1.0,
+) -> None:
+    """Scatter-add `scale` x the coverage of K (ego, box) pairs into a flat raster buffer.
+
+    target: flat float buffer; pixel (i, j) of ego e sits at e * ego_stride + i * cols + j.
+    ego_idx (K,) long, ego_centres / ego_headings (K, 2) of each pair's ego, boxes (K, 6) world frame.
+    Each pair covers the rows of its bounding window (ragged) times a fixed number of columns (the
+    widest window of the batch, shifted to stay inside the raster), so the work is about the area the
+    boxes really cover and nothing loops over vehicles in Python.
+    """
+    if ego_idx.numel() == 0:
+        return
+    rows, cols, p = spec.rows, spec.cols, spec.pixel
+    dtype, device = target.dtype, target.device
+    ego_centres = ego_centres.to(dtype=dtype, device=device)
+    ego_headings = ego_headings.to(dtype=dtype, device=device)
+    boxes = boxes.to(dtype=dtype, device=device)
+    ego_idx = ego_idx.to(device)
+    ex, ey = ego_headings[:, 0], ego_headings[:, 1]
+    dx = boxes[:, 0] - ego_centres[:, 0]
+    dy = boxes[:, 1] - ego_centres[:, 1]
+    # The box centre in continuous pixel coordinates (row, col) and its heading in the ego frame.
+    r_c = (rows / 2 - 0.5) - (dx * ex + dy * ey) / p
+    c_c = (cols / 2 - 0.5) - (dy * ex - dx * ey) / p
+    cos = boxes[:, 2] * ex + boxes[:, 3] * ey
+    sin = boxes[:, 3] * ex - boxes[:, 2] * ey
+    half_l = boxes[:, 4] / (2 * p)  # half extents in pixels
+    half_w = boxes[:, 5] / (2 * p)
+    # Along each box axis the coverage is a linear ramp of width ramp = |cos| + |sin| pixels (the
+    # extent of a pixel projected onto that axis; 1 for aligned boxes, where it is exact), so it is
+    # zero beyond ramp / 2 outside the box: that bounds the window.
+    acos, asin = cos.abs(), sin.abs()
+    ramp = acos + asin
+    reach_l = half_l + 0.5 * ramp
+    reach_w = half_w + 0.5 * ramp
+    ext_r = reach_l * acos + reach_w * asin
+    ext_c = reach_l * asin + reach_w * acos
+    r_lo = torch.ceil(r_c - ext_r).clamp_(0, rows)
+    r_hi = torch.floor(r_c + ext_r).clamp_(-1, rows - 1)
+    c_lo = torch.ceil(c_c - ext_c).clamp_(0, cols)
+    c_hi = torch.floor(c_c + ext_c).clamp_(-1, cols - 1)
+    n_cols = (c_hi - c_lo + 1).clamp_(min=0)
+    n_rows = torch.where(n_cols > 0, r_hi - r_lo + 1, 0.0).clamp_(min=0).long()
+    total = int(n_rows.sum())
+    if total == 0:
+        return
+    width = int(n_cols.max())
+    c_start = torch.clamp(c_lo, max=cols - width)
+    first = torch.cumsum(n_rows, 0) - n_rows  # first expanded row of each pair
+    # 1-D coverage along an axis, for a box of half size h and the ramp width r (pixels):
+    #   clamp((h + r/2 - |d|) / r, 0, s) = s * clamp((h + r/2 - |d|) / (s r), 0, 1),  s = min(2h / r, 1)
+    # (s < 1 only for boxes thinner than the ramp).  The factors s_l * s_w * scale go into the length
+    # axis (clamped to [0, m] instead of [0, 1]); 1 / (s r) into each axis's offsets.
+    s_l = torch.clamp(2 * half_l / ramp, max=1.0)
+    s_w = torch.clamp(2 * half_w / ramp, max=1.0)
+    m = s_l * s_w * scale
+    g_l = m / (s_l * ramp)
+    g_w = 1.0 / (s_w * ramp)
+    # For pixel (i, c_start + k): (di, dj) = (r_c - i, c_c - c_start - k) in (forward, left) pixels,
+    #   along = di cos + dj sin,   across = dj cos - di sin,
+    # and with i = r_lo + q for the q-th row of a pair's window, both are affine in q and k.  (q is
+    # counted per pair, in integers, so that float32 offsets stay small and exact in huge batches.)
+    dj0 = c_c - c_start
+    di0 = r_c - r_lo
+    per_pair = torch.stack(
+        [
+            g_l * (di0 * cos + dj0 * sin),  # along at q = 0, k = 0 (times g_l)
+            g_l * cos,  # - d along / d q
+            g_l * sin,  # - d along / d k
+            g_w * (dj0 * cos - di0 * sin),  # across at q = 0, k = 0 (times g_w)
+            g_w * sin,  # d across / d q
+            g_w * cos,  # - d across / d k
+            g_l * reach_l,
+            g_w * reach_w,
+            m,
+        ]
+    )  # (9, K)
+    # Flat index of (the pair's ego, row r_lo, column c_start), and where the pair's rows start.
+    offset = ego_idx * ego_stride + r_lo.long() * cols + c_start.long()
+    ints = torch.stack([first, offset])  # (2, K)
+    pair = torch.repeat_interleave(torch.arange(len(n_rows), device=device), n_rows, output_size=total)
+    # Rows of the windows run along the last axis and the few columns k along the first, so that the
+    # element-wise work below broadcasts over long contiguous rows.
+    t = per_pair.index_select(1, pair)  # (9, R)
+    ti = ints.index_select(1, pair)  # (2, R)
+    q = torch.arange(total, device=device) - ti[0]
+    qf = q.to(dtype)
+    k = torch.arange(width, dtype=dtype, device=device).unsqueeze(1)  # (W, 1)
+    along0 = torch.addcmul(t[0], t[1], qf, value=-1.0)
+    across0 = torch.addcmul(t[3], t[4], qf)
+    along = torch.addcmul(along0, t[2], k, value=-1.0).abs_()  # (W, R)
+    across = torch.addcmul(across0, t[5], k, value=-1.0).abs_()
+    cov = torch.sub(t[6], along, out=along)
+    cov = torch.clamp(cov, min=torch.zeros_like(t[8]), max=t[8], out=cov)
+    cov_w = torch.sub(t[7], across, out=across).clamp_(0.0, 1.0)
+    cov.mul_(cov_w)
+    base = ti[1] + q * cols
+    index = base + torch.arange(width, device=device).unsqueeze(1)
+    target.scatter_add_(0, index.view(-1), cov.view(-1))
+
+
+def _check_boxes(boxes: torch.Tensor, what: str) -> None:
+    if boxes.shape[-1] != len(BOX_FIELDS):
+        raise ValueError(f"{what} must have {len(BOX_FIELDS)} columns {BOX_FIELDS}, got {boxes.shape}")
+    if boxes.numel() == 0:
+        return
+    if not bool(torch.isfinite(boxes).all()):
+        raise ValueError(f"{what} contain NaN or inf")
+    if not bool((boxes[..., 4:6] > 0).all()):
+        raise ValueError(f"{what}: length and width must be > 0 m")
+    _check_unit(boxes[..., 2:4], f"{what} headings")
+
+
+@torch.no_grad()
+def render_vehicles(
+    centres: torch.Tensor,
+    headings: torch.Tensor,
+    boxes: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    spec: RasterSpec = DEFAULT_SPEC,
+) -> torch.Tensor:
+    """Anti-aliased oriented boxes as seen by each ego.
+
+    centres (n, 2) [m], headings (n, 2) unit: the egos (geometric centre, world frame).
+    boxes (n, m, 6): per ego, m vehicles as BOX_FIELDS (world frame); mask (n, m) bool marks the real
+    ones (padding rows are ignored and may hold anything).  -> (n, rows, cols) float coverage in [0, 1].
+    Build boxes/mask from one world list of vehicles with `gather_neighbours`.
+    """
+    n = _check_poses(centres, headings)
+    if boxes.ndim != 3 or boxes.shape[0] != n:
+        raise ValueError(f"boxes must be (n={n}, m, 6), got {tuple(boxes.shape)}")
+    if mask is None:
+        mask = torch.ones(boxes.shape[:2], dtype=torch.bool, device=boxes.device)
+    elif mask.shape != boxes.shape[:2]:
+        raise ValueError(f"mask must be (n, m) = {tuple(boxes.shape[:2])}, got {tuple(mask.shape)}")
+    ego_idx, slot = torch.nonzero(mask, as_tuple=True)
+    flat = boxes[ego_idx, slot]
+    _check_boxes(flat, "boxes")
+    dtype = centres.dtype if centres.is_floating_point() else torch.float32
+    out = torch.zeros((n, spec.rows, spec.cols), dtype=dtype, device=centres.device)
+    stride = spec.rows * spec.cols
+    _splat_boxes(out.view(-1), stride, ego_idx, centres[ego_idx], headings[ego_idx], flat, spec)
+    return out.clamp_(max=1.0)
+
+
+@torch.no_grad()
+def render_ego(lengths: torch.Tensor, widths: torch.Tensor, spec: RasterSpec = DEFAULT_SPEC):
+    """The ego's own footprint: a box of length x width [m] centred in the raster, aligned with it.
+
+    lengths (n,), widths (n,) [m] -> (n, rows, cols) float in [0, 1]: the coverage of `render_vehicles`,
+    which for an aligned box is separable (exact per row times exact per column).
+    """
+    return _ego_footprint(lengths, widths, spec)
+
+
+def _ego_footprint(lengths, widths, spec: RasterSpec, scale: float = 1.0, offset: float = 0.0):
+    """scale * footprint + offset, (n, rows, cols)."""
+    lengths = torch.as_tensor(lengths)
+    widths = torch.as_tensor(widths, device=lengths.device)
+    if lengths.ndim != 1 or widths.shape != lengths.shape:
+        raise ValueError(
+            f"lengths and widths must both be (n,), got {tuple(lengths.shape)}, {tuple(widths.shape)}"
+        )
+    dtype = lengths.dtype if lengths.is_floating_point() else torch.float32
+    lengths, widths = lengths.to(dtype), widths.to(dtype)
+    n = lengths.shape[0]
+    out = torch.full((n, spec.rows, spec.cols), offset, dtype=dtype, device=lengths.device)
+    if n == 0:
+        return out
+    if not bool(((lengths > 0) & (widths > 0)).all()):
+        raise ValueError("ego lengths and widths must be > 0 m")
+    # Only the band of rows the longest ego reaches is non-zero.
+    centre = spec.rows // 2
+    reach = min(int(math.ceil(float(lengths.max()) / (2 * spec.pixel) + 0.5)), centre + 1)
+    band = slice(max(centre - reach, 0), min(centre + reach + 1, spec.rows))
+    forward, left = spec.pixel_offsets(dtype=dtype, device=lengths.device)
+    along = _footprint(forward[band], lengths, spec.pixel) * scale
+    across = _footprint(left, widths, spec.pixel)
+    torch.addcmul(out[:, band], along.unsqueeze(2), across.unsqueeze(1), out=out[:, band])
+    return out
+
+
+def _footprint(offsets: torch.Tensor, size: torch.Tensor, pixel: float) -> torch.Tensor:
+    """Exact 1-D coverage (n, k) of pixels centred at offsets (k,) [m] by [-size/2, size/2] (n,)."""
+    half = (size / (2 * pixel)).unsqueeze(1)
+    cov = (half + 0.5 - (offsets / pixel).abs().unsqueeze(0)).clamp_(min=0.0)
+    return torch.minimum(cov, (2 * half).clamp(max=1.0))
+
+
+def _exclusion_tensor(exclude, n: int, device) -> torch.Tensor | None:
+    """(n, k) long indices into the world vehicle list (-1 = none), or None."""
+    if exclude is None:
+        return None
+    if isinstance(exclude, torch.Tensor):
+        ex = exclude.to(device=device)
+        if ex.is_floating_point() or ex.dtype == torch.bool:
+            raise ValueError(f"exclude must hold integer vehicle indices, got dtype {ex.dtype}")
+        ex = ex.long()
+        if ex.ndim == 1:
+            ex = ex.unsqueeze(1)
+        if ex.ndim != 2 or ex.shape[0] != n:
+            raise ValueError(f"exclude must be (n={n},) or (n, k), got {tuple(exclude.shape)}")
+        return ex
+    if len(exclude) != n:
+        raise ValueError(f"exclude needs one entry per ego (n={n}), got {len(exclude)}")
+    rows = [np.atleast_1d(np.asarray(e, dtype=np.int64)).tolist() for e in exclude]
+    k = max((len(r) for r in rows), default=0)
+    ex = torch.full((n, max(k, 1)), -1, dtype=torch.long)
+    for e, r in enumerate(rows):
+        ex[e, : len(r)] = torch.tensor(r, dtype=torch.long)
+    return ex.to(device)
+
+
+@torch.no_grad()
+def select_neighbours(
+    centres: torch.Tensor,
+    headings: torch.Tensor,
+    vehicles: torch.Tensor,
+    exclude=None,
+    spec: RasterSpec = DEFAULT_SPEC,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (ego, vehicle) pairs worth rendering: every vehicle that may touch the ego's raster.
+
+    centres (n, 2) [m], headings (n, 2) unit: the egos.  vehicles (V, 6): all vehicles in the world as
+    BOX_FIELDS.  exclude: the vehicles each ego must not see (itself), as indices into `vehicles`:
+    (n,) or (n, k) integer tensor with -1 for none, or a length-n sequence of index lists.
+    -> (ego_idx (K,), vehicle_idx (K,)) long, ordered by ego then vehicle.
+
+    A vehicle is kept when its bounding circle (half diagonal + one pixel, for the anti-aliased rim)
+    reaches the raster's rectangle in the ego frame; this cull is conservative, so rendering the kept
+    pairs equals rendering all vehicles.
+    """
+    n = _check_poses(centres, headings)
+    if vehicles.ndim != 2:
+        raise ValueError(f"vehicles must be (V, 6), got {tuple(vehicles.shape)}")
+    _check_boxes(vehicles, "vehicles")
+    ex = _exclusion_tensor(exclude, n, centres.device)
+    v = vehicles.shape[0]
+    if ex is not None and ex.numel() and int(ex.max()) >= v:
+        raise ValueError(f"exclude holds index {int(ex.max())} but there are only {v} vehicles")
+    dtype = centres.dtype
+    veh = vehicles.to(dtype)
+    dx = veh[:, 0].unsqueeze(0) - centres[:, 0:1]  # (n, V)
+    dy = veh[:, 1].unsqueeze(0) - centres[:, 1:2]
+    ux, uy = headings[:, 0:1], headings[:, 1:2]
+    reach = 0.5 * torch.hypot(veh[:, 4], veh[:, 5]) + spec.pixel  # (V,)
+    keep = (dx * ux + dy * uy).abs_() <= reach + spec.length / 2
+    keep &= (dy * ux - dx * uy).abs_() <= reach + spec.width / 2
+    if ex is not None:
+        # Route "-1" to a spare column so one scatter clears every excluded pair.
+        padded = torch.cat([keep, torch.zeros((n, 1), dtype=torch.bool, device=keep.device)], 1)
+        padded.scatter_(1, torch.where(ex < 0, v, ex), False)
+        keep = padded[:, :v]
+    ego_idx, veh_idx = torch.nonzero(keep, as_tuple=True)
+    return ego_idx, veh_idx
+
+
+@torch.no_grad()
+def gather_neighbours(
+    centres: torch.Tensor,
+    headings: torch.Tensor,
+    vehicles: torch.Tensor,
+    exclude=None,
+    spec: RasterSpec = DEFAULT_SPEC,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Padded per-ego neighbour boxes for `render_vehicles`, from one world list (see
+    `select_neighbours` for the arguments).  -> boxes (n, m, 6), mask (n, m) bool, with m the largest
+    neighbour count (at least 1); padding rows are zeros with mask False."""
+    ego_idx, veh_idx = select_neighbours(centres, headings, vehicles, exclude, spec)
+    n = centres.shape[0]
+    counts = torch.bincount(ego_idx, minlength=n)
+    m = max(int(counts.max()) if n else 0, 1)
+    slot = torch.arange(len(ego_idx), device=ego_idx.device) - (torch.cumsum(counts, 0) - counts)[ego_idx]
+    boxes = torch.zeros((n, m, vehicles.shape[1]), dtype=vehicles.dtype, device=vehicles.device)
+    mask = torch.zeros((n, m), dtype=torch.bool, device=vehicles.device)
+    boxes[ego_idx, slot] = vehicles[veh_idx]
+    mask[ego_idx, slot] = True
+    return boxes, mask
+
+
+def to_uint8(x: torch.Tensor) -> torch.Tensor:
+    """Float rasters in [0, 1] -> uint8, u8 = floor(255 x + 0.5) (values outside are clamped)."""
+    return (x.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8)
+
+
+class Rasteriser:
+    """Full observations (n, 4, rows, cols): lanes, other vehicles, off-road, ego footprint.
+
+    Holds the static map; each `render` call takes the egos' poses and sizes and one world list of
+    all vehicles.  Egos are processed in chunks of `chunk` so that memory stays bounded for n in the
+    thousands (and the working set stays in cache).
+    """
+
+    def __init__(self, static_map: StaticMap, chunk: int = 256):
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        self.static_map = static_map
+        self.spec = static_map.spec
+        self.chunk = chunk
+
+    @torch.no_grad()
+    def render(
+        self,
+        centres: torch.Tensor,
+        headings: torch.Tensor,
+        lengths: torch.Tensor,
+        widths: torch.Tensor,
+        vehicles: torch.Tensor,
+        exclude=None,
+        dtype: torch.dtype = torch.uint8,
+    ) -> torch.Tensor:
+        """Render n egos.
+
+        centres (n, 2) [m] geometric centres, headings (n, 2) unit, lengths, widths (n,) [m] of the egos;
+        vehicles (V, 6) all vehicles as BOX_FIELDS (world frame); exclude: what each ego must not see
+        (itself) as indices into `vehicles` (see `select_neighbours`).
+        -> (n, 4, rows, cols) on the map's device: uint8 or, for a float dtype, values in [0, 1].
+
+        uint8 is floor(255 v + 0.5) of the float raster v, computed by sampling 255 v + 0.5 directly
+        (`StaticMap.byte_ready`), so a value may differ by one count from `to_uint8` of the float
+        output where 255 v lies within float rounding of a half.
+        """
+        n = _check_poses(centres, headings)
+        spec = self.spec
+        smap = self.static_map
+        device = smap.device
+        byte = dtype == torch.uint8
+        if not (byte or dtype.is_floating_point):
+            raise ValueError(f"dtype must be torch.uint8 or a float dtype, got {dtype}")
+        scale, offset = (255.0, 0.5) if byte else (1.0, 0.0)
+        channels = smap.byte_ready() if byte else smap.channels
+        ego_idx, veh_idx = select_neighbours(centres, headings, vehicles, exclude, spec)
+        footprint = _ego_footprint(lengths, widths, spec, scale, offset)
+        if footprint.shape[0] != n:
+            raise ValueError(f"lengths and widths must be (n={n},), got ({footprint.shape[0]},)")
+        out = torch.empty((n, 4, spec.rows, spec.cols), dtype=dtype, device=device)
+        out[:, CH_EGO] = footprint
+        plane = spec.rows * spec.cols
+        edges = torch.arange(0, n + self.chunk, self.chunk, device=ego_idx.device)
+        starts = torch.searchsorted(ego_idx, edges).tolist()
+        for c, e0 in enumerate(range(0, n, self.chunk)):
+            e1 = min(e0 + self.chunk, n)
+            raw = _sample_static(channels, smap, centres[e0:e1], headings[e0:e1])
+            out[e0:e1, CH_LANES] = raw[0]
+            out[e0:e1, CH_OFFROAD] = raw[1]
+            cars = torch.full((e1 - e0, spec.rows, spec.cols), offset, dtype=channels.dtype, device=device)
+            p0, p1 = starts[c], starts[c + 1]
+            e = ego_idx[p0:p1]
+            v = veh_idx[p0:p1]
+            _splat_boxes(cars.view(-1), plane, e - e0, centres[e], headings[e], vehicles[v], spec, scale)
+            out[e0:e1, CH_VEHICLES] = cars.clamp_(max=scale + offset)
+        return out
+
+    __call__ = render
+
+
+# ----------------------------------------------------------------------------------------------
+# Benchmark
+# ----------------------------------------------------------------------------------------------
+
+
+def jam_scene(
+    lanes: int = 6,
+    spacing: float = 8.0,
+    x_range: tuple[float, float] = (0.0, 480.0),
+    lane_width: float = 3.7,
+    seed: int = 0,
+) -> tuple[StaticMap, torch.Tensor]:
+    """A dense jam on a straight highway, for benchmarks and tests.
+
+    Lanes k = 0..lanes-1 span y in [-(k+1) w, -k w] (y = 0 the left edge, DESIGN.md §4), solid edges,
+    dashed lines between lanes; one vehicle every `spacing` m in each lane (random sub-metre jitter,
+    small heading noise, one in ten a 12 m truck).  -> (static map, vehicles (V, 6) as BOX_FIELDS).
+    """
+    gen = torch.Generator().manual_seed(seed)
+    x0, x1 = x_range
+    road_y = -lanes * lane_width
+    markings = [LaneMarking(np.array([[x0 - 200, 0.0], [x1 + 200, 0.0]]), "solid")]
+    for k in range(1, lanes):
+        y = -k * lane_width
+        markings.append(LaneMarking(np.array([[x0 - 200, y], [x1 + 200, y]]), "dashed"))
+    markings.append(LaneMarking(np.array([[x0 - 200, road_y], [x1 + 200, road_y]]), "solid"))
+    road = np.array([[x0 - 200, road_y], [x1 + 200, road_y], [x1 + 200, 0.0], [x0 - 200, 0.0]])
+    static = StaticMap.build(markings, [road], (x0 - 60, x1 + 60, road_y - 20, 20))
+    per_lane = int((x1 - x0) // spacing)
+    xs = x0 + spacing * torch.arange(per_lane, dtype=torch.float32)
+    rows = []
+    for k in range(lanes):
+        x = xs + torch.rand(per_lane, generator=gen) - 0.5
+        y = -(k + 0.5) * lane_width + 0.4 * (torch.rand(per_lane, generator=gen) - 0.5)
+        angle = 0.04 * (torch.rand(per_lane, generator=gen) - 0.5)
+        truck = torch.rand(per_lane, generator=gen) < 0.1
+        length = torch.where(truck, torch.tensor(12.0), 4.0 + torch.rand(per_lane, generator=gen))
+        width = torch.where(truck, torch.tensor(2.5), 1.7 + 0.3 * torch.rand(per_lane, generator=gen))
+        rows.append(torch.stack([x, y, angle.cos(), angle.sin(), length, width], dim=1))
+    return static, torch.cat(rows)
+
+
+def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed: int = 0) -> dict:
+    """Time `Rasteriser.render` (uint8, full pipeline incl. neighbour selection) in a dense jam.
+
+    -> {"rasters_per_s", "ms_per_batch", "ms_single", "batch", "mean_neighbours", "threads"}:
+    median wall times over `repeats` batches of `batch` egos and over single-ego renders.
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        static, vehicles = jam_scene(seed=seed)
+        raster = Rasteriser(static)
+        gen = torch.Generator().manual_seed(seed + 1)
+        # Egos drawn from the vehicles away from the ends of the jam, each excluding itself.
+        inner = torch.nonzero((vehicles[:, 0] > 60) & (vehicles[:, 0] < 420)).flatten()
+        pick = inner[torch.randperm(len(inner), generator=gen)[:batch]]
+        if len(pick) < batch:
+            pick = pick.repeat(batch // len(pick) + 1)[:batch]
+        ego = vehicles[pick]
+        args = (ego[:, 0:2], ego[:, 2:4], ego[:, 4], ego[:, 5], vehicles, pick)
+        ego_idx, _ = select_neighbours(ego[:, 0:2], ego[:, 2:4], vehicles, pick)
+
+        def timed(fn, reps):
+            fn()
+            fn()
+            times = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - t0)
+            return float(np.median(times))
+
+        t_batch = timed(lambda: raster.render(*args), repeats)
+        one = (ego[:1, 0:2], ego[:1, 2:4], ego[:1, 4], ego[:1, 5], vehicles, pick[:1])
+        t_single = timed(lambda: raster.render(*one), max(repeats * 10, 50))
+        return {
+            "rasters_per_s": batch / t_batch,
+            "ms_per_batch": 1e3 * t_batch,
+            "ms_single": 1e3 * t_single,
+            "batch": batch,
+            "mean_neighbours": len(ego_idx) / batch,
+            "threads": threads,
+        }
+    finally:
+        torch.set_num_threads(previous)

@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""The main job: run episodes of a controller on I-80 in SUMO and report crash rates.
+
+Examples:
+  python scripts/run_cosim.py                                  # DFM-KM MPC, bundled slot, replay traffic
+  python scripts/run_cosim.py --episodes 3 --traffic replay --controller expert --out r.jsonl
+  python scripts/run_cosim.py --traffic sumo --controller idm --episodes 10 --workers 2
+  python scripts/run_cosim.py --scenario stress --controller dfm-km-mpc
+  python scripts/run_cosim.py --vehicle 123 --video episode.gif
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cosim.episode import Episode, EpisodeConfig  # noqa: E402
+from cosim.evaluate import Task, run_batch  # noqa: E402
+from cosim.reporting import summary_lines  # noqa: E402
+from cosim.results import EpisodeKey, append_result  # noqa: E402
+from cosim.sumo import SumoConfig  # noqa: E402
+
+DEFAULT_CONTROLLER = "dfm-km-mpc"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--controller", default=DEFAULT_CONTROLLER,
+                   help="controller name (dfm-km-mpc, expert, keep-lane, idm, ...); default %(default)s")
+    p.add_argument("--predictor", default="constant-velocity", choices=["constant-velocity", "oracle"],
+                   help="environment predictor of the DFM-KM planner (oracle: the log's future, replay only)")
+    p.add_argument("--traffic", default="replay",
+                   help="replay, sumo, or a per-vehicle mix such as replay:0.5,sumo:0.5")
+    p.add_argument("--slot", default="0500-0515", help="NGSIM slot name (default %(default)s)")
+    p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt files "
+                   "(default: the bundled recording, made on first use)")
+    p.add_argument("--vehicle", type=int, action="append", help="ego vehicle id (repeatable)")
+    p.add_argument("--episodes", type=int, default=3, help="number of episodes (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of SUMO and the traffic assignment")
+    p.add_argument("--max-steps", type=int, default=1500, help="controlled steps before a timeout")
+    p.add_argument("--sublane", type=float, default=None, metavar="RES",
+                   help="SUMO sublane model with this lateral resolution [m] (slower; SUMO drivers then "
+                        "see a straddling ego)")
+    p.add_argument("--out", default=None, help="append one JSON record per episode to this JSONL file")
+    p.add_argument("--no-resume", action="store_true", help="rerun episodes already in --out")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (one libsumo each)")
+    p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"],
+                   help="default: process when --workers > 1, else sequential")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address for --backend ray")
+    p.add_argument("--gui", action="store_true", help="watch in sumo-gui (traci; sequential)")
+    p.add_argument("--video", default=None, help="write the first episode as a GIF or MP4")
+    p.add_argument("--scenario", default=None, choices=["stress"], help="run a scripted scenario instead")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.scenario == "stress":
+        from cosim.scenarios import main_stress
+
+        return main_stress(args)
+    from cosim.world import get_world
+
+    world = get_world(args.data)
+    predictor = args.predictor if args.controller in ("dfm-km-mpc",) else ""
+    vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
+    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui,
+                           sumo=SumoConfig(sublane_resolution=args.sublane))
+    tasks = []
+    for vid in vehicles:
+        start = int(world.log(args.slot).track(vid).frames[0])
+        key = EpisodeKey(args.slot, int(vid), args.controller, args.traffic, args.seed, start,
+                         predictor=predictor)
+        tasks.append(Task(key, config, args.data))
+    print(f"{len(tasks)} episode(s): controller {args.controller}"
+          f"{' (' + predictor + ' predictor)' if predictor else ''}, traffic {args.traffic}, "
+          f"slot {args.slot}, seed {args.seed}")
+
+    def line(r) -> None:
+        extra = f" ({r.collision} with {r.collision_with})" if r.collision else ""
+        err = f" error: {r.error}" if r.error else ""
+        print(f"  vehicle {r.vehicle_id:>5}: {r.outcome:<13}{extra} {r.distance_m:6.1f} m in "
+              f"{r.time_s:5.1f} s, {r.mean_speed:5.1f} m/s, {r.ms_per_step:6.1f} ms/step{err}", flush=True)
+
+    if args.video or args.gui:
+        results = []
+        for i, t in enumerate(tasks):
+            from cosim.controller_factory import build_controller
+
+            cfg = replace(t.config, record_frames=bool(args.video) and i == 0)
+            ep = Episode(world, t.key, build_controller(t.key, world, {}), cfg)
+            r = ep.run()
+            if args.out:
+                append_result(args.out, r)
+            line(r)
+            results.append(r)
+            if cfg.record_frames:
+                from cosim.video import write_episode_video
+
+                write_episode_video(ep.trace, world, args.video, title=t.key.id())
+                print(f"  video: {args.video}")
+    else:
+        backend = args.backend or ("process" if args.workers > 1 else "sequential")
+        results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
+                            resume=not args.no_resume, progress=not args.quiet, on_result=line,
+                            ray_address=args.ray_address)
+    for text in summary_lines(results):
+        print(text)
+    if args.out:
+        print(f"records: {args.out}")
+    return 1 if any(r.outcome == "error" for r in results) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,429 @@
+"""The ego-centred rasteriser: pixel placement, rotation, anti-aliasing, culling, the static map."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ppuu.raster import (
+    LaneMarking,
+    MapConfig,
+    Rasteriser,
+    StaticMap,
+    gather_neighbours,
+    jam_scene,
+    render_ego,
+    render_static,
+    render_vehicles,
+    select_neighbours,
+    to_uint8,
+)
+from ppuu.raster_spec import CH_EGO, CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC
+
+P = DEFAULT_SPEC.pixel
+ROWS, COLS = DEFAULT_SPEC.rows, DEFAULT_SPEC.cols
+LANE = 3.7
+
+
+def box(x, y, angle=0.0, length=4.6, width=1.8):
+    return [x, y, math.cos(angle), math.sin(angle), length, width]
+
+
+def render_one(ego_xy, ego_angle, boxes):
+    """Vehicle channel (rows, cols) of one ego seeing `boxes` (list of box rows)."""
+    c = torch.tensor([ego_xy], dtype=torch.float32)
+    h = torch.tensor([[math.cos(ego_angle), math.sin(ego_angle)]], dtype=torch.float32)
+    b = torch.tensor([boxes], dtype=torch.float32)
+    return render_vehicles(c, h, b)[0]
+
+
+def interval_overlap(lo, hi, a, b):
+    """Length of [lo, hi] & [a, b], element-wise (NumPy)."""
+    return np.clip(np.minimum(hi, b) - np.maximum(lo, a), 0.0, None)
+
+
+def exact_aligned_coverage(forward, left, length, width):
+    """Exact pixel coverage of an ego-aligned box centred at (forward, left) [m] in the ego frame."""
+    f, l = (t.double().numpy() for t in DEFAULT_SPEC.pixel_offsets())
+    rows = interval_overlap(f - P / 2, f + P / 2, forward - length / 2, forward + length / 2) / P
+    cols = interval_overlap(l - P / 2, l + P / 2, left - width / 2, left + width / 2) / P
+    return np.outer(rows, cols)
+
+
+# ------------------------------------------------------------------------------- vehicles
+
+
+def test_car_ahead_in_same_lane_covers_expected_pixels():
+    # A 4.6 x 1.8 m car 10 m ahead: it spans forward offsets [7.7, 12.3] m, i.e. pixel rows
+    # 58 - 12.3/0.617 ... 58 - 7.7/0.617: row 38 (43 % covered) to row 46 (2 %), 39..45 full;
+    # laterally [-0.9, 0.9] m: columns 11 and 12 full, 10 and 13 at 0.283/0.617 = 46 %.
+    img = render_one((100.0, -1.85), 0.0, [box(110.0, -1.85)]).double().numpy()
+    rows = np.nonzero(img.sum(1))[0]
+    cols = np.nonzero(img.sum(0))[0]
+    assert rows.tolist() == list(range(38, 47))
+    assert cols.tolist() == [10, 11, 12, 13]
+    assert np.allclose(img[39:46, 11:13], 1.0)
+    # Row i spans forward offsets [(57.5 - i) P, (58.5 - i) P].
+    assert img[38, 11] == pytest.approx((12.3 - 19.5 * P) / P, abs=1e-4)
+    assert img[46, 11] == pytest.approx((12.5 * P - 7.7) / P, abs=1e-4)
+    assert img[42, 10] == pytest.approx((0.9 - P) / P, abs=1e-4)
+    assert np.allclose(img, exact_aligned_coverage(10.0, 0.0, 4.6, 1.8), atol=1e-5)
+
+
+def test_sub_pixel_offsets_match_exact_coverage_for_aligned_boxes():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        fwd, left = rng.uniform(-30, 30), rng.uniform(-5, 5)
+        length, width = rng.uniform(3.5, 15), rng.uniform(1.5, 2.6)
+        # Ego at an arbitrary pose; the box is placed at (fwd, left) in its frame, same heading.
+        theta = rng.uniform(-math.pi, math.pi)
+        u = np.array([math.cos(theta), math.sin(theta)])
+        n = np.array([-u[1], u[0]])
+        ego = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50)])
+        c = ego + fwd * u + left * n
+        img = render_one(tuple(ego), theta, [box(c[0], c[1], theta, length, width)])
+        expected = exact_aligned_coverage(fwd, left, length, width)
+        assert np.allclose(img.double().numpy(), expected, atol=2e-4)
+
+
+def test_box_rotated_90_degrees_covers_the_transposed_footprint():
+    # Heading to the ego's left: the 4.6 m length runs across the raster, the 1.8 m width along it.
+    turned = render_one((0.0, 0.0), 0.0, [box(8.0, 1.0, math.pi / 2)])
+    swapped = render_one((0.0, 0.0), 0.0, [box(8.0, 1.0, 0.0, length=1.8, width=4.6)])
+    assert torch.allclose(turned, swapped, atol=1e-5)
+    assert torch.allclose(turned.double(), torch.from_numpy(exact_aligned_coverage(8, 1, 1.8, 4.6)),
+                          atol=1e-5)
+
+
+def test_vehicle_channel_is_invariant_to_rotating_the_world():
+    rng = np.random.default_rng(1)
+    local = [(12.0, 2.0, 0.1), (-7.0, -3.5, -0.3), (25.0, 0.4, 1.2), (-20.0, 5.0, 2.5)]
+    ref = render_one((0.0, 0.0), 0.0, [box(f, l, a) for f, l, a in local])
+    for _ in range(5):
+        theta = rng.uniform(-math.pi, math.pi)
+        ego = rng.uniform(-300, 300, size=2)
+        u = np.array([math.cos(theta), math.sin(theta)])
+        n = np.array([-u[1], u[0]])
+        world = [box(*(ego + f * u + l * n), theta + a) for f, l, a in local]
+        img = render_one(tuple(ego), theta, world)
+        assert torch.allclose(img, ref, atol=2e-4)
+
+
+def test_car_to_the_left_appears_in_low_columns():
+    left = render_one((50.0, -5.55), 0.0, [box(53.0, -5.55 + LANE)])
+    right = render_one((50.0, -5.55), 0.0, [box(53.0, -5.55 - LANE)])
+    left_cols = torch.nonzero(left.sum(0)).flatten()
+    right_cols = torch.nonzero(right.sum(0)).flatten()
+    # 3.7 m = 6 pixels left of the centre line (between columns 11 and 12): columns 4..7.
+    assert left_cols.tolist() == [4, 5, 6, 7]
+    assert right_cols.tolist() == [16, 17, 18, 19]
+    # And for an ego facing -y (its left is +x), a car at larger x is on its left.
+    facing_south = render_one((0.0, 0.0), -math.pi / 2, [box(3.7, -3.0, -math.pi / 2)])
+    assert torch.nonzero(facing_south.sum(0)).flatten().max() < COLS // 2
+
+
+def test_antialiased_coverage_sums_to_area_for_any_offset_and_angle():
+    rng = np.random.default_rng(2)
+    for _ in range(60):
+        length, width = rng.uniform(0.4, 16.0), rng.uniform(0.3, 2.6)
+        angle = rng.uniform(-math.pi, math.pi)
+        # Keep the whole box inside the raster.
+        reach = 0.5 * math.hypot(length, width) + P
+        fwd = rng.uniform(-36.1 + reach, 36.1 - reach)
+        left = rng.uniform(-7.4 + reach, 7.4 - reach) if reach < 7.4 else 0.0
+        if reach >= 7.4:
+            angle = rng.uniform(-0.05, 0.05)
+        img = render_one((0.0, 0.0), 0.0, [box(fwd, left, angle, length, width)])
+        area = float(img.double().sum()) * P * P
+        assert area == pytest.approx(length * width, rel=0.02), (length, width, angle)
+        assert float(img.max()) <= 1.0
+
+
+def test_touching_cars_leave_no_seam_and_overlaps_clamp():
+    # Bumper to bumper at a sub-pixel offset: coverage of the two adds up to 1 at the joint.
+    joint = 10.0 + 0.37 * P
+    img = render_one((0.0, 0.0), 0.0, [box(joint - 2.3, 0.0), box(joint + 2.3, 0.0)])
+    assert torch.allclose(img[30:58, 11:13], torch.ones(28, 2), atol=1e-5)
+    overlap = render_one((0.0, 0.0), 0.0, [box(5.0, 0.0), box(5.5, 0.1)])
+    assert float(overlap.max()) == 1.0
+
+
+def test_padding_rows_are_ignored():
+    c = torch.zeros(2, 2)
+    h = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    boxes = torch.tensor([[box(5, 0), box(-5, 0)], [box(9, 1), [0.0] * 6]])
+    mask = torch.tensor([[True, True], [True, False]])
+    out = render_vehicles(c, h, boxes, mask)
+    assert torch.allclose(out[1], render_one((0, 0), 0.0, [box(9, 1)]))
+    assert torch.allclose(out[0], render_one((0, 0), 0.0, [box(5, 0), box(-5, 0)]))
+
+
+def test_render_ego_is_a_centred_aligned_box():
+    lengths = torch.tensor([4.6, 12.0, 3.9])
+    widths = torch.tensor([1.8, 2.5, 1.6])
+    ego = render_ego(lengths, widths)
+    assert ego.shape == (3, ROWS, COLS)
+    for k in range(3):
+        area = float(ego[k].double().sum()) * P * P
+        assert area == pytest.approx(float(lengths[k] * widths[k]), rel=1e-4)
+        assert torch.equal(ego[k], ego[k].flip(1))  # symmetric left-right about the centre line
+        assert torch.equal(ego[k], ego[k].flip(0))  # and about row 58
+        expected = exact_aligned_coverage(0.0, 0.0, float(lengths[k]), float(widths[k]))
+        assert np.allclose(ego[k].double().numpy(), expected, atol=1e-5)
+    same = render_vehicles(torch.zeros(1, 2), torch.tensor([[1.0, 0.0]]),
+                           torch.tensor([[box(0.0, 0.0, 0.0, 4.6, 1.8)]]))
+    assert torch.allclose(ego[0], same[0], atol=1e-6)
+
+
+# ------------------------------------------------------------------------------- neighbours
+
+
+def _world():
+    vehicles = torch.tensor(
+        [
+            box(100.0, -1.85),  # 0: the ego
+            box(108.0, -1.85),  # 1: ahead in its lane
+            box(95.0, -5.55, 0.05),  # 2: behind-right
+            box(145.0, -1.85, 0.0, 20.0, 2.6),  # 3: truck, centre beyond the raster, rear inside
+            box(160.0, -1.85),  # 4: far ahead, invisible
+            box(100.0, -20.0),  # 5: far to the side, invisible
+        ],
+        dtype=torch.float32,
+    )
+    return vehicles
+
+
+def test_ego_never_sees_itself():
+    vehicles = _world()
+    c, h = vehicles[:1, :2], vehicles[:1, 2:4]
+    ego_idx, veh_idx = select_neighbours(c, h, vehicles, exclude=[[0]])
+    assert 0 not in veh_idx.tolist()
+    assert sorted(veh_idx.tolist()) == [1, 2, 3]
+    boxes, mask = gather_neighbours(c, h, vehicles, exclude=torch.tensor([0]))
+    assert mask.sum() == 3 and not (boxes[mask][:, 0] == 100.0).any()
+    static = straight_road(lanes=3)
+    rast = Rasteriser(static)
+    seen = rast.render(c, h, vehicles[:1, 4], vehicles[:1, 5], vehicles, exclude=[0])
+    assert seen[0, CH_VEHICLES, 55:62, 10:14].max() == 0  # nothing where the ego itself is
+    assert seen[0, CH_EGO, 55:62, 11:13].min() == 255  # its footprint lives in channel 3 only
+    blind = rast.render(c, h, vehicles[:1, 4], vehicles[:1, 5], vehicles)
+    assert blind[0, CH_VEHICLES, 55:62, 11:13].min() == 255  # without the exclusion it would
+
+
+def test_culling_keeps_everything_that_touches_the_raster():
+    vehicles = _world()
+    ego = vehicles[0]
+    c, h = ego[None, :2], ego[None, 2:4]
+    culled = render_vehicles(c, h, *gather_neighbours(c, h, vehicles, exclude=[[0]]))
+    everything = render_vehicles(c, h, vehicles[None, 1:])
+    assert torch.equal(culled, everything)
+    assert culled[0, 0].max() == 1.0  # the truck's rear reaches row 0
+
+
+def test_culling_is_conservative_in_a_jam():
+    static, vehicles = jam_scene(seed=3)
+    pick = torch.arange(5, len(vehicles), 37)
+    c, h = vehicles[pick, :2], vehicles[pick, 2:4]
+    culled = render_vehicles(c, h, *gather_neighbours(c, h, vehicles, exclude=pick))
+    mask = torch.ones(len(pick), len(vehicles), dtype=torch.bool)
+    mask[torch.arange(len(pick)), pick] = False
+    full = render_vehicles(c, h, vehicles.expand(len(pick), -1, -1), mask)
+    assert torch.allclose(culled, full, atol=1e-6)
+
+
+def test_exclusion_formats_agree():
+    vehicles = _world()
+    c = vehicles[:2, :2]
+    h = vehicles[:2, 2:4]
+    a = select_neighbours(c, h, vehicles, exclude=[[0], [1]])
+    b = select_neighbours(c, h, vehicles, exclude=torch.tensor([0, 1]))
+    d = select_neighbours(c, h, vehicles, exclude=torch.tensor([[0, -1], [1, -1]]))
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    for x, y in zip(a, d, strict=True):
+        assert torch.equal(x, y)
+    with pytest.raises(ValueError, match="only 6 vehicles"):
+        select_neighbours(c, h, vehicles, exclude=[[0], [9]])
+
+
+# ------------------------------------------------------------------------------- static map
+
+
+def straight_road(lanes=3, x_range=(-50.0, 250.0), dashed=True, config=None):
+    """Lanes k = 0..lanes-1 over y in [-(k+1) 3.7, -k 3.7]; drivable y in [-lanes 3.7, 0]."""
+    x0, x1 = x_range
+    edge = -lanes * LANE
+    marks = [LaneMarking(np.array([[x0 - 50, 0.0], [x1 + 50, 0.0]]), "solid")]
+    for k in range(1, lanes):
+        kind = "dashed" if dashed else "solid"
+        marks.append(LaneMarking(np.array([[x0 - 50, -k * LANE], [x1 + 50, -k * LANE]]), kind))
+    marks.append(LaneMarking(np.array([[x0 - 50, edge], [x1 + 50, edge]]), "solid"))
+    road = np.array([[x0 - 50, edge], [x1 + 50, edge], [x1 + 50, 0.0], [x0 - 50, 0.0]])
+    return StaticMap.build(marks, [road], (x0, x1, edge - 15.0, 15.0), config=config)
+
+
+def static_at(static, xy, angle=0.0):
+    c = torch.tensor([xy], dtype=torch.float32)
+    h = torch.tensor([[math.cos(angle), math.sin(angle)]], dtype=torch.float32)
+    return render_static(static, c, h)[0]
+
+
+def test_solid_line_reads_one_line_per_row_at_any_sub_pixel_offset():
+    # Only the road's left edge (y = 0) is in view of an ego 1.85 m + delta from it.
+    static = StaticMap.build([LaneMarking(np.array([[-100.0, 0.0], [400.0, 0.0]]))],
+                             [np.array([[-100, -11.1], [400, -11.1], [400, 0], [-100, 0]])],
+                             (-50.0, 250.0, -30.0, 20.0))
+    sums = []
+    for k in range(8):
+        shift = k / 8 * P
+        lanes = static_at(static, (100.0 + 0.37 * shift, -1.85 - shift))[0].double()
+        sums.append(float(lanes.sum()))
+        per_row = lanes.sum(1)
+        assert torch.allclose(per_row, torch.ones(ROWS, dtype=torch.float64), atol=0.02)
+        assert float(lanes.max(1).values.min()) >= 0.49  # never below half
+        cols = torch.nonzero(lanes.sum(0) > 0.01).flatten()
+        assert cols.min() >= 7 and cols.max() <= 10  # 1.85..2.47 m left: columns 7..9
+    assert (max(sums) - min(sums)) / np.mean(sums) < 0.05
+    centred = static_at(static, (100.0, -(11.5 - 8) * P))[0]  # the line on column 8's centre
+    assert float(centred[:, 8].min()) > 0.95
+
+
+def test_dashed_line_phase_and_longitudinal_shift_invariance():
+    static = straight_road(lanes=2)
+    # The dashed line at y = -3.7 between the lanes; an ego centred on it, facing +x at x = 60.
+    ego_x = 60.0
+    lanes = static_at(static, (ego_x, -LANE))[0].double()
+    across = lanes[:, 11] + lanes[:, 12]  # the line straddles the centre columns
+    f = DEFAULT_SPEC.pixel_offsets()[0].double()
+    x = ego_x + f
+    phase = torch.remainder(x, 12.0)
+    assert float(across[(phase > 0.5) & (phase < 2.5)].min()) > 0.9
+    assert float(across[(phase > 3.7) & (phase < 11.3)].max()) < 0.02
+    sums = [float(static_at(static, (ego_x + k * P / 7, -LANE))[0].double().sum()) for k in range(7)]
+    assert (max(sums) - min(sums)) / np.mean(sums) < 0.05
+
+
+def test_offroad_is_on_the_side_of_the_road_edge():
+    static = straight_road(lanes=3)
+    left_lane = static_at(static, (100.0, -LANE / 2))[1]  # road edge 1.85 m to its left
+    assert float(left_lane[:, :8].min()) > 0.99  # columns 0..7 lie beyond 2.47 m left
+    assert float(left_lane[:, 10:].max()) < 1e-6
+    right_lane = static_at(static, (100.0, -2.5 * LANE))[1]  # road edge 1.85 m to its right
+    assert float(right_lane[:, 16:].min()) > 0.99
+    assert float(right_lane[:, :14].max()) < 1e-6
+    # Facing the other way, the same edge is on the ego's right.
+    reversed_ = static_at(static, (100.0, -LANE / 2), math.pi)[1]
+    assert torch.allclose(reversed_, left_lane.flip(0).flip(1), atol=1e-4)
+
+
+def test_outside_the_bounds_is_offroad_without_markings():
+    static = straight_road(lanes=3, x_range=(0.0, 100.0))
+    beyond = static_at(static, (300.0, -LANE / 2))
+    assert float(beyond[0].max()) == 0.0
+    assert float(beyond[1].min()) == 1.0
+
+
+def test_adjacent_drivable_polygons_leave_no_seam():
+    # Three lanes as separate polygons, and the middle one split at x = 100.3 (a vertical shared
+    # edge at a sub-cell position), in both orientations.
+    lanes = [
+        np.array([[-100, -LANE], [400, -LANE], [400, 0], [-100, 0]]),
+        np.array([[-100, -2 * LANE], [-100, -LANE], [100.3, -LANE], [100.3, -2 * LANE]]),  # CW
+        np.array([[100.3, -2 * LANE], [400, -2 * LANE], [400, -LANE], [100.3, -LANE]]),
+        np.array([[-100, -3 * LANE], [400, -3 * LANE], [400, -2 * LANE], [-100, -2 * LANE]]),
+    ]
+    static = StaticMap.build([], lanes, (0.0, 200.0, -30.0, 15.0))
+    off = static_at(static, (100.0, -1.5 * LANE))[1]
+    assert float(off[:, 4:20].max()) < 1e-6
+    one = StaticMap.build([], [np.array([[-100, -3 * LANE], [400, -3 * LANE], [400, 0], [-100, 0]])],
+                          (0.0, 200.0, -30.0, 15.0))
+    assert torch.allclose(static.channels, one.channels, atol=1e-6)
+
+
+def test_offroad_edge_is_antialiased_and_shift_invariant():
+    static = straight_road(lanes=3)
+    sums = [float(static_at(static, (100.0, -LANE / 2 - k * P / 6))[1].double().sum())
+            for k in range(6)]
+    # Moving right by delta uncovers delta / P more off-road columns on every row.
+    steps = np.diff(sums) / ROWS
+    assert np.allclose(steps, 1 / 6, atol=0.01)
+
+
+def test_lane_gain_and_width_are_configurable():
+    cfg = MapConfig(line_width=0.1, line_gain=2.0)
+    static = straight_road(lanes=2, dashed=False, config=cfg)
+    lanes = static_at(static, (100.0, -LANE / 2))[0].double()
+    # Each row holds two lines (y = 0 and y = -3.7) of area 0.1 * P times gain 2, per P^2 pixel.
+    assert torch.allclose(lanes.sum(1), torch.full((ROWS,), 2 * 2.0 * 0.1 / P, dtype=torch.float64),
+                          atol=0.01)
+
+
+# ------------------------------------------------------------------------------- full rasters
+
+
+def test_batch_equals_single_renders_and_uint8_matches_float():
+    static, vehicles = jam_scene(seed=4)
+    rast = Rasteriser(static, chunk=7)
+    pick = torch.arange(40, 360, 16)
+    args = (vehicles[pick, :2], vehicles[pick, 2:4], vehicles[pick, 4], vehicles[pick, 5])
+    batch = rast.render(*args, vehicles, exclude=pick)
+    assert batch.dtype == torch.uint8 and batch.shape == (len(pick), 4, ROWS, COLS)
+    for k in range(len(pick)):
+        one = rast.render(*(a[k : k + 1] for a in args), vehicles, exclude=pick[k : k + 1])
+        assert torch.equal(one[0], batch[k])
+    as_float = rast.render(*args, vehicles, exclude=pick, dtype=torch.float32)
+    assert float(as_float.min()) >= 0.0 and float(as_float.max()) <= 1.0
+    diff = (to_uint8(as_float).int() - batch.int()).abs()
+    assert int(diff.max()) <= 1
+    # Every channel is populated in a jam.
+    for ch in (CH_LANES, CH_VEHICLES, CH_OFFROAD, CH_EGO):
+        assert int(batch[:, ch].max()) == 255
+
+
+def test_huge_batches_stay_exact():
+    # Many egos in one call (planner predictions): expanded indices grow large, results must not.
+    static, vehicles = jam_scene(seed=5)
+    pick = torch.full((3000,), 100, dtype=torch.long)
+    rast = Rasteriser(static, chunk=4096)
+    many = rast.render(vehicles[pick, :2], vehicles[pick, 2:4], vehicles[pick, 4],
+                       vehicles[pick, 5], vehicles, exclude=pick)
+    one = rast.render(vehicles[pick[:1], :2], vehicles[pick[:1], 2:4], vehicles[pick[:1], 4],
+                      vehicles[pick[:1], 5], vehicles, exclude=pick[:1])
+    assert torch.equal(many, one.expand_as(many))
+
+
+def test_render_is_deterministic():
+    static, vehicles = jam_scene(seed=6)
+    rast = Rasteriser(static)
+    pick = torch.arange(30, 200, 9)
+    args = (vehicles[pick, :2], vehicles[pick, 2:4], vehicles[pick, 4], vehicles[pick, 5], vehicles)
+    assert torch.equal(rast.render(*args, exclude=pick), rast.render(*args, exclude=pick))
+
+
+# ------------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_is_rejected_with_a_clear_message():
+    road = np.array([[0, -3.7], [100, -3.7], [100, 0], [0, 0]])
+    ok = LaneMarking(np.array([[0.0, 0.0], [100.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"markings\[1\].*kind"):
+        StaticMap.build([ok, (np.array([[0.0, 1.0], [5.0, 1.0]]), "dotted")], [road], (0, 100, -10, 5))
+    with pytest.raises(ValueError, match=r"markings\[0\].*points"):
+        StaticMap.build([LaneMarking(np.array([[0.0, 0.0]]))], [road], (0, 100, -10, 5))
+    with pytest.raises(ValueError, match=r"drivable\[0\].*3 distinct"):
+        StaticMap.build([ok], [np.array([[0, 0], [1, 1]])], (0, 100, -10, 5))
+    with pytest.raises(ValueError, match="bounds"):
+        StaticMap.build([ok], [road], (100, 0, -10, 5))
+    with pytest.raises(ValueError, match="unit vectors"):
+        render_vehicles(torch.zeros(1, 2), torch.tensor([[2.0, 0.0]]), torch.tensor([[box(5, 0)]]))
+    with pytest.raises(ValueError, match="6 columns"):
+        render_vehicles(torch.zeros(1, 2), torch.tensor([[1.0, 0.0]]), torch.zeros(1, 1, 5))
+    with pytest.raises(ValueError, match="length and width"):
+        render_vehicles(torch.zeros(1, 2), torch.tensor([[1.0, 0.0]]),
+                        torch.tensor([[box(5, 0, 0.0, 0.0, 1.8)]]))
+    with pytest.raises(ValueError, match="NaN"):
+        render_vehicles(torch.zeros(1, 2), torch.tensor([[1.0, 0.0]]),
+                        torch.tensor([[box(float("nan"), 0)]]))

@@ -58,6 +58,8 @@ class EpisodeConfig:
     """moveToXY keepRoute for externally driven vehicles (6 on nets with an HOV restriction)."""
     gui: bool = False
     """Run sumo-gui (through traci) to watch the episode."""
+    success_x: float = SUCCESS_X
+    """The ego succeeds when its front passes this x [m] (scenarios may set inf: survive the timeout)."""
     record_frames: bool = False
     """Keep every step's raster and the vehicle boxes (for videos); costs memory."""
 
@@ -124,8 +126,11 @@ def oracle_future(log: LogIndex, ids: tuple, frame: int, horizon: int) -> Neighb
 class Episode:
     """Runs one episode of `key` with `controller` in a `World` (network, map, renderer, log)."""
 
-    def __init__(self, world, key: EpisodeKey, controller, config: EpisodeConfig = EpisodeConfig()) -> None:
+    def __init__(self, world, key: EpisodeKey, controller, config: EpisodeConfig = EpisodeConfig(),
+                 assignment: dict[int, str] | None = None) -> None:
         self.world = world
+        self.assignment = assignment
+        """Provider name per vehicle id, overriding the key's traffic mix (scenarios)."""
         self.key = key
         self.controller = controller
         self.config = config
@@ -185,8 +190,11 @@ class Episode:
             raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}")
         ego_log = log_states(track.rear)  # (T-1, 5): state at track.frames[i]
         ego_actions = log_actions(ego_log)  # (T-2, 2): action at track.frames[i]
-        mix = TrafficMix.parse(key.traffic, seed=key.seed)
-        assign = mix.assign([v for v in log.tracks if v != key.vehicle_id])
+        if self.assignment is not None:
+            assign = {v: p for v, p in self.assignment.items() if v != key.vehicle_id}
+        else:
+            mix = TrafficMix.parse(key.traffic, seed=key.seed)
+            assign = mix.assign([v for v in log.tracks if v != key.vehicle_id])
         sumo_cfg = SumoConfig(**{**cfg.sumo.__dict__, "seed": key.seed})
         with SumoSession(self.world.net_file, config=sumo_cfg, gui=cfg.gui) as session:
             providers = []
@@ -285,7 +293,7 @@ class Episode:
         corners = collision.box_corners(ego.centre[None], ego.heading[None], ego.length, ego.width)[0]
         if not self.world.roadmap.contains(corners).all():
             return "off_road"
-        if ego.front[0] >= SUCCESS_X:
+        if ego.front[0] >= self.config.success_x:
             return "success"
         return None
 

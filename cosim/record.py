@@ -99,6 +99,15 @@ class VehicleMix:
     """Truck desired time headway [s]."""
     moto_tau: float = 1.2
     """Motorcycle desired time headway [s]."""
+    lat_speed_max: float = 3.7 / 3.0
+    """Largest lateral speed of a lane change [m/s] (SUMO maxSpeedLat): a lane width in 3 s."""
+    lc_lat_speed_standing: float = 0.0
+    """Lateral speed [m/s] of a lane change at standstill (SUMO lcMaxSpeedLatStanding)."""
+    lc_lat_speed_factor: float = 0.3
+    """Lateral speed of a lane change per unit of forward speed (lcMaxSpeedLatFactor).  With no
+    standing term LC2013 only starts a lane change it can finish before stopping, so the heading
+    of a lane change stays below atan(0.3) = 17 degrees; without these bounds SUMO moves a car that
+    crawls in a jam sideways at 3.7 m / lanechange.duration, a crab walk no car can do."""
     types_per_class: tuple[int, int, int] = (24, 6, 2)
     """Number of vTypes (sampled sizes) for cars, trucks, motorcycles; SUMO draws a type per vehicle."""
 
@@ -206,6 +215,9 @@ def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
     n_car, n_truck, n_moto = mix.types_per_class
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
              f"<!-- I-80 demand of slot {spec.name}, seed {seed} (cosim/record.py) -->", "<routes>"]
+    lc = (f'maxSpeedLat="{mix.lat_speed_max:.4f}" '
+          f'lcMaxSpeedLatStanding="{mix.lc_lat_speed_standing:g}" '
+          f'lcMaxSpeedLatFactor="{mix.lc_lat_speed_factor:g}"')
     lines.append('    <vTypeDistribution id="mix">')
     car_l = _clipped_normal(rng, *mix.car_length, n_car)
     car_w = _clipped_normal(rng, *mix.car_width, n_car)
@@ -215,7 +227,7 @@ def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
             f'        <vType id="car{i:02d}" vClass="passenger" length="{car_l[i]:.2f}" '
             f'width="{car_w[i]:.2f}" minGap="2.0" accel="2.6" decel="4.5" emergencyDecel="9.0" '
             f'sigma="0.5" tau="{car_tau[i]:.2f}" speedFactor="normc(1.0,0.1,0.8,1.2)" '
-            f'probability="{shares[0] / n_car:.6f}"/>'
+            f'{lc} probability="{shares[0] / n_car:.6f}"/>'
         )
     truck_l = rng.uniform(*mix.truck_length, n_truck)
     for i in range(n_truck):
@@ -223,14 +235,14 @@ def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
             f'        <vType id="truck{i:02d}" vClass="truck" length="{truck_l[i]:.2f}" '
             f'width="{mix.truck_width:.2f}" minGap="2.5" accel="1.3" decel="4.0" emergencyDecel="7.0" '
             f'sigma="0.5" tau="{mix.truck_tau:.2f}" maxSpeed="27.0" speedFactor="normc(0.95,0.05,0.8,1.1)" '
-            f'probability="{shares[1] / n_truck:.6f}"/>'
+            f'{lc} probability="{shares[1] / n_truck:.6f}"/>'
         )
     for i in range(n_moto):
         lines.append(
             f'        <vType id="moto{i:02d}" vClass="motorcycle" length="{mix.moto_length:.2f}" '
             f'width="{mix.moto_width:.2f}" minGap="1.5" accel="3.5" decel="6.0" emergencyDecel="9.0" '
             f'sigma="0.5" tau="{mix.moto_tau:.2f}" speedFactor="normc(1.05,0.1,0.8,1.25)" '
-            f'probability="{shares[2] / n_moto:.6f}"/>'
+            f'{lc} probability="{shares[2] / n_moto:.6f}"/>'
         )
     lines.append("    </vTypeDistribution>")
     lines.append(f'    <route id="main" edges="{" ".join(_MAIN_ROUTE)}"/>')

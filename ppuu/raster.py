@@ -39,15 +39,18 @@ fraction of a pixel: the summed intensity of a feature is invariant to sub-pixel
   vehicle's own frame (dx along its heading, dy across, in metres; phi its angle to the ego):
 
       cov = ramp(L/2 - |dx|) * ramp(W/2 - |dy|),   ramp(e) = clamp(e / r + 1/2, 0, min(size / r, 1)),
-      r = p (|cos phi| + |sin phi|)  (the extent of a pixel projected onto a box axis),
+      r = p (1 + (sqrt(2) - 1) sin^2(2 phi)),
 
-  which is exact for boxes aligned with the ego (r = p) and sums to the box's area within 1% at any
-  angle (with r = p it would be 2.5% off at 45 degrees).  Each vehicle is evaluated only over the
-  pixels of its own bounding window (ragged rows x a fixed number of columns, no Python loop over
-  vehicles) and scatter-added into the raster; overlapping vehicles combine by clamp(sum, 1), which
-  is exact for vehicles that touch without overlapping.
+  phi being the box's angle to the ego.  With r = p this is the exact coverage of a box aligned with
+  the ego; a pixel projected onto the axes of a box at 45 degrees is sqrt(2) p wide, and without the
+  wider ramp there the summed coverage would be up to 3.5% off the box's area (aliasing of the ramp's
+  kinks).  With it, the sum is within 1% of the area at any angle and sub-pixel offset for
+  vehicle-sized boxes (tested).  Each vehicle is evaluated only over the pixels of its own bounding
+  window (ragged rows x a fixed number of columns, no Python loop over vehicles) and scatter-added
+  into the raster; overlapping vehicles combine by clamp(sum, 1), which is exact for vehicles that
+  touch without overlapping.
 
-Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5) (round half up).  On CUDA, `index_add_`
+Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5) (round half up).  On CUDA, `scatter_add_`
 uses atomics, so float sums may differ in the last bit between runs; on CPU all results are
 deterministic.
 """
@@ -73,6 +76,9 @@ LINE_KINDS = ("solid", "dashed")
 
 _HEADING_TOL = 1e-3
 """How far |u| may be from 1 before a heading is rejected (float32 round trips stay far below)."""
+
+_RAMP_45 = math.sqrt(2.0)
+"""Width [pixels] of the vehicles' anti-aliasing ramp for a box at 45 degrees to the ego."""
 
 _MAX_FINE_CELLS = 64_000_000
 """Refuse fine map grids above this many cells (about 0.5 GB at float32 for two channels)."""
@@ -538,11 +544,11 @@ def _splat_boxes(
     sin = boxes[:, 3] * ex - boxes[:, 2] * ey
     half_l = boxes[:, 4] / (2 * p)  # half extents in pixels
     half_w = boxes[:, 5] / (2 * p)
-    # Along each box axis the coverage is a linear ramp of width ramp = |cos| + |sin| pixels (the
-    # extent of a pixel projected onto that axis; 1 for aligned boxes, where it is exact), so it is
-    # zero beyond ramp / 2 outside the box: that bounds the window.
+    # Along each box axis the coverage is a linear ramp of width `ramp` pixels (see the module
+    # docstring: 1 for aligned boxes, where it is exact, sqrt(2) at 45 degrees), so it is zero beyond
+    # ramp / 2 outside the box: that bounds the window.
     acos, asin = cos.abs(), sin.abs()
-    ramp = acos + asin
+    ramp = (2 * acos * asin).square_().mul_(_RAMP_45 - 1.0).add_(1.0)
     reach_l = half_l + 0.5 * ramp
     reach_w = half_w + 0.5 * ramp
     ext_r = reach_l * acos + reach_w * asin

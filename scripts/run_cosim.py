@@ -54,6 +54,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gui", action="store_true", help="watch in sumo-gui (traci; sequential)")
     p.add_argument("--video", default=None, help="write the first episode as a GIF or MP4")
     p.add_argument("--scenario", default=None, choices=["stress"], help="run a scripted scenario instead")
+    p.add_argument("--stress-speed", default=None, help="stress test: cruise speeds [m/s], comma-separated")
+    p.add_argument("--stress-gap", default=None, help="stress test: gaps to the leader [m], comma-separated")
+    p.add_argument("--stress-decel", default=None, help="stress test: leader decelerations [m/s2]")
+    p.add_argument("--stress-follower", default=None, choices=["sumo", "replay"],
+                   help="stress test: the car behind reacts (sumo, default) or keeps its speed (replay)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 

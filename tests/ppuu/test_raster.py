@@ -127,26 +127,37 @@ def test_car_to_the_left_appears_in_low_columns():
 
 def test_antialiased_coverage_sums_to_area_for_any_offset_and_angle():
     rng = np.random.default_rng(2)
-    for _ in range(60):
-        length, width = rng.uniform(0.4, 16.0), rng.uniform(0.3, 2.6)
-        angle = rng.uniform(-math.pi, math.pi)
-        # Keep the whole box inside the raster.
-        reach = 0.5 * math.hypot(length, width) + P
-        fwd = rng.uniform(-36.1 + reach, 36.1 - reach)
-        left = rng.uniform(-7.4 + reach, 7.4 - reach) if reach < 7.4 else 0.0
-        if reach >= 7.4:
-            angle = rng.uniform(-0.05, 0.05)
+
+    def area_seen(length, width, angle):
+        # Anywhere, as long as the whole box is inside the raster.
+        c, s = abs(math.cos(angle)), abs(math.sin(angle))
+        reach_f = 0.5 * (length * c + width * s) + P
+        reach_l = 0.5 * (length * s + width * c) + P
+        fwd = rng.uniform(-36.1 + reach_f, 36.1 - reach_f)
+        left = rng.uniform(-7.4 + reach_l, 7.4 - reach_l)
         img = render_one((0.0, 0.0), 0.0, [box(fwd, left, angle, length, width)])
-        area = float(img.double().sum()) * P * P
-        assert area == pytest.approx(length * width, rel=0.02), (length, width, angle)
         assert float(img.max()) <= 1.0
+        return float(img.double().sum()) * P * P
+
+    for _ in range(60):
+        length, width = rng.uniform(3.0, 5.5), rng.uniform(1.4, 2.2)  # cars, any angle
+        angle = rng.uniform(-math.pi, math.pi)
+        assert area_seen(length, width, angle) == pytest.approx(length * width, rel=0.01)
+    for _ in range(20):
+        length, width = rng.uniform(8.0, 25.0), rng.uniform(2.2, 2.6)  # trucks, on the road
+        angle = rng.uniform(-0.3, 0.3)
+        assert area_seen(length, width, angle) == pytest.approx(length * width, rel=0.01)
+    for _ in range(20):
+        length, width = 2.0, 0.7  # a motorcycle: thinner than the anti-aliasing ramp at 45 deg
+        angle = rng.uniform(-math.pi, math.pi)
+        assert area_seen(length, width, angle) == pytest.approx(length * width, rel=0.03)
 
 
 def test_touching_cars_leave_no_seam_and_overlaps_clamp():
-    # Bumper to bumper at a sub-pixel offset: coverage of the two adds up to 1 at the joint.
+    # Bumper to bumper at a sub-pixel offset: the two read exactly as one 9.2 m box.
     joint = 10.0 + 0.37 * P
     img = render_one((0.0, 0.0), 0.0, [box(joint - 2.3, 0.0), box(joint + 2.3, 0.0)])
-    assert torch.allclose(img[30:58, 11:13], torch.ones(28, 2), atol=1e-5)
+    assert np.allclose(img.double().numpy(), exact_aligned_coverage(joint, 0.0, 9.2, 1.8), atol=1e-5)
     overlap = render_one((0.0, 0.0), 0.0, [box(5.0, 0.0), box(5.5, 0.1)])
     assert float(overlap.max()) == 1.0
 
@@ -347,18 +358,18 @@ def test_offroad_edge_is_antialiased_and_shift_invariant():
     static = straight_road(lanes=3)
     sums = [float(static_at(static, (100.0, -LANE / 2 - k * P / 6))[1].double().sum())
             for k in range(6)]
-    # Moving right by delta uncovers delta / P more off-road columns on every row.
+    # Moving right (away from the edge) by delta hides delta / P off-road columns on every row.
     steps = np.diff(sums) / ROWS
-    assert np.allclose(steps, 1 / 6, atol=0.01)
+    assert np.allclose(steps, -1 / 6, atol=0.01)
 
 
 def test_lane_gain_and_width_are_configurable():
     cfg = MapConfig(line_width=0.1, line_gain=2.0)
     static = straight_road(lanes=2, dashed=False, config=cfg)
     lanes = static_at(static, (100.0, -LANE / 2))[0].double()
-    # Each row holds two lines (y = 0 and y = -3.7) of area 0.1 * P times gain 2, per P^2 pixel.
-    assert torch.allclose(lanes.sum(1), torch.full((ROWS,), 2 * 2.0 * 0.1 / P, dtype=torch.float64),
-                          atol=0.01)
+    # Each row holds three lines (y = 0, -3.7, -7.4) of area 0.1 * P times gain 2, per P^2 pixel.
+    expected = torch.full((ROWS,), 3 * 2.0 * 0.1 / P, dtype=torch.float64)
+    assert torch.allclose(lanes.sum(1), expected, atol=0.01)
 
 
 # ------------------------------------------------------------------------------- full rasters

@@ -1,0 +1,161 @@
+"""Scripted scenarios; first of all the paper's stress test.
+
+Stress test (paper, "Stress-testing"): the ego cruises in its lane between two cars, and the car in front
+brakes suddenly.  It is built directly in SUMO from a synthetic log: the leader's braking is scripted and
+replayed, the follower is SUMO-driven (Krauss: it sees and reacts to the ego) or, optionally, replayed at
+constant speed (it then rams an ego that stops), and the ego follows its log for the 2 s context, then
+the controller drives.  The neighbouring lanes are free, so braking and swerving are both open.
+Pass = no collision and no off-road for `duration` seconds after the start.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from cosim.episode import Episode, EpisodeConfig
+from cosim.ngsim import VehicleTrack
+from cosim.results import EpisodeKey, append_result
+from cosim.traffic.log import LogIndex
+from ppuu.observation import CONTEXT
+
+LANE_WIDTH = 3.7
+EGO_ID, LEADER_ID, FOLLOWER_ID = 1, 2, 3
+CAR_LENGTH, CAR_WIDTH = 4.6, 1.8
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """One setting of the stress test."""
+
+    speed: float = 25.0
+    """Cruise speed of all three cars [m/s] (90 km/h)."""
+    gap_front: float = 15.0
+    """Bumper-to-bumper gap from the ego to the leader at the start [m]."""
+    gap_back: float = 15.0
+    """Gap from the follower to the ego [m]."""
+    decel: float = 8.0
+    """The leader's braking [m/s^2] (8 is an emergency stop)."""
+    brake_at: float = 3.0
+    """When the leader brakes [s after the start]; the controller takes over at 2 s."""
+    final_speed: float = 0.0
+    """The leader brakes down to this speed [m/s] and holds it."""
+    lane: int = 3
+    """NGSIM lane of the three cars (1 leftmost .. 6)."""
+    start_x: float = 80.0
+    """x of the ego's front at the start [m]."""
+    duration: float = 12.0
+    """Length of the scenario [s]; surviving it is a pass."""
+    follower: str = "sumo"
+    """'sumo' (reacts to the ego) or 'replay' (keeps its speed whatever happens)."""
+
+    @property
+    def name(self) -> str:
+        return (f"stress-v{self.speed:g}-gf{self.gap_front:g}-gb{self.gap_back:g}-d{self.decel:g}"
+                f"-{self.follower}")
+
+
+def _track(vid: int, front_x: np.ndarray, y: float, speed: np.ndarray, lane: int) -> VehicleTrack:
+    n = len(front_x)
+    front = np.column_stack([front_x, np.full(n, y)])
+    heading = np.tile([1.0, 0.0], (n, 1))
+    frames = np.arange(1, n + 1, dtype=np.int64)
+    return VehicleTrack(
+        vehicle_id=vid, segment=0, frames=frames, time=frames * 0.1, front=front,
+        rear=front - CAR_LENGTH * heading, heading=heading, speed=speed, logged_speed=speed,
+        length=CAR_LENGTH, width=CAR_WIDTH, v_class=2, lane=np.full(n, lane, dtype=np.int64),
+    )
+
+
+def stress_log(cfg: StressConfig) -> LogIndex:
+    """The synthetic log: leader braking on schedule, ego and follower cruising."""
+    n = int(round(cfg.duration / 0.1)) + CONTEXT + 5
+    t = np.arange(n) * 0.1
+    y = -(cfg.lane - 0.5) * LANE_WIDTH
+    # Leader: constant speed, then constant deceleration down to final_speed.
+    dv = np.clip((t - cfg.brake_at) * cfg.decel, 0.0, cfg.speed - cfg.final_speed)
+    v_lead = cfg.speed - dv
+    x_lead0 = cfg.start_x + cfg.gap_front + CAR_LENGTH
+    x_lead = x_lead0 + np.concatenate([[0.0], np.cumsum(v_lead[:-1] * 0.1)])
+    v_const = np.full(n, cfg.speed)
+    x_ego = cfg.start_x + t * cfg.speed
+    x_follow = cfg.start_x - cfg.gap_back - CAR_LENGTH + t * cfg.speed
+    return LogIndex([
+        _track(EGO_ID, x_ego, y, v_const, cfg.lane),
+        _track(LEADER_ID, x_lead, y, v_lead, cfg.lane),
+        _track(FOLLOWER_ID, x_follow, y, v_const, cfg.lane),
+    ])
+
+
+def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str = "", seed: int = 0,
+               controller_options: dict | None = None, record_frames: bool = False):
+    """Run one stress setting -> (passed, EpisodeResult, Episode)."""
+    from cosim.controller_factory import build_controller
+
+    log = stress_log(cfg)
+    world.add_log(cfg.name, log)
+    if controller_name in ("dfm-km-mpc",) and predictor == "oracle" and cfg.follower != "replay":
+        raise ValueError("the oracle predictor needs replayed traffic (use follower='replay')")
+    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor)
+    controller = build_controller(key, world, controller_options or {})
+    steps = int(round(cfg.duration / 0.1)) - CONTEXT
+    ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
+    assignment = {LEADER_ID: "replay", FOLLOWER_ID: cfg.follower}
+    episode = Episode(world, key, controller, ep_cfg, assignment=assignment)
+    result = episode.run()
+    passed = result.outcome in ("timeout", "success")
+    return passed, result, episode
+
+
+def sweep(values: dict[str, list]) -> list[StressConfig]:
+    """Every combination of the given StressConfig field values."""
+    names = list(values)
+    return [StressConfig(**dict(zip(names, combo, strict=True)))
+            for combo in itertools.product(*(values[k] for k in names))]
+
+
+def _floats(text: str | None, default: float) -> list[float]:
+    return [float(v) for v in text.split(",")] if text else [default]
+
+
+def main_stress(args) -> int:
+    """`run_cosim.py --scenario stress`: run the sweep, print pass/fail per setting."""
+    from cosim.world import get_world
+
+    world = get_world(args.data)
+    base = StressConfig()
+    settings = sweep({
+        "speed": _floats(getattr(args, "stress_speed", None), base.speed),
+        "gap_front": _floats(getattr(args, "stress_gap", None), base.gap_front),
+        "decel": _floats(getattr(args, "stress_decel", None), base.decel),
+        "follower": [getattr(args, "stress_follower", None) or base.follower],
+    })
+    predictor = args.predictor if args.controller == "dfm-km-mpc" else ""
+    print(f"stress test: controller {args.controller}{' (' + predictor + ')' if predictor else ''}, "
+          f"{len(settings)} setting(s)")
+    n_pass = 0
+    for i, cfg in enumerate(settings):
+        passed, r, ep = run_stress(world, args.controller, cfg, predictor=predictor, seed=args.seed,
+                                   record_frames=bool(args.video) and i == 0)
+        n_pass += passed
+        what = "PASS" if passed else "FAIL"
+        detail = f"{r.outcome}" + (f" ({r.collision} with {r.collision_with})" if r.collision else "")
+        print(f"  {what}  speed {cfg.speed:4.1f} m/s  gap {cfg.gap_front:4.1f} m  decel {cfg.decel:3.1f} m/s2"
+              f"  follower {cfg.follower:<6}  {detail:<28} {r.ms_per_step:6.1f} ms/step"
+              + (f"  error: {r.error}" if r.error else ""), flush=True)
+        if args.out:
+            append_result(args.out, r)
+            with open(str(args.out) + ".stress.jsonl", "a") as fh:
+                fh.write(json.dumps({"passed": passed, **asdict(cfg), "result": asdict(r)}) + "\n")
+        if args.video and i == 0:
+            from cosim.video import write_episode_video
+
+            write_episode_video(ep.trace, world, args.video, title=cfg.name)
+    print(f"passed {n_pass}/{len(settings)}")
+    return 0
+
+
+

@@ -44,9 +44,13 @@ def run_task(task: Task) -> EpisodeResult:
     from cosim.controller_factory import build_controller
     from cosim.world import get_world
 
-    world = get_world(task.data_dir)
-    controller = build_controller(task.key, world, dict(task.controller_options))
-    return Episode(world, task.key, controller, task.config).run()
+    try:
+        world = get_world(task.data_dir)
+        controller = build_controller(task.key, world, dict(task.controller_options))
+        episode = Episode(world, task.key, controller, task.config)
+    except Exception as exc:  # a bad key or missing data: a record, not a dead batch
+        return EpisodeResult.failed(task.key, f"{type(exc).__name__}: {exc}")
+    return episode.run()
 
 
 def run_batch(

@@ -101,13 +101,15 @@ class VehicleMix:
     """Motorcycle desired time headway [s]."""
     lat_speed_max: float = 3.7 / 3.0
     """Largest lateral speed of a lane change [m/s] (SUMO maxSpeedLat): a lane width in 3 s."""
-    lc_lat_speed_standing: float = 0.0
-    """Lateral speed [m/s] of a lane change at standstill (SUMO lcMaxSpeedLatStanding)."""
-    lc_lat_speed_factor: float = 0.3
-    """Lateral speed of a lane change per unit of forward speed (lcMaxSpeedLatFactor).  With no
-    standing term LC2013 only starts a lane change it can finish before stopping, so the heading
-    of a lane change stays below atan(0.3) = 17 degrees; without these bounds SUMO moves a car that
-    crawls in a jam sideways at 3.7 m / lanechange.duration, a crab walk no car can do."""
+    lat_speed_factor: float = 0.2
+    """Lateral speed of a lane change per unit of forward speed.  The recorder sets each vehicle's
+    maxSpeedLat to clip(factor * speed, lat_speed_min, lat_speed_max) as it drives, so a lane change
+    heads at most atan(0.2) = 11 degrees off the lane.  Without it LC2013 moves a car that crawls in
+    a jam sideways at 3.7 m / lanechange.duration, a crab walk no car can do (SUMO's own
+    lcMaxSpeedLatFactor does not bound LC2013's ordinary lane changes)."""
+    lat_speed_min: float = 0.3
+    """Lateral speed [m/s] of a lane change at standstill (> 0, so that a car stopped halfway
+    through a lane change still finishes it, creeping)."""
     types_per_class: tuple[int, int, int] = (24, 6, 2)
     """Number of vTypes (sampled sizes) for cars, trucks, motorcycles; SUMO draws a type per vehicle."""
 
@@ -215,9 +217,7 @@ def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
     n_car, n_truck, n_moto = mix.types_per_class
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
              f"<!-- I-80 demand of slot {spec.name}, seed {seed} (cosim/record.py) -->", "<routes>"]
-    lc = (f'maxSpeedLat="{mix.lat_speed_max:.4f}" '
-          f'lcMaxSpeedLatStanding="{mix.lc_lat_speed_standing:g}" '
-          f'lcMaxSpeedLatFactor="{mix.lc_lat_speed_factor:g}"')
+    lc = f'maxSpeedLat="{mix.lat_speed_max:.4f}"'
     lines.append('    <vTypeDistribution id="mix">')
     car_l = _clipped_normal(rng, *mix.car_length, n_car)
     car_w = _clipped_normal(rng, *mix.car_width, n_car)
@@ -321,6 +321,39 @@ class _Columns:
         return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in self.blocks.items()}
 
 
+class _LateralSpeedLimiter:
+    """Keeps every vehicle's maxSpeedLat at clip(factor * speed, min, max) (see VehicleMix).
+
+    Values are quantised to 0.02 m/s and only sent to SUMO when they change, so a step costs a few
+    calls, not one per vehicle.
+    """
+
+    QUANTUM = 0.02  # [m/s]
+
+    def __init__(self, mix: VehicleMix) -> None:
+        self.factor = mix.lat_speed_factor
+        self.lo = max(mix.lat_speed_min, self.QUANTUM)
+        self.hi = mix.lat_speed_max
+        self.current: dict[str, int] = {}
+
+    def update(self, veh, ids, speed: np.ndarray, arrived) -> None:
+        for vid in arrived:
+            self.current.pop(vid, None)
+        if len(ids) == 0:
+            return
+        want = np.clip(self.factor * speed, self.lo, self.hi)
+        bins = np.rint(want / self.QUANTUM).astype(np.int64)
+        for vid, b in zip(ids, bins.tolist(), strict=True):
+            if self.current.get(vid) != b:
+                veh.setMaxSpeedLat(vid, min(self.hi, b * self.QUANTUM))
+                self.current[vid] = b
+
+
+def _as_written(front: np.ndarray) -> np.ndarray:
+    """World positions (n, 2) [m] rounded as the NGSIM file stores them (0.001 ft)."""
+    return np.column_stack([np.round(front[:, 0] / FT, 3) * FT, -np.round(-front[:, 1] / FT, 3) * FT])
+
+
 def _neighbours(vid: np.ndarray, lane: np.ndarray, front: np.ndarray, speed: np.ndarray):
     """Preceding / following ids (0 if none) in the same NGSIM lane, front-to-front spacing to the
     preceding vehicle [m] (0 if none) and time headway [s] (NO_HEADWAY_S if none or standing)."""
@@ -398,6 +431,7 @@ def record(
             veh = sim.vehicle
             options = session.command()[1:]
             version = sim.getVersion()[1]
+            limiter = _LateralSpeedLimiter(spec.mix)
             for step in range(warmup_steps + n_frames):
                 if schedule and step % _BOTTLENECK_EVERY == 0:
                     sim.edge.setMaxSpeed(_BOTTLENECK_EDGE, bottleneck_speed(spec, step * STEP_LENGTH))
@@ -406,13 +440,15 @@ def record(
                 sumo_collisions += sim.simulation.getCollidingVehiclesNumber()
                 if bar is not None:
                     bar.update(1)
+                ids = veh.getIDList()
+                speed_all = np.array([veh.getSpeed(v) for v in ids])
+                limiter.update(veh, ids, speed_all, sim.simulation.getArrivedIDList())
                 frame = step - warmup_steps + 1  # NGSIM frames count from 1
                 if frame < 1:
                     continue
                 max_pending = max(max_pending, len(sim.simulation.getPendingVehicles()))
                 if tick is not None:
                     tick(frame, n_frames)
-                ids = veh.getIDList()
                 if not ids:
                     continue
                 pos = np.array([veh.getPosition(v) for v in ids], dtype=np.float64)
@@ -435,11 +471,14 @@ def record(
                             _VCLASS_CODE.get(sim.vehicletype.getVehicleClass(veh.getTypeID(s)), 2),
                             veh.getLength(s), veh.getWidth(s),
                         )
-                speed = np.array([veh.getSpeed(s) for s in sids])
+                speed = speed_all[keep]
                 accel = np.array([veh.getAcceleration(s) for s in sids])
                 info = np.array([static[s] for s in sids])
                 if noise is not None:
                     front = front + _noise_step(noise, noise_rng, vid, noise_state)
+                # Lane, leader and spacing from the positions as the file will hold them (3
+                # decimals of a foot), so that a reader recomputing them gets the same answer.
+                front = _as_written(front)
                 lane, _, on_road = roadmap.locate(front)
                 for j in np.flatnonzero(~on_road):  # noise can push a front bumper off the paint
                     lane[j] = roadmap.sumo_lane_to_ngsim(veh.getLaneID(sids[j]))
@@ -466,8 +505,8 @@ def record(
     rows["frame_id"] = c["frame_id"]
     rows["total_frames"] = n_per[inverse]
     rows["global_time"] = spec.start_epoch_ms() + (c["frame_id"] - 1) * int(round(STEP_LENGTH * 1000))
-    rows["local_x"] = -c["y"] / FT
-    rows["local_y"] = c["x"] / FT
+    rows["local_x"] = np.round(-c["y"] / FT, 3) + 0.0  # + 0.0 turns -0.0 into 0.0
+    rows["local_y"] = np.round(c["x"] / FT, 3) + 0.0
     rows["global_x"] = GLOBAL_ORIGIN_FT[0] + rows["local_x"]
     rows["global_y"] = GLOBAL_ORIGIN_FT[1] + rows["local_y"]
     rows["v_length"] = c["length"] / FT

@@ -113,15 +113,33 @@ class EpisodeResult:
         names = {f.name for f in fields(EpisodeResult)}
         return EpisodeResult(**{k: v for k, v in d.items() if k in names})
 
+    @staticmethod
+    def failed(key: EpisodeKey, error: str) -> EpisodeResult:
+        """The record of an episode that could not even start (bad key, missing data, ...)."""
+        return EpisodeResult(
+            slot=key.slot, vehicle_id=int(key.vehicle_id), controller=key.controller, traffic=key.traffic,
+            seed=int(key.seed), start_frame=int(key.start_frame or 0), checkpoint=key.checkpoint,
+            predictor=key.predictor, code_version=code_version(), outcome="error", success=False,
+            collision="", collision_with="", off_road=False, steps=0, time_s=0.0, distance_m=0.0,
+            mean_speed=0.0, cost_proximity=0.0, cost_lane=0.0, cost_offroad=0.0, ms_per_step=0.0,
+            ms_controller=0.0, sumo_collisions=0, final_x=0.0, error=error,
+        )
+
     def key_id(self) -> str:
         return EpisodeKey(self.slot, self.vehicle_id, self.controller, self.traffic, self.seed,
                           self.start_frame, self.checkpoint, self.predictor).id()
 
 
 def append_result(path: str | Path, result: EpisodeResult) -> None:
-    """Append one record and flush it to disk."""
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(result.to_json() + "\n")
+    """Append one record and flush it to disk (after a torn last line from a kill, on a new line)."""
+    p = Path(path)
+    torn = False
+    if p.exists() and p.stat().st_size:
+        with open(p, "rb") as fh:
+            fh.seek(-1, os.SEEK_END)
+            torn = fh.read(1) != b"\n"
+    with open(p, "a", encoding="utf-8") as fh:
+        fh.write(("\n" if torn else "") + result.to_json() + "\n")
         fh.flush()
         os.fsync(fh.fileno())
 

@@ -48,6 +48,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from ppuu import kinematics
@@ -60,10 +61,6 @@ from ppuu.costs import (
     km_cost,
 )
 from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES
-
-_FAR = 1.0e4
-"""Offset [m] given to padding pixels: far outside any mask, so they contribute exactly zero."""
-
 
 @dataclass(frozen=True)
 class DfmKmMpcConfig:
@@ -135,21 +132,24 @@ class SparseKmObjective:
     """C^km of a plan as a function of its z-scored actions, at the frames' non-zero pixels only.
 
     Built once per planning step from ego_states (B, 5), ref_states (B, T, 5), frames
-    (B, T, 3|4, rows, cols) in [0, 1] and lengths, widths (B,) [m]; then `grad(z)` returns dJ/dz
-    (B, 2, T) and `terms(z)` the raw terms and the total, for z (B, 2, T) (channel-major: the
-    cumulative sums of the closed-form KM become matmuls along the last axis).  Equal to
-    kinematics.rollout followed by costs.km_cost (tested in float64).
+    (B, T, 3|4, rows, cols) in [0, 1] and lengths, widths (B,) [m] (CPU tensors; the computation
+    runs in ego_states' dtype); then `grad(z)` returns dJ/dz and `terms(z)` the raw terms and the
+    total, for z-scored plans z (B, 2, T) (channel-major, so that the cumulative sums of the
+    closed-form KM are matmuls along the last axis).  Equal to kinematics.rollout followed by
+    costs.km_cost (tested in float64).
 
     Per step s = (ego, t) the pixels are "entries" e of a padded list of length P: one per non-zero
     lane/off-road pixel (mask M^side) and one per non-zero vehicle pixel (mask M^car, whose lateral
     factor is capped at 1).  With the scaled pose matrix W_s (2, 3) = [[kx c, kx s, kx e1],
-    [-ky s, ky c, ky e2]] and [f, l, -1] the entry's offsets from the reference centre,
+    [-ky s, ky c, ky e2]] and [f, l, -1] the entry's offsets [m] from the reference centre,
 
         b = W_s [f, l, -1]^T = (kx B_1, ky B_2),   r = (d_x kx - |b_1|, d_y ky - |b_2|)^+,
-        m = r_x min(r_y, cap),   cost = sum_e w_e m^alpha / I_x(s)
+        m = r_x min(r_y, cap),   cost_s = sum_e w_e m^alpha / I_x(s)
 
-    (kx = 1/(d_x - l/2), ky = 1/(d_y - w/2), cap = 1 for vehicle entries, inf otherwise), so
-    dcost/dW_s = -(1/I_x) sum_e sign(b) (dcost/dr) [f, l, -1] is one more batched matmul.
+    (kx = 1/(d_x - l/2), ky = 1/(d_y - w/2), cap = 1 for vehicle entries and inf otherwise, w_e the
+    entry's weighted channel values), so dcost_s/dW_s = -(1/I_x) sum_e sign(b) dcost/dr [f, l, -1]
+    is a second batched matmul.  The pixel-sized work runs in torch on buffers allocated once; the
+    per-step chain (T x a few numbers per ego) runs in NumPy, whose per-call overhead is ~3x lower.
     """
 
     def __init__(
@@ -164,67 +164,77 @@ class SparseKmObjective:
         action_std: torch.Tensor,
         dt: float,
     ):
-        dtype, dev = ego_states.dtype, ego_states.device
+        tdtype = ego_states.dtype
+        dtype = np.float64 if tdtype == torch.float64 else np.float32
         B, T = ref_states.shape[:2]
-        self.cfg = cost
-        self.B, self.T, self.dt = B, T, dt
+        self.cfg, self.B, self.T, self.dt = cost, B, T, dt
+        self.tdtype, self.dtype = tdtype, dtype
         self.alpha = float(cost.alpha)
-        self.mean = action_mean.to(dtype).reshape(1, 2, 1)
-        self.std = action_std.to(dtype).reshape(1, 2, 1)
-        lengths = lengths.to(dtype).reshape(B)
-        widths = widths.to(dtype).reshape(B)
-        self.half_l = (lengths / 2)[:, None]  # (B, 1)
-        self.len_b = lengths[:, None]
+
+        def arr(t):
+            return t.detach().to(torch.float64).cpu().numpy().astype(dtype)
+
+        ego = arr(ego_states)
+        lengths_np, widths_np = arr(lengths).reshape(B), arr(widths).reshape(B)
+        std = arr(action_std).reshape(1, 2, 1)
+        self.std = std
+        self.std_dt = std * dt
+        self.mean_dt = arr(action_mean).reshape(1, 2, 1) * dt
+        self.half_l = (lengths_np / 2)[:, None]  # (B, 1)
+        self.len_b = lengths_np[:, None]
         # Positions are kept relative to the ego's start (float32 precision at x ~ 500 m).
-        p0 = ego_states[:, 0:2]
-        theta0 = torch.atan2(ego_states[:, 3], ego_states[:, 2])
-        self.base = torch.stack([ego_states[:, 4], theta0], dim=1)[:, :, None]  # (B, 2, 1)
-        ref = ref_states.detach().to(dtype)
-        ur = ref[..., 2:4] / ref[..., 2:4].norm(dim=-1, keepdim=True)
-        self.theta_r = torch.atan2(ur[..., 1], ur[..., 0])  # (B, T)
-        cr = ref[..., 0:2] + lengths[:, None, None] / 2 * ur - p0[:, None, :]
-        self.cr = cr.transpose(1, 2).contiguous()  # (B, 2, T) reference centres
-        # Phase shifts turning one cos into (cos, sin): cos(th - pi/2) = sin(th).
-        self.shift = torch.tensor([0.0, math.pi / 2], dtype=dtype, device=dev).reshape(1, 2, 1)
-        # g @ tri_inc = reverse inclusive cumsum of g, g @ tri_strict = reverse exclusive cumsum.
-        ones = torch.ones(T, T, dtype=dtype, device=dev)
-        self.tri_inc = torch.tril(ones)
-        self.tri_strict = torch.tril(ones, diagonal=-1)
-        eye = torch.eye(T, dtype=dtype, device=dev)
-        diff = eye[1:] - eye[:-1]
+        theta0 = np.arctan2(ego[:, 3], ego[:, 2])
+        self.base = np.stack([ego[:, 4], theta0], axis=1)[:, :, None]  # (B, 2, 1): v0, theta0
+        ref = ref_states.detach().to(torch.float64).cpu().numpy()
+        ur = ref[..., 2:4] / np.linalg.norm(ref[..., 2:4], axis=-1, keepdims=True)
+        self.theta_r = np.arctan2(ur[..., 1], ur[..., 0]).astype(dtype)  # (B, T)
+        cr = ref[..., 0:2] + lengths_np[:, None, None] / 2 * ur - ego[:, None, 0:2]
+        self.cr = np.ascontiguousarray(cr.transpose(0, 2, 1)).astype(dtype)  # (B, 2, T)
+        # x @ tri_up = cumsum along the last axis; g @ tri_inc = reverse inclusive cumsum,
+        # g @ tri_strict = reverse exclusive cumsum.
+        ones = np.ones((T, T), dtype=dtype)
+        self.tri_up_dt = np.triu(ones) * dtype(dt)
+        self.tri_inc = np.tril(ones)
+        self.tri_strict = np.tril(ones, -1)
+        diff = np.eye(T, dtype=dtype)[1:] - np.eye(T, dtype=dtype)[:-1]
         self.jerk_mat = (2.0 * cost.jerk_weight / T) * (diff.T @ diff)  # d(w_j C_jerk)/dz = z @ this
-        dest = torch.zeros(2, T, dtype=dtype, device=dev)
+        dest = np.zeros((2, T), dtype=dtype)
         dest[0, :] = -cost.destination_weight  # d(-w_d x_{T-1})/dx_k, reverse-cumsummed
         dest[0, 0] += cost.destination_weight  # d(+w_d x_0)/dx_0
         self.dest_grad = dest
-        self.dt_row = torch.full((B, T), dt, dtype=dtype, device=dev)
         # Lateral mask constants per ego (d_y does not depend on the speed).
-        dy = widths / 2 + cost.lane_width
-        ky = 1.0 / (dy - widths / 2)
-        self.ky_t = ky[:, None].expand(B, T)
-        self.dyky_t = (dy * ky)[:, None].expand(B, T)
-        self._extract(frames, dtype, dev)
+        dy = widths_np / 2 + cost.lane_width
+        ky = 1.0 / (dy - widths_np / 2)
+        self.ky, self.neg_ky = ky[:, None], -ky[:, None]
+        # Pose matrices and d k, shared with torch (the pixel-sized work) without copies.
+        self.w_np = np.zeros((B, T, 2, 3), dtype=dtype)
+        self.dk_np = np.zeros((B, T, 2, 1), dtype=dtype)
+        self.dk_np[:, :, 1, 0] = (dy * ky)[:, None]
+        self.h_np = np.zeros((B, T, 2, 3), dtype=dtype)
+        self.w_t = torch.from_numpy(self.w_np).view(B * T, 2, 3)
+        self.dk_t = torch.from_numpy(self.dk_np).view(B * T, 2, 1)
+        self.h_t = torch.from_numpy(self.h_np).view(B * T, 2, 3)
+        self._extract(frames)
         a = self.alpha
-        disc = discount_weights(T, cost.gamma, dtype=dtype, device=dev)  # (T,)
+        disc = discount_weights(T, cost.gamma, dtype=torch.float64).numpy()  # (T,)
         if cost.normalise:
-            iy_side = 2 * dy.pow(a + 1) / ((a + 1) * (dy - widths / 2).pow(a))
-            iy_car = 2 * (widths / 2 + (dy - widths / 2) / (a + 1))
-            group = torch.stack([iy_car, iy_side, iy_side], dim=1) / cost.raster.pixel**2  # (B, 3)
+            iy_side = 2 * dy ** (a + 1) / ((a + 1) * (dy - widths_np / 2) ** a)
+            iy_car = 2 * (widths_np / 2 + (dy - widths_np / 2) / (a + 1))
+            group = np.stack([iy_car, iy_side, iy_side], axis=1) / cost.raster.pixel**2  # (B, 3)
         else:
-            group = torch.ones(B, 3, dtype=dtype, device=dev)
+            group = np.ones((B, 3))
         # term_scale (S, 3, 1): k gamma^(t+1) / T / (I_y / pixel^2); the speed-dependent 1/I_x is
         # applied per step after the pixel sums.
-        self.term_scale = (cost.mask_scale * disc[None, :, None] / group[:, None, :]).reshape(B * T, 3, 1)
-        w = torch.tensor(
-            [cost.proximity_weight, cost.lane_weight, cost.offroad_weight], dtype=dtype, device=dev
-        ).reshape(1, 3, 1)
-        self.grad_weight = a * (self.values * (self.term_scale * w)).sum(1)  # (S, P)
+        term_scale = cost.mask_scale * disc[None, :, None] / group[:, None, :]
+        self.term_scale = torch.from_numpy(term_scale.reshape(B * T, 3, 1).astype(dtype))
+        w = torch.tensor([cost.proximity_weight, cost.lane_weight, cost.offroad_weight], dtype=tdtype)
+        self.grad_weight = a * (self.values * (self.term_scale * w.reshape(1, 3, 1))).sum(1)  # (S, P)
 
-    def _extract(self, frames, dtype, dev):
+    def _extract(self, frames):
         """Non-zero pixels of each frame into padded per-step entry lists (S, ., P)."""
-        spec = self.cfg.raster
+        spec, tdtype = self.cfg.raster, self.tdtype
         S, RC = self.B * self.T, spec.rows * spec.cols
-        img = frames[:, :, :3].to(dtype).reshape(S, 3, RC).clamp_min(0.0)
+        img = frames[:, :, :3].to(tdtype).reshape(S, 3, RC).clamp_min(0.0)
         lanes, veh, off = img[:, CH_LANES], img[:, CH_VEHICLES], img[:, CH_OFFROAD]
         # Entries 0..RC-1: lane/off-road pixels, RC..2RC-1: vehicle pixels, 2RC: a zero dummy.
         occ = torch.cat([(lanes + off) > 0, veh > 0], dim=1)  # (S, 2RC)
@@ -232,149 +242,168 @@ class SparseKmObjective:
         P = max(int(counts.max()), 1)
         rank = torch.cumsum(occ, 1) - 1
         rank = torch.where(occ, rank, P)  # unoccupied entries go to a column that is dropped
-        entry = torch.full((S, P + 1), 2 * RC, dtype=torch.long, device=dev)
-        entry.scatter_(1, rank, torch.arange(2 * RC, device=dev).expand(S, 2 * RC))
+        entry = torch.full((S, P + 1), 2 * RC, dtype=torch.long)
+        entry.scatter_(1, rank, torch.arange(2 * RC).expand(S, 2 * RC))
         entry = entry[:, :P].contiguous()  # (S, P) entry ids; 2RC pads
-        fwd, left = spec.pixel_offsets(dtype=dtype, device=dev)
+        fwd, left = spec.pixel_offsets(dtype=tdtype)
         coords = torch.stack(
             [
                 fwd[:, None].expand(spec.rows, spec.cols).reshape(RC),
                 left[None, :].expand(spec.rows, spec.cols).reshape(RC),
-                torch.full((RC,), -1.0, dtype=dtype, device=dev),
+                torch.full((RC,), -1.0, dtype=tdtype),
             ]
         )
-        coords = torch.cat([coords, coords, torch.tensor([[0.0], [0.0], [-1.0]], dtype=dtype)], dim=1)
+        coords = torch.cat([coords, coords, torch.tensor([[0.0], [0.0], [-1.0]], dtype=tdtype)], dim=1)
         self.xy_t = coords.index_select(1, entry.reshape(-1)).reshape(3, S, P).transpose(0, 1).contiguous()
-        table = torch.zeros(S, 3, 2 * RC + 1, dtype=dtype, device=dev)  # (prox, lane, offroad)
+        table = torch.zeros(S, 3, 2 * RC + 1, dtype=tdtype)  # (proximity, lane, offroad) values
         table[:, 1, :RC] = lanes
         table[:, 2, :RC] = off
         table[:, 0, RC : 2 * RC] = veh
         values = torch.gather(table, 2, entry[:, None, :].expand(S, 3, P))
-        self.values = values.pow(self.cfg.image_power)  # (S, 3, P)
-        cap = torch.full((2 * RC + 1,), math.inf, dtype=dtype, device=dev)
+        self.values = values.pow_(self.cfg.image_power)  # (S, 3, P)
+        cap = torch.full((2 * RC + 1,), math.inf, dtype=tdtype)
         cap[RC : 2 * RC] = 1.0
         self.cap = cap[entry]  # (S, P): the flat nose of M^car
         self.pixels = int(counts.sum())
         self.padded = P
-        self._b = torch.empty(S, 2, P, dtype=dtype, device=dev)
+        self._b = torch.empty(S, 2, P, dtype=tdtype)
         self._r = torch.empty_like(self._b)
-        self._gr = torch.empty_like(self._b)
-        self._sign = torch.empty_like(self._b)
-        self._ry = torch.empty(S, P, dtype=dtype, device=dev)
+        self._ry = torch.empty(S, P, dtype=tdtype)
         self._m = torch.empty_like(self._ry)
-        self._qd = torch.empty_like(self._ry)
 
-    # -- forward pieces -------------------------------------------------------------------------
+    # -- the per-step chain (NumPy) -------------------------------------------------------------
 
-    def _kinematics(self, z):
-        """Closed-form KM: positions rel. to the start (B,2,T), headings/speeds before and after."""
-        a = torch.addcmul(self.mean, self.std, z)  # (B, 2, T) physical
-        inc = a * self.dt
-        inc[:, 1].atan_()  # heading increments atan(a1 dt); speed increments a0 dt
-        after = inc.cumsum(-1).add_(self.base)  # (v, theta) after each step
+    def _forward(self, z):
+        """KM rollout and pose matrices for z (B, 2, T); fills w_np, dk_np; returns the cache."""
+        inc = z * self.std_dt + self.mean_dt  # (B, 2, T): a0 dt, a1 dt
+        a1dt = inc[:, 1].copy()
+        np.arctan(a1dt, out=inc[:, 1])  # heading increments atan(a1 dt)
+        after = np.add.accumulate(inc, axis=2) + self.base  # (v, theta) after each step
         before = after - inc
-        trig_b = torch.cos(before[:, 1:2] - self.shift)  # (cos, sin) of the heading before
-        pos = (before[:, 0:1] * trig_b).cumsum(-1).mul_(self.dt)  # (x, y) after each step
-        return a, after, before, trig_b, pos
-
-    def _pose(self, after, pos):
-        """Scaled pose matrices W (S, 2, 3), d_x k_x, and what the backward pass needs."""
-        B, T = self.B, self.T
-        theta = after[:, 1]
-        trig_a = torch.cos(theta[:, None] - self.shift)  # (B, 2, T): cos, sin of the KM heading
-        q = pos - self.cr  # (B, 2, T): KM rear-centre minus reference centre
-        e1 = (q * trig_a).sum(1).add_(self.half_l)
-        e2 = q[:, 1] * trig_a[:, 0] - q[:, 0] * trig_a[:, 1]
-        cs = torch.cos((theta - self.theta_r)[:, None] - self.shift)  # (B, 2, T): c, s
-        c, s = cs[:, 0], cs[:, 1]
-        dx = (after[:, 0].clamp_min(self.cfg.min_speed) + self.len_b).mul_(self.cfg.safe_time)
-        dx = dx.add_(self.cfg.safe_margin)
-        kx = (dx - self.half_l).reciprocal_()
-        kxc, kxs = kx * c, kx * s
-        w = torch.stack(
-            [kxc, kxs, kx * e1, -self.ky_t * s, self.ky_t * c, self.ky_t * e2], dim=-1
-        ).reshape(B * T, 2, 3)
-        dk = torch.stack([dx * kx, self.dyky_t], dim=-1).reshape(B * T, 2, 1)
+        cb, sb = np.cos(before[:, 1]), np.sin(before[:, 1])
+        vel = np.empty_like(before)
+        np.multiply(before[:, 0], cb, out=vel[:, 0])
+        np.multiply(before[:, 0], sb, out=vel[:, 1])
+        pos = vel @ self.tri_up_dt  # (B, 2, T) positions after each step, rel. to the start
+        theta, speed = after[:, 1], after[:, 0]
+        ca, sa = np.cos(theta), np.sin(theta)
+        q = pos - self.cr
+        qu = q[:, 0] * ca + q[:, 1] * sa  # (KM rear-centre - reference centre) . u_s
+        e1 = qu + self.half_l
+        e2 = q[:, 1] * ca - q[:, 0] * sa
+        dphi = theta - self.theta_r
+        c, s = np.cos(dphi), np.sin(dphi)
+        dx = (np.maximum(speed, self.cfg.min_speed) + self.len_b) * self.cfg.safe_time + self.cfg.safe_margin
+        kx = 1.0 / (dx - self.half_l)
+        w = self.w_np
+        np.multiply(kx, c, out=w[:, :, 0, 0])
+        np.multiply(kx, s, out=w[:, :, 0, 1])
+        np.multiply(kx, e1, out=w[:, :, 0, 2])
+        np.multiply(self.neg_ky, s, out=w[:, :, 1, 0])
+        np.multiply(self.ky, c, out=w[:, :, 1, 1])
+        np.multiply(self.ky, e2, out=w[:, :, 1, 2])
+        dxkx = self.dk_np[:, :, 0, 0]
+        np.multiply(dx, kx, out=dxkx)
         if self.cfg.normalise:
             a = self.alpha
-            inv_ix = dx.reciprocal() * (dx * kx).pow(-a) * ((a + 1) / 2)  # 1 / I_x, (B, T)
+            inv_ix = ((a + 1) / 2) / (dx * dxkx**a)  # 1 / I_x
         else:
-            inv_ix = torch.ones_like(dx)
-        return w, dk, kx, inv_ix, trig_a, c, s, e1, e2
+            inv_ix = np.ones_like(dx)
+        return a1dt, before, cb, sb, pos, ca, sa, qu, e2, c, s, kx, inv_ix
 
-    def _masks(self, w, dk):
-        """b = W [f, l, -1] (S, 2, P), r = (d k - |b|)^+ and the capped lateral factor (S, P).
-
-        Written into buffers allocated once per plan: fresh allocations of this size would be
-        page-faulted in on every iteration.
-        """
-        b, r, ry = self._b, self._r, self._ry
-        torch.bmm(w, self.xy_t, out=b)
+    def _pixels_grad(self):
+        """-dcost/dW into h_np (unnormalised), from the pose matrices in w_np, dk_np."""
+        b, r, ry, m = self._b, self._r, self._ry, self._m
+        torch.bmm(self.w_t, self.xy_t, out=b)
         torch.abs(b, out=r)
-        torch.sub(dk, r, out=r).clamp_min_(0.0)
-        torch.minimum(r[:, 1], self.cap, out=ry)
-        return b, r, ry
-
-    # -- public -----------------------------------------------------------------------------------
-
-    def grad(self, z: torch.Tensor) -> torch.Tensor:
-        """dJ/dz (B, 2, T) of the total C^km at z (B, 2, T)."""
-        B, T = self.B, self.T
-        a, after, before, trig_b, pos = self._kinematics(z)
-        w, dk, kx, inv_ix, trig_a, c, s, e1, e2 = self._pose(after, pos)
-        b, r, ry = self._masks(w, dk)
-        rx = r[:, 0]
-        m, qd, gr = self._m, self._qd, self._gr
+        torch.sub(self.dk_t, r, out=r).clamp_min_(0.0)
+        rx, r_y = r[:, 0], r[:, 1]
+        torch.minimum(r_y, self.cap, out=ry)
         torch.mul(rx, ry, out=m)
         if self.alpha != 2.0:
             m.pow_(self.alpha - 1.0)
-        torch.mul(self.grad_weight, m, out=qd)  # alpha w m^(alpha-1)
-        torch.mul(qd, ry, out=gr[:, 0])  # dcost/dr_x
-        qd.mul_(torch.lt(r[:, 1], self.cap, out=m))  # 0 where the nose is flat (r_y capped)
-        torch.mul(qd, rx, out=gr[:, 1])  # dcost/dr_y
+        m.mul_(self.grad_weight)  # alpha w m^(alpha-1) = dcost/dm
         if self.alpha == 1.0:  # m^0 = 1 does not vanish outside the mask: zero the clamped entries
-            gr.mul_(torch.gt(r, 0.0, out=self._sign))
-        gr.mul_(torch.sign(b, out=self._sign))  # = -dcost/db
-        h = torch.bmm(gr, self.xy_t.transpose(1, 2)).reshape(B, T, 6)  # -dcost/dW (unnormalised)
-        h = h * (-inv_ix)[..., None]
-        kx_h, ky_h = h[..., 0:3] * kx[..., None], h[..., 3:6] * self.ky_t[..., None]
-        gc = kx_h[..., 0] + ky_h[..., 1]
-        gs = kx_h[..., 1] - ky_h[..., 0]
-        ge1, ge2 = kx_h[..., 2], ky_h[..., 2]
-        # Chain to the KM state: e1 = q.u + l/2, e2 = q.n, (c, s) = (cos, sin)(theta - theta_r).
-        gth = c * gs - s * gc + ge1 * e2 - ge2 * (e1 - self.half_l)
-        ca, sa = trig_a[:, 0], trig_a[:, 1]
-        gpos = torch.stack([ge1 * ca - ge2 * sa, ge1 * sa + ge2 * ca], dim=1)  # (B, 2, T)
+            m.mul_(torch.gt(rx, 0.0, out=torch.empty_like(m)))
+            m.mul_(torch.gt(r_y, 0.0, out=torch.empty_like(m)))
+        # In place, r becomes dcost/dr: r_y <- dcost/dm 1[r_y < cap] r_x, r_x <- dcost/dm min(r_y, cap).
+        torch.lt(r_y, self.cap, out=r_y)
+        r_y.mul_(m).mul_(rx)
+        torch.mul(m, ry, out=rx)
+        torch.copysign(r, b, out=r)  # = -dcost/db (sign of b; r >= 0)
+        torch.bmm(r, self.xy_t.transpose(1, 2), out=self.h_t)
+
+    def _grad_np(self, z):
+        """dJ/dz (B, 2, T) at z (B, 2, T), NumPy."""
+        a1dt, before, cb, sb, pos, ca, sa, qu, e2, c, s, kx, inv_ix = self._forward(z)
+        self._pixels_grad()
+        h = self.h_np  # (B, T, 2, 3) = -dcost/dW times I_x
+        fx, fy = kx * inv_ix, self.ky * inv_ix
+        hx0, hx1, hx2 = (h[:, :, 0, k] * fx for k in range(3))
+        hy0, hy1, hy2 = (h[:, :, 1, k] * fy for k in range(3))
+        # dcost/d(c, s, e1, e2) = -(entries of W's gradient chained through W = (kx, ky) [...]).
+        gc = -(hx0 + hy1)
+        gs = hy0 - hx1
+        ge1, ge2 = -hx2, -hy2
+        # To the KM state: e1 = q.u + l/2, e2 = q.n, (c, s) = (cos, sin)(theta - theta_r).
+        gth = c * gs - s * gc + ge1 * e2 - ge2 * qu
+        gpos = np.empty_like(pos)
+        np.subtract(ge1 * ca, ge2 * sa, out=gpos[:, 0])
+        np.add(ge1 * sa, ge2 * ca, out=gpos[:, 1])
         # Through the closed-form KM: positions are cumulative sums of v_before (cos, sin)(th_before).
-        gcum = torch.addmm(self.dest_grad.expand(B, 2, T).reshape(B * 2, T), gpos.reshape(B * 2, T),
-                           self.tri_inc).reshape(B, 2, T)
-        gv = (trig_b * gcum).sum(1).mul_(self.dt)
-        gthb = (trig_b[:, 0] * gcum[:, 1] - trig_b[:, 1] * gcum[:, 0]).mul_(before[:, 0]).mul_(self.dt)
-        ginc = (torch.stack([gv, gthb.add_(gth)], dim=1).reshape(B * 2, T) @ self.tri_strict)
-        ginc = ginc.reshape(B, 2, T)
+        gcum = gpos @ self.tri_inc + self.dest_grad
+        gh = np.empty_like(pos)
+        np.multiply(cb * gcum[:, 0] + sb * gcum[:, 1], self.dt, out=gh[:, 0])  # d/d(v increments)
+        np.multiply((cb * gcum[:, 1] - sb * gcum[:, 0]) * before[:, 0], self.dt, out=gh[:, 1])
+        gh[:, 1] += gth
+        ginc = gh @ self.tri_strict
         ginc[:, 1] += gth
-        a1dt = a[:, 1] * self.dt
-        ginc[:, 0] *= self.dt
-        ginc[:, 1] *= self.dt / (1 + a1dt * a1dt)
-        return torch.addmm(
-            (ginc * self.std).reshape(B * 2, T), z.reshape(B * 2, T), self.jerk_mat
-        ).reshape(B, 2, T)
+        ginc[:, 1] /= 1.0 + a1dt * a1dt  # d atan(a1 dt) / d(a1 dt)
+        ginc *= self.std_dt
+        ginc += z @ self.jerk_mat
+        return ginc
+
+    def _optimise_np(self, z, iterations: int, lr: float, clip: float):
+        """`iterations` clipped gradient steps from z (B, 2, T); returns the new z."""
+        z = z.copy()
+        for _ in range(iterations):
+            g = self._grad_np(z)
+            if not math.isinf(clip):
+                norm = np.abs(g).max(axis=(1, 2), keepdims=True)
+                g *= np.minimum(clip / (norm + 1e-6), 1.0)
+            z -= lr * g
+        return z
+
+    # -- public (torch) -------------------------------------------------------------------------
+
+    def grad(self, z: torch.Tensor) -> torch.Tensor:
+        """dJ/dz (B, 2, T) of the total C^km at z (B, 2, T)."""
+        g = self._grad_np(z.detach().cpu().numpy().astype(self.dtype))
+        return torch.from_numpy(g).to(self.tdtype)
+
+    def optimise(self, z: torch.Tensor, iterations: int, lr: float, clip: float) -> torch.Tensor:
+        """Run the planner's gradient descent from z (B, 2, T) (inf-norm clip per ego)."""
+        out = self._optimise_np(z.detach().cpu().numpy().astype(self.dtype), iterations, lr, clip)
+        return torch.from_numpy(out).to(self.tdtype)
 
     def terms(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         """Raw C^km terms and the weighted total, each (B,), at z (B, 2, T)."""
         B, T = self.B, self.T
-        a, after, before, trig_b, pos = self._kinematics(z)
-        w, dk, kx, inv_ix, *_ = self._pose(after, pos)
-        _, r, ry = self._masks(w, dk)
-        m_a = (r[:, 0] * ry).pow(self.alpha)  # (S, P)
+        zn = z.detach().cpu().numpy().astype(self.dtype)
+        *_, pos, _, _, _, _, _, _, _, inv_ix = self._forward(zn)
+        b, r = self._b, self._r
+        torch.bmm(self.w_t, self.xy_t, out=b)
+        torch.sub(self.dk_t, b.abs(), out=r).clamp_min_(0.0)
+        m_a = (r[:, 0] * torch.minimum(r[:, 1], self.cap)).pow(self.alpha)  # (S, P)
         per_step = torch.bmm(self.values, m_a[:, :, None]) * self.term_scale  # (S, 3, 1)
-        mask_terms = (per_step.reshape(B, T, 3) * inv_ix[..., None]).sum(1)
+        inv_ix_t = torch.from_numpy(np.ascontiguousarray(inv_ix)).to(self.tdtype)
+        mask_terms = (per_step.reshape(B, T, 3) * inv_ix_t[..., None]).sum(1)
         out = {
             "proximity": mask_terms[:, 0],
             "lane": mask_terms[:, 1],
             "offroad": mask_terms[:, 2],
-            "jerk": jerk_cost(z.transpose(1, 2)),
-            "destination": -(pos[:, 0, -1] - pos[:, 0, 0]),
+            "jerk": jerk_cost(z.detach().to(self.tdtype).transpose(1, 2)),
+            "destination": torch.from_numpy(-(pos[:, 0, -1] - pos[:, 0, 0])).to(self.tdtype),
         }
         weights = self.cfg.weights
         out["total"] = sum(weights[key] * out[key] for key in KM_TERMS)
@@ -496,10 +525,7 @@ class DfmKmMpc:
                 ego_states[sl], ref_states[sl], frames[sl], lengths[sl], widths[sl], cfg.cost, mean, std,
                 cfg.dt,
             )
-            z = z0[sl].transpose(1, 2).contiguous()  # (b, 2, T)
-            for _ in range(cfg.iterations):
-                g = obj.grad(z)
-                z = z - cfg.lr * _clip(g, cfg.grad_clip, dims=(1, 2))
+            z = obj.optimise(z0[sl].transpose(1, 2), cfg.iterations, cfg.lr, cfg.grad_clip)
             z = z.clamp(-cfg.action_clip, cfg.action_clip)
             zs.append(z.transpose(1, 2))
             terms.append(obj.terms(z))

@@ -522,9 +522,9 @@ def _splat_boxes(
 
     target: flat float buffer; pixel (i, j) of ego e sits at e * ego_stride + i * cols + j.
     ego_idx (K,) long, ego_centres / ego_headings (K, 2) of each pair's ego, boxes (K, 6) world frame.
-    Each pair covers the rows of its bounding window (ragged) times a fixed number of columns (the
-    widest window of the batch, shifted to stay inside the raster), so the work is about the area the
-    boxes really cover and nothing loops over vehicles in Python.
+    Each pair is evaluated over a fixed window of rows x columns around it (no Python loop over
+    vehicles); cars and long vehicles go in two groups with their own window sizes when that saves
+    work, so that one truck does not make every car's window truck-sized.
     """
     if ego_idx.numel() == 0:
         return
@@ -553,18 +553,10 @@ def _splat_boxes(
     reach_w = half_w + 0.5 * ramp
     ext_r = reach_l * acos + reach_w * asin
     ext_c = reach_l * asin + reach_w * acos
-    r_lo = torch.ceil(r_c - ext_r).clamp_(0, rows)
-    r_hi = torch.floor(r_c + ext_r).clamp_(-1, rows - 1)
-    c_lo = torch.ceil(c_c - ext_c).clamp_(0, cols)
-    c_hi = torch.floor(c_c + ext_c).clamp_(-1, cols - 1)
-    n_cols = (c_hi - c_lo + 1).clamp_(min=0)
-    n_rows = torch.where(n_cols > 0, r_hi - r_lo + 1, 0.0).clamp_(min=0).long()
-    total = int(n_rows.sum())
-    if total == 0:
-        return
-    width = int(n_cols.max())
-    c_start = torch.clamp(c_lo, max=cols - width)
-    first = torch.cumsum(n_rows, 0) - n_rows  # first expanded row of each pair
+    r_lo = torch.ceil(r_c - ext_r).clamp_(min=0)
+    c_lo = torch.ceil(c_c - ext_c).clamp_(min=0)
+    n_rows = torch.floor(r_c + ext_r).clamp_(max=rows - 1).sub_(r_lo).add_(1.0).clamp_(min=0)
+    n_cols = torch.floor(c_c + ext_c).clamp_(max=cols - 1).sub_(c_lo).add_(1.0).clamp_(min=0)
     # 1-D coverage along an axis, for a box of half size h and the ramp width r (pixels):
     #   clamp((h + r/2 - |d|) / r, 0, s) = s * clamp((h + r/2 - |d|) / (s r), 0, 1),  s = min(2h / r, 1)
     # (s < 1 only for boxes thinner than the ramp).  The factors s_l * s_w * scale go into the length
@@ -574,46 +566,77 @@ def _splat_boxes(
     m = s_l * s_w * scale
     g_l = m / (s_l * ramp)
     g_w = 1.0 / (s_w * ramp)
-    # For pixel (i, c_start + k): (di, dj) = (r_c - i, c_c - c_start - k) in (forward, left) pixels,
-    #   along = di cos + dj sin,   across = dj cos - di sin,
-    # and with i = r_lo + q for the q-th row of a pair's window, both are affine in q and k.  (q is
-    # counted per pair, in integers, so that float32 offsets stay small and exact in huge batches.)
+    geometry = torch.stack(
+        [r_c, c_c, cos, sin, g_l, g_w, g_l * reach_l, g_w * reach_w, m, r_lo, c_lo, n_rows, n_cols]
+    )  # (13, K)
+    base = ego_idx * ego_stride
+    visible = (n_rows > 0) & (n_cols > 0)
+    long = visible & (n_rows > _SHORT_ROWS)
+    short = visible & ~long
+    k_short, k_long, h_short, w_short, h_long, w_long = (
+        int(v)
+        for v in torch.stack(
+            [
+                short.sum(),
+                long.sum(),
+                (n_rows * short).max(),
+                (n_cols * short).max(),
+                (n_rows * long).max(),
+                (n_cols * long).max(),
+            ]
+        ).tolist()
+    )
+    one = (k_short + k_long) * max(h_short, h_long) * max(w_short, w_long)
+    two = k_short * h_short * w_short + k_long * h_long * w_long
+    if k_long == 0 or k_short == 0 or one < two + _GROUP_OVERHEAD:
+        groups = [(visible, max(h_short, h_long), max(w_short, w_long))]
+    else:
+        groups = [(short, h_short, w_short), (long, h_long, w_long)]
+    for mask, h, w in groups:
+        if h == 0 or w == 0:
+            continue
+        sel = torch.nonzero(mask).flatten()
+        _splat_window(target, geometry.index_select(1, sel), base[sel], h, w, spec)
+
+
+_SHORT_ROWS = 12
+"""Vehicles whose window spans more rows than this (longer than about 6.5 m) form their own group."""
+
+_GROUP_OVERHEAD = 20_000
+"""Pixel evaluations that a second group must save to be worth its fixed cost."""
+
+
+def _splat_window(
+    target: torch.Tensor, geometry: torch.Tensor, base: torch.Tensor, h: int, w: int, spec: RasterSpec
+) -> None:
+    """Evaluate K pairs over windows of h rows x w columns and scatter-add them (see `_splat_boxes`).
+
+    The window starts at the pair's first covered row and column, moved back where it would leave
+    the raster: every pixel it holds is a real pixel, and the coverage formula is exact everywhere,
+    so nothing needs masking.  Pairs run along the last axis, so element-wise work is contiguous.
+    """
+    rows, cols = spec.rows, spec.cols
+    r_c, c_c, cos, sin, g_l, g_w, o_l, o_w, m, r_lo, c_lo = geometry[:11]
+    r_start = torch.clamp(r_lo, max=rows - h)
+    c_start = torch.clamp(c_lo, max=cols - w)
+    # Pixel (r_start + q, c_start + k) lies (di, dj) = (r_c - r_start - q, c_c - c_start - k) pixels
+    # (forward, left) from the box centre: along = di cos + dj sin, across = dj cos - di sin, affine
+    # in q and k.
+    di0 = r_c - r_start
     dj0 = c_c - c_start
-    di0 = r_c - r_lo
-    per_pair = torch.stack(
-        [
-            g_l * (di0 * cos + dj0 * sin),  # along at q = 0, k = 0 (times g_l)
-            g_l * cos,  # - d along / d q
-            g_l * sin,  # - d along / d k
-            g_w * (dj0 * cos - di0 * sin),  # across at q = 0, k = 0 (times g_w)
-            g_w * sin,  # d across / d q
-            g_w * cos,  # - d across / d k
-            g_l * reach_l,
-            g_w * reach_w,
-            m,
-        ]
-    )  # (9, K)
-    # Flat index of (the pair's ego, row r_lo, column c_start), and where the pair's rows start.
-    offset = ego_idx * ego_stride + r_lo.long() * cols + c_start.long()
-    ints = torch.stack([first, offset])  # (2, K)
-    pair = torch.repeat_interleave(torch.arange(len(n_rows), device=device), n_rows, output_size=total)
-    # Rows of the windows run along the last axis and the few columns k along the first, so that the
-    # element-wise work below broadcasts over long contiguous rows.
-    t = per_pair.index_select(1, pair)  # (9, R)
-    ti = ints.index_select(1, pair)  # (2, R)
-    q = torch.arange(total, device=device) - ti[0]
-    qf = q.to(dtype)
-    k = torch.arange(width, dtype=dtype, device=device).unsqueeze(1)  # (W, 1)
-    along0 = torch.addcmul(t[0], t[1], qf, value=-1.0)
-    across0 = torch.addcmul(t[3], t[4], qf)
-    along = torch.addcmul(along0, t[2], k, value=-1.0).abs_()  # (W, R)
-    across = torch.addcmul(across0, t[5], k, value=-1.0).abs_()
-    cov = torch.sub(t[6], along, out=along)
-    cov = torch.clamp(cov, min=torch.zeros_like(t[8]), max=t[8], out=cov)
-    cov_w = torch.sub(t[7], across, out=across).clamp_(0.0, 1.0)
-    cov.mul_(cov_w)
-    base = ti[1] + q * cols
-    index = base + torch.arange(width, device=device).unsqueeze(1)
+    q = torch.arange(h, dtype=r_c.dtype, device=r_c.device).view(h, 1, 1)
+    k = torch.arange(w, dtype=r_c.dtype, device=r_c.device).view(1, w, 1)
+    along0 = g_l * (di0 * cos + dj0 * sin)
+    across0 = g_w * (dj0 * cos - di0 * sin)
+    along = torch.addcmul(torch.addcmul(along0, q, g_l * cos, value=-1.0), k, g_l * sin, value=-1.0)
+    across = torch.addcmul(torch.addcmul(across0, q, g_w * sin), k, g_w * cos, value=-1.0)
+    cov = torch.sub(o_l, along.abs_(), out=along)  # (h, w, K)
+    cov = torch.clamp(cov, min=torch.zeros_like(m), max=m, out=cov)
+    cov.mul_(torch.sub(o_w, across.abs_(), out=across).clamp_(0.0, 1.0))
+    first = base + r_start.long() * cols + c_start.long()
+    qi = torch.arange(h, device=base.device).view(h, 1, 1) * cols
+    ki = torch.arange(w, device=base.device).view(1, w, 1)
+    index = (first + qi) + ki
     target.scatter_add_(0, index.view(-1), cov.view(-1))
 
 

@@ -280,7 +280,10 @@ class Episode:
         if any("ego" in pair for pair in session.collisions()):
             self._sumo_collisions += 1
         if len(others):
-            near = np.flatnonzero(np.linalg.norm(others.centre - ego.centre, axis=1) < 30.0)
+            # Bounding circles first: the exact box test runs only on vehicles that could touch.
+            reach = 0.5 * (np.hypot(others.length, others.width) + np.hypot(ego.length, ego.width))
+            d = others.centre - ego.centre
+            near = np.flatnonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] < reach * reach)
             if len(near):
                 hit = collision.overlaps(ego.centre, ego.heading, ego.length, ego.width, others.centre[near],
                                          others.heading[near], others.length[near], others.width[near],

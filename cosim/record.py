@@ -102,14 +102,19 @@ class VehicleMix:
     lat_speed_max: float = 3.7 / 3.0
     """Largest lateral speed of a lane change [m/s] (SUMO maxSpeedLat): a lane width in 3 s."""
     lat_speed_factor: float = 0.2
-    """Lateral speed of a lane change per unit of forward speed.  The recorder sets each vehicle's
-    maxSpeedLat to clip(factor * speed, lat_speed_min, lat_speed_max) as it drives, so a lane change
-    heads at most atan(0.2) = 11 degrees off the lane.  Without it LC2013 moves a car that crawls in
-    a jam sideways at 3.7 m / lanechange.duration, a crab walk no car can do (SUMO's own
-    lcMaxSpeedLatFactor does not bound LC2013's ordinary lane changes)."""
-    lat_speed_min: float = 0.3
-    """Lateral speed [m/s] of a lane change at standstill (> 0, so that a car stopped halfway
-    through a lane change still finishes it, creeping)."""
+    """Lateral speed of a lane change per unit of forward speed: the recorder keeps each vehicle's
+    maxSpeedLat at max(factor * v, standing * (1 - v / standing_below)) (clipped to lat_speed_max)
+    as it drives, so a moving car's lane change heads at most atan(0.2) = 11 degrees off the lane.
+    Without it LC2013 moves a car that crawls in a jam sideways at 3.7 m / lanechange.duration, a
+    crab walk no car can do (SUMO's lcMaxSpeedLatFactor does not bound LC2013's ordinary lane
+    changes)."""
+    lat_speed_standing: float = 0.25
+    """Lateral speed [m/s] of a lane change at standstill.  Not 0: a car stopped halfway through a
+    lane change blocks two lanes until it finishes (0.02 m/s gridlocked the jam).  It fades out by
+    `lat_speed_standing_below`; below that speed the front moves less than 0.05 m per frame, too
+    little for a heading to be read from the positions."""
+    lat_speed_standing_below: float = 0.5
+    """Forward speed [m/s] at which the standstill lateral speed has faded out."""
     types_per_class: tuple[int, int, int] = (24, 6, 2)
     """Number of vTypes (sampled sizes) for cars, trucks, motorcycles; SUMO draws a type per vehicle."""
 
@@ -322,7 +327,7 @@ class _Columns:
 
 
 class _LateralSpeedLimiter:
-    """Keeps every vehicle's maxSpeedLat at clip(factor * speed, min, max) (see VehicleMix).
+    """Keeps every vehicle's maxSpeedLat a function of its speed (see VehicleMix.lat_speed_factor).
 
     Values are quantised to 0.02 m/s and only sent to SUMO when they change, so a step costs a few
     calls, not one per vehicle.
@@ -332,7 +337,8 @@ class _LateralSpeedLimiter:
 
     def __init__(self, mix: VehicleMix) -> None:
         self.factor = mix.lat_speed_factor
-        self.lo = max(mix.lat_speed_min, self.QUANTUM)
+        self.standing = mix.lat_speed_standing
+        self.below = mix.lat_speed_standing_below
         self.hi = mix.lat_speed_max
         self.current: dict[str, int] = {}
 
@@ -341,7 +347,8 @@ class _LateralSpeedLimiter:
             self.current.pop(vid, None)
         if len(ids) == 0:
             return
-        want = np.clip(self.factor * speed, self.lo, self.hi)
+        fade = self.standing * np.clip(1.0 - speed / self.below, 0.0, 1.0)
+        want = np.clip(np.maximum(self.factor * speed, fade), self.QUANTUM, self.hi)
         bins = np.rint(want / self.QUANTUM).astype(np.int64)
         for vid, b in zip(ids, bins.tolist(), strict=True):
             if self.current.get(vid) != b:
@@ -563,7 +570,7 @@ def record(
             "halting_share": halting_steps / n_rows if n_rows else 0.0,
             "mean_vehicles_in_area": mean_count,
             "density_veh_per_km_lane": mean_count / (study_km * n_lanes),
-            "flow_veh_per_h": _exit_flow(c, x1, minutes),
+            "flow_veh_per_h_at_400m": _line_flow(c, x0 + 400.0, minutes),
         },
     }
     return Recording(rows=rows, meta=meta)
@@ -596,13 +603,14 @@ def _noise_step(noise: TrackingNoise, rng: np.random.Generator, vid: np.ndarray,
     return out
 
 
-def _exit_flow(c: dict[str, np.ndarray], x_exit: float, minutes: float) -> float:
-    """Vehicles whose last recorded position is within 30 m of the exit, per hour."""
-    if len(c["vehicle_id"]) == 0:
+def _line_flow(c: dict[str, np.ndarray], x_line: float, minutes: float) -> float:
+    """Vehicles per hour whose front crosses x = x_line [m] (a virtual loop detector); c sorted by
+    (vehicle_id, frame_id)."""
+    if len(c["vehicle_id"]) < 2:
         return 0.0
-    last = np.r_[c["vehicle_id"][1:] != c["vehicle_id"][:-1], True]
-    exited = int((c["x"][last] > x_exit - 30.0).sum())
-    return exited * 60.0 / minutes
+    same = c["vehicle_id"][1:] == c["vehicle_id"][:-1]
+    crossed = same & (c["x"][:-1] < x_line) & (c["x"][1:] >= x_line)
+    return int(crossed.sum()) * 60.0 / minutes
 
 
 # -- files ---------------------------------------------------------------------------------------

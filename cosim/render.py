@@ -14,6 +14,8 @@ from cosim.network import RoadMap
 from cosim.sumo import VehicleStates
 from ppuu.raster import Rasteriser, StaticMap
 
+CULL_RADIUS = 50.0
+"""Vehicles farther than this along x [m] cannot reach a raster (36.1 m + half a truck + heading slack)."""
 MAP_MARGIN = 45.0
 """The static map covers the drivable area plus this margin [m]: an ego sees 36.1 m ahead and behind."""
 
@@ -59,5 +61,14 @@ class EgoRenderer:
         """(4, 117, 24) uint8 raster of one ego."""
         h = np.asarray(heading, dtype=np.float64)
         h = h / np.linalg.norm(h)
-        return self.render(np.asarray(centre)[None], h[None], np.array([length]), np.array([width]),
-                           others)[0]
+        centre = np.asarray(centre, dtype=np.float64)
+        boxes = np.column_stack([others.centre, others.heading, others.length, others.width]) if len(others) \
+            else np.zeros((0, 6))
+        # Cull in NumPy first: the rasteriser's own (exact) cull then sees tens of vehicles, not hundreds.
+        near = np.abs(boxes[:, 0] - centre[0]) < CULL_RADIUS
+        out = self.rasteriser.render(
+            torch.from_numpy(centre[None].astype(np.float32)), torch.from_numpy(h[None].astype(np.float32)),
+            torch.tensor([length], dtype=torch.float32), torch.tensor([width], dtype=torch.float32),
+            torch.from_numpy(boxes[near].astype(np.float32)),
+        )
+        return out[0].numpy()

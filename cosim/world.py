@@ -110,6 +110,10 @@ class World:
             c = self.roadmap.lane(lane_id).centre
             if len(c) < 2:
                 continue
+            if len(c) == 2:  # a straight lane: one direction
+                seg = c[1] - c[0]
+                out[k] = seg / max(np.linalg.norm(seg), 1e-9)
+                continue
             seg = np.diff(c, axis=0)
             # The segment whose midpoint is nearest the point: lanes here are straight or gently bent.
             mid = c[:-1] + 0.5 * seg

@@ -526,77 +526,71 @@ def _splat_boxes(
     vehicles); cars and long vehicles go in two groups with their own window sizes when that saves
     work, so that one truck does not make every car's window truck-sized.
     """
-    if ego_idx.numel() == 0:
+    n_pairs = ego_idx.numel()
+    if n_pairs == 0:
         return
     rows, cols, p = spec.rows, spec.cols, spec.pixel
     dtype, device = target.dtype, target.device
     ego_centres = ego_centres.to(dtype=dtype, device=device)
     ego_headings = ego_headings.to(dtype=dtype, device=device)
     boxes = boxes.to(dtype=dtype, device=device)
-    ego_idx = ego_idx.to(device)
-    ex, ey = ego_headings[:, 0], ego_headings[:, 1]
-    dx = boxes[:, 0] - ego_centres[:, 0]
-    dy = boxes[:, 1] - ego_centres[:, 1]
-    # The box centre in continuous pixel coordinates (row, col) and its heading in the ego frame.
-    r_c = (rows / 2 - 0.5) - (dx * ex + dy * ey) / p
-    c_c = (cols / 2 - 0.5) - (dy * ex - dx * ey) / p
-    cos = boxes[:, 2] * ex + boxes[:, 3] * ey
-    sin = boxes[:, 3] * ex - boxes[:, 2] * ey
-    half_l = boxes[:, 4] / (2 * p)  # half extents in pixels
-    half_w = boxes[:, 5] / (2 * p)
+    consts = torch.tensor(
+        [rows / 2 - 0.5, cols / 2 - 0.5, rows - 1, cols - 1, 1.0, -1.0], dtype=dtype, device=device
+    )
+    centre_px, last_px, conj = consts[0:2], consts[2:4], consts[4:6]
+    # Ego-frame offset (f, l) of each box centre and its heading (cos, sin) relative to the ego, as
+    # complex products with the conjugate ego heading: (d_x + i d_y)(u_x - i u_y) = f + i l.
+    rel = torch.cat([boxes[:, 0:2] - ego_centres, boxes[:, 2:4]], dim=1).view(n_pairs, 2, 2)
+    ego_conj = torch.view_as_complex(ego_headings * conj).unsqueeze(1)
+    local = torch.view_as_real(torch.view_as_complex(rel) * ego_conj)  # (K, 2, 2)
+    pix = torch.sub(centre_px, local[:, 0], alpha=1.0 / p)  # (row, col) of the centre, continuous
+    cs = local[:, 1]  # (cos, sin)
+    acs = cs.abs()
+    half = boxes[:, 4:6] * (0.5 / p)  # (length, width) / 2 in pixels
     # Along each box axis the coverage is a linear ramp of width `ramp` pixels (see the module
     # docstring: 1 for aligned boxes, where it is exact, sqrt(2) at 45 degrees), so it is zero beyond
     # ramp / 2 outside the box: that bounds the window.
-    acos, asin = cos.abs(), sin.abs()
-    ramp = (2 * acos * asin).square_().mul_(_RAMP_45 - 1.0).add_(1.0)
-    reach_l = half_l + 0.5 * ramp
-    reach_w = half_w + 0.5 * ramp
-    ext_r = reach_l * acos + reach_w * asin
-    ext_c = reach_l * asin + reach_w * acos
-    r_lo = torch.ceil(r_c - ext_r).clamp_(min=0)
-    c_lo = torch.ceil(c_c - ext_c).clamp_(min=0)
-    n_rows = torch.floor(r_c + ext_r).clamp_(max=rows - 1).sub_(r_lo).add_(1.0).clamp_(min=0)
-    n_cols = torch.floor(c_c + ext_c).clamp_(max=cols - 1).sub_(c_lo).add_(1.0).clamp_(min=0)
+    ramp = acs.prod(1).square_().mul_(4.0 * (_RAMP_45 - 1.0)).add_(1.0).unsqueeze(1)  # (K, 1)
+    reach = torch.add(half, ramp, alpha=0.5)
+    ext = torch.addcmul(reach[:, :1] * acs, reach[:, 1:], acs.flip(1))  # (row, col) half extents
+    lo = torch.sub(pix, ext).ceil_().clamp_(min=0.0)
+    count = torch.add(pix, ext).floor_().clamp_(max=last_px).sub_(lo).add_(1.0).clamp_(min=0.0)
     # 1-D coverage along an axis, for a box of half size h and the ramp width r (pixels):
     #   clamp((h + r/2 - |d|) / r, 0, s) = s * clamp((h + r/2 - |d|) / (s r), 0, 1),  s = min(2h / r, 1)
     # (s < 1 only for boxes thinner than the ramp).  The factors s_l * s_w * scale go into the length
     # axis (clamped to [0, m] instead of [0, 1]); 1 / (s r) into each axis's offsets.
-    s_l = torch.clamp(2 * half_l / ramp, max=1.0)
-    s_w = torch.clamp(2 * half_w / ramp, max=1.0)
-    m = s_l * s_w * scale
-    g_l = m / (s_l * ramp)
-    g_w = 1.0 / (s_w * ramp)
-    geometry = torch.stack(
-        [r_c, c_c, cos, sin, g_l, g_w, g_l * reach_l, g_w * reach_w, m, r_lo, c_lo, n_rows, n_cols]
-    )  # (13, K)
-    base = ego_idx * ego_stride
-    visible = (n_rows > 0) & (n_cols > 0)
-    long = visible & (n_rows > _SHORT_ROWS)
+    s_r = torch.clamp(half * 2.0, max=ramp)  # s * r
+    gain = s_r.reciprocal()
+    m = (s_r / ramp).prod(1, keepdim=True).mul_(scale)
+    gain[:, :1] *= m
+    # (K, 13): row/col centre, cos/sin, gains, offsets (h + r/2) * gain, m, first row/col, counts.
+    geometry = torch.cat([pix, cs, gain, reach * gain, m, lo, count], dim=1)
+    base = ego_idx.to(device) * ego_stride
+    visible = (count > 0).all(1)
+    long = visible & (count[:, 0] > _SHORT_ROWS)
     short = visible & ~long
-    k_short, k_long, h_short, w_short, h_long, w_long = (
-        int(v)
-        for v in torch.stack(
-            [
-                short.sum(),
-                long.sum(),
-                (n_rows * short).max(),
-                (n_cols * short).max(),
-                (n_rows * long).max(),
-                (n_cols * long).max(),
-            ]
-        ).tolist()
+    stats = torch.cat(
+        [
+            (count * short.unsqueeze(1)).amax(0),
+            (count * long.unsqueeze(1)).amax(0),
+            torch.stack([short.sum(), long.sum()]).to(dtype),
+        ]
     )
+    h_short, w_short, h_long, w_long, k_short, k_long = (int(v) for v in stats.tolist())
     one = (k_short + k_long) * max(h_short, h_long) * max(w_short, w_long)
     two = k_short * h_short * w_short + k_long * h_long * w_long
     if k_long == 0 or k_short == 0 or one < two + _GROUP_OVERHEAD:
-        groups = [(visible, max(h_short, h_long), max(w_short, w_long))]
+        groups = [(visible, k_short + k_long, max(h_short, h_long), max(w_short, w_long))]
     else:
-        groups = [(short, h_short, w_short), (long, h_long, w_long)]
-    for mask, h, w in groups:
-        if h == 0 or w == 0:
+        groups = [(short, k_short, h_short, w_short), (long, k_long, h_long, w_long)]
+    for mask, k, h, w in groups:
+        if k == 0:
             continue
-        sel = torch.nonzero(mask).flatten()
-        _splat_window(target, geometry.index_select(1, sel), base[sel], h, w, spec)
+        if k == n_pairs:
+            _splat_window(target, geometry, base, h, w, spec)
+        else:
+            sel = torch.nonzero(mask).flatten()
+            _splat_window(target, geometry.index_select(0, sel), base[sel], h, w, spec)
 
 
 _SHORT_ROWS = 12
@@ -616,28 +610,44 @@ def _splat_window(
     so nothing needs masking.  Pairs run along the last axis, so element-wise work is contiguous.
     """
     rows, cols = spec.rows, spec.cols
-    r_c, c_c, cos, sin, g_l, g_w, o_l, o_w, m, r_lo, c_lo = geometry[:11]
-    r_start = torch.clamp(r_lo, max=rows - h)
-    c_start = torch.clamp(c_lo, max=cols - w)
-    # Pixel (r_start + q, c_start + k) lies (di, dj) = (r_c - r_start - q, c_c - c_start - k) pixels
-    # (forward, left) from the box centre: along = di cos + dj sin, across = dj cos - di sin, affine
-    # in q and k.
-    di0 = r_c - r_start
-    dj0 = c_c - c_start
-    q = torch.arange(h, dtype=r_c.dtype, device=r_c.device).view(h, 1, 1)
-    k = torch.arange(w, dtype=r_c.dtype, device=r_c.device).view(1, w, 1)
-    along0 = g_l * (di0 * cos + dj0 * sin)
-    across0 = g_w * (dj0 * cos - di0 * sin)
-    along = torch.addcmul(torch.addcmul(along0, q, g_l * cos, value=-1.0), k, g_l * sin, value=-1.0)
-    across = torch.addcmul(torch.addcmul(across0, q, g_w * sin), k, g_w * cos, value=-1.0)
-    cov = torch.sub(o_l, along.abs_(), out=along)  # (h, w, K)
-    cov = torch.clamp(cov, min=torch.zeros_like(m), max=m, out=cov)
-    cov.mul_(torch.sub(o_w, across.abs_(), out=across).clamp_(0.0, 1.0))
-    first = base + r_start.long() * cols + c_start.long()
-    qi = torch.arange(h, device=base.device).view(h, 1, 1) * cols
-    ki = torch.arange(w, device=base.device).view(1, w, 1)
-    index = (first + qi) + ki
-    target.scatter_add_(0, index.view(-1), cov.view(-1))
+    n_pairs = geometry.shape[0]
+    dtype, device = geometry.dtype, geometry.device
+    pix, cs, gain, offset, m, lo = (
+        geometry[:, 0:2],
+        geometry[:, 2:4],
+        geometry[:, 4:6],
+        geometry[:, 6:8],
+        geometry[:, 8:9],
+        geometry[:, 9:11],
+    )
+    consts = torch.tensor([rows - h, cols - w, 1.0, -1.0], dtype=dtype, device=device)
+    start = torch.minimum(lo, consts[0:2])
+    # Pixel (start_row + q, start_col + k) lies (di, dj) = (pix - start) - (q, k) pixels (forward,
+    # left) from the box centre: along = di cos + dj sin, across = dj cos - di sin, i.e.
+    # (along + i across) = (di + i dj)(cos - i sin), affine in q and k.
+    cs_conj = cs * consts[2:4]  # (cos, -sin)
+    at0 = torch.view_as_real(torch.view_as_complex(pix - start) * torch.view_as_complex(cs_conj))
+    terms = torch.stack(
+        [
+            at0 * gain,  # (along, across) at q = k = 0, times the gains
+            gain * cs_conj,  # - d/dq
+            gain * cs.flip(1),  # - d/dk
+            offset,
+            torch.cat([m, torch.ones_like(m)], dim=1),  # upper clamps
+        ]
+    ).transpose(1, 2).contiguous().view(5, 2, 1, 1, n_pairs)
+    q = torch.arange(h, dtype=dtype, device=device).view(1, h, 1, 1)
+    k = torch.arange(w, dtype=dtype, device=device).view(1, 1, w, 1)
+    dist = torch.addcmul(torch.addcmul(terms[0], q, terms[1], value=-1.0), k, terms[2], value=-1.0)
+    cov = torch.sub(terms[3], dist.abs_(), out=dist)  # (2, h, w, K)
+    cov = torch.clamp(cov, min=torch.zeros((), dtype=dtype, device=device), max=terms[4], out=cov)
+    coverage = torch.mul(cov[0], cov[1])  # (h, w, K)
+    strides = torch.tensor([cols, 1], device=device)
+    first = base + (start.long() * strides).sum(1)
+    window = (torch.arange(h, device=device) * cols).view(h, 1, 1) + torch.arange(w, device=device).view(
+        1, w, 1
+    )
+    target.scatter_add_(0, (first + window).view(-1), coverage.view(-1))
 
 
 def _check_boxes(boxes: torch.Tensor, what: str) -> None:

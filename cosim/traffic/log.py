@@ -30,6 +30,10 @@ class FrameSlice:
     """(n,) [m]."""
     first: np.ndarray
     """(n,) bool: the vehicle's first logged frame."""
+    angle: np.ndarray
+    """(n,) SUMO angle of the heading [deg clockwise from north]."""
+    sumo_id: np.ndarray
+    """(n,) object: the vehicle's SUMO id (str of the NGSIM id)."""
     last: np.ndarray
     """(n,) bool: the vehicle's last logged frame."""
 
@@ -52,9 +56,13 @@ class LogIndex:
         last = np.concatenate([np.arange(len(t.frames)) == len(t.frames) - 1 for t in tracks])
         order = np.lexsort((vid, frames))
         self.frames = frames[order]
+        heading = heading[order]
+        # SUMO's angle per row, computed once here rather than per vehicle and step in the providers.
+        angle = (90.0 - np.degrees(np.arctan2(heading[:, 1], heading[:, 0]))) % 360.0
         self._cols = dict(
-            vehicle_id=vid[order], front=front[order], heading=heading[order], speed=speed[order],
-            length=length[order], width=width[order], first=first[order], last=last[order],
+            vehicle_id=vid[order], front=front[order], heading=heading, speed=speed[order],
+            length=length[order], width=width[order], first=first[order], angle=angle,
+            sumo_id=np.array([str(v) for v in vid[order]], dtype=object), last=last[order],
         )
         self.first_frame = int(self.frames[0])
         self.last_frame = int(self.frames[-1])

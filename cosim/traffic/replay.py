@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from cosim.sumo import SumoSession, VehicleStates
-from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
+from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.log import LogIndex
 
 
@@ -36,25 +36,25 @@ class ReplayProvider:
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
         rows = self.log.at(frame, self.vehicle_ids)
-        present = set(rows.vehicle_id.tolist())
+        ids = rows.vehicle_id.tolist()
+        present = set(ids)
         for vid in self.active - present:  # log ended (or a gap): the vehicle leaves
             veh.remove(sumo_id(vid))
-        for i, vid in enumerate(rows.vehicle_id.tolist()):
-            sid = sumo_id(vid)
+        move, set_speed, keep = veh.moveToXY, veh.setPreviousSpeed, self.keep_route
+        for vid, sid, (x, y), angle, speed, length, width in zip(
+            ids, rows.sumo_id.tolist(), rows.front.tolist(), rows.angle.tolist(), rows.speed.tolist(),
+            rows.length.tolist(), rows.width.tolist(), strict=True,
+        ):
             if vid not in self.active:
                 track = self.log.track(vid)
-                x, y = rows.front[i]
-                lane = int(track.lane[0]) if len(track.lane) else 0
-                veh.add(sid, route_for(x, lane), typeID=VCLASS_TYPES.get(int(track.v_class), "car"),
-                        depart="now", departSpeed="0")
-                veh.setLength(sid, float(rows.length[i]))
-                veh.setWidth(sid, float(rows.width[i]))
+                vtype = VCLASS_TYPES.get(int(track.v_class), "car")
+                veh.add(sid, route_for(x, int(track.lane[0])), typeID=vtype, depart="now", departSpeed="0")
+                veh.setLength(sid, length)
+                veh.setWidth(sid, width)
                 veh.setSpeedMode(sid, 0)
                 veh.setLaneChangeMode(sid, 0)
-            x, y = rows.front[i]
-            veh.moveToXY(sid, "", -1, float(x), float(y), angle=angle_of(rows.heading[i]),
-                         keepRoute=self.keep_route)
-            veh.setPreviousSpeed(sid, float(rows.speed[i]))
+            move(sid, "", -1, x, y, angle=angle, keepRoute=keep)
+            set_speed(sid, speed)
         self.active = present
         self._current = rows
 
@@ -65,7 +65,7 @@ class ReplayProvider:
             return VehicleStates.empty()
         n = len(rows.vehicle_id)
         return VehicleStates(
-            tuple(sumo_id(v) for v in rows.vehicle_id), rows.front, rows.heading, rows.speed,
+            tuple(rows.sumo_id.tolist()), rows.front, rows.heading, rows.speed,
             np.zeros(n), rows.length, rows.width, ("",) * n,
         )
 

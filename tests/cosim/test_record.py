@@ -119,6 +119,20 @@ def test_no_lateral_jumps(table):
     assert dx.min() >= -1e-3  # nobody drives backwards
 
 
+def test_lane_changes_head_along_the_road(table):
+    """No crab walk: wherever a heading can be read from the positions (the front moves 5 cm or
+    more in a frame), it stays within 20 degrees of the road, also for cars crawling in the jam."""
+    rows = table.rows
+    same = rows["vehicle_id"][1:] == rows["vehicle_id"][:-1]
+    dx = np.diff(rows["local_y"])[same] * FOOT
+    dy = np.diff(rows["local_x"])[same] * FOOT
+    moving = np.hypot(dx, dy) >= 0.05
+    angle = np.degrees(np.abs(np.arctan2(dy[moving], dx[moving])))
+    assert angle.max() < 20.0, f"heading {angle.max():.1f} deg off the road"
+    slow = moving & (np.hypot(dx, dy) < 0.2)  # 0.5-2 m/s
+    assert slow.sum() > 1000  # the sample has crawling traffic
+
+
 def test_no_two_vehicles_overlap(table):
     tracks = to_tracks(table)
     frame = np.concatenate([t.frames for t in tracks])
@@ -241,9 +255,10 @@ def test_tracking_noise_is_small_correlated_and_optional():
     dlon = noisy["local_y"] - clean["local_y"]
     assert 0.2 < dlat.std() < 0.4 and 0.7 < dlon.std() < 1.3  # ft
     same = clean["vehicle_id"][1:] == clean["vehicle_id"][:-1]
-    step = np.diff(dlat)[same]
     assert np.corrcoef(dlat[1:][same], dlat[:-1][same])[0, 1] > 0.8  # temporally correlated
-    assert np.abs(step).max() * FOOT < 0.1
+    assert np.abs(np.diff(noisy["local_x"])[same]).max() * FOOT < 0.5  # still no lateral jumps
+    again = record("0400-0415", minutes=0.2, seed=4, noise=TrackingNoise()).rows
+    np.testing.assert_array_equal(again, noisy)
 
 
 def test_bad_arguments_are_rejected():

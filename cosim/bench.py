@@ -1,0 +1,180 @@
+"""Measurements behind scripts/bench.py, all taken side by side in one process (ratios, not absolutes,
+are what these noisy machines can compare).
+
+* `sumo_raw`: simulationStep alone, every logged vehicle driven by SUMO (congested slot);
+* `replay_floor`: the least a replay step can cost: simulationStep plus one moveToXY (and
+  setPreviousSpeed) per replayed vehicle, from precomputed per-frame arrays, nothing else;
+* `cosim_replay` / `cosim_sumo`: the full co-simulation step of an episode (providers, ego, step, our
+  collision and off-road tests, the ego raster, its PPUU costs, the observation) with a trivial
+  controller, over the same frames;
+* `render`: rasters/s in batches of 150 and ms for one (ppuu.raster.bench_rasteriser);
+* `dfm_km_mpc`: the planner per step, split into environment prediction and optimisation, for one ego
+  and for 150 at once, on observations recorded from a real episode.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from cosim.episode import Episode, EpisodeConfig
+from cosim.results import EpisodeKey
+from cosim.sumo import SumoSession
+from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
+from cosim.traffic.sumo_driven import SumoProvider
+from ppuu.controllers import KeepLaneController
+from ppuu.observation import Neighbours, Observation
+
+
+def _busy_vehicle(world, slot: str) -> int:
+    """An episode vehicle from the middle of the slot (dense traffic around it)."""
+    ids = world.episode_vehicles(slot)
+    return int(ids[len(ids) // 2])
+
+
+def bench_sumo_raw(world, slot: str, frames: int) -> dict:
+    log = world.log(slot)
+    f0 = log.first_frame + 300
+    times, counts = [], []
+    with SumoSession(world.net_file) as session:
+        provider = SumoProvider(session, log, list(log.tracks))
+        for f in range(log.first_frame, f0 + frames):
+            provider.place(f)
+            t0 = time.perf_counter()
+            session.step()
+            if f >= f0:
+                times.append(time.perf_counter() - t0)
+                counts.append(session.sim.vehicle.getIDCount())
+    return {"steps_per_s": len(times) / sum(times), "ms_per_step": 1e3 * statistics.mean(times),
+            "mean_vehicles": float(np.mean(counts))}
+
+
+def bench_replay_floor(world, slot: str, f0: int, frames: int, exclude: int) -> dict:
+    """simulationStep + one moveToXY per replayed vehicle over frames [f0, f0 + frames)."""
+    log = world.log(slot)
+    ids = np.array(sorted(v for v in log.tracks if v != exclude), dtype=np.int64)
+    # Everything Python-side is precomputed: per frame the ids, positions, angles and speeds.
+    plan = []
+    for f in range(f0 - 20, f0 + frames):
+        rows = log.at(f, ids)
+        plan.append((f, [str(v) for v in rows.vehicle_id], rows.front.tolist(),
+                     [angle_of(h) for h in rows.heading], rows.speed.tolist()))
+    times, counts = [], []
+    with SumoSession(world.net_file) as session:
+        install_routes_and_types(session)
+        veh = session.sim.vehicle
+        active: set[str] = set()
+        for f, sids, fronts, angles, speeds in plan:
+            t0 = time.perf_counter()
+            now = set(sids)
+            for sid in active - now:
+                veh.remove(sid)
+            for sid, (x, y), a, v in zip(sids, fronts, angles, speeds, strict=True):
+                if sid not in active:
+                    track = log.track(int(sid))
+                    veh.add(sid, route_for(x, int(track.lane[0])), typeID=VCLASS_TYPES[int(track.v_class)],
+                            depart="now")
+                    veh.setSpeedMode(sid, 0)
+                    veh.setLaneChangeMode(sid, 0)
+                veh.moveToXY(sid, "", -1, x, y, angle=a, keepRoute=2)
+                veh.setPreviousSpeed(sid, v)
+            active = now
+            session.step()
+            if f >= f0:
+                times.append(time.perf_counter() - t0)
+                counts.append(len(sids))
+    return {"steps_per_s": len(times) / sum(times), "ms_per_step": 1e3 * statistics.mean(times),
+            "mean_vehicles": float(np.mean(counts))}
+
+
+def bench_cosim(world, slot: str, vid: int, traffic: str, frames: int) -> dict:
+    start = int(world.log(slot).track(vid).frames[0])
+    key = EpisodeKey(slot, vid, "keep-lane", traffic, 0, start)
+    r = Episode(world, key, KeepLaneController(), EpisodeConfig(max_steps=frames)).run()
+    return {"ms_per_step": r.ms_per_step, "steps_per_s": 1e3 / r.ms_per_step, "steps": r.steps,
+            "outcome": r.outcome, "ms_controller": r.ms_controller}
+
+
+class _Recorder:
+    """An IDM driver that keeps the observations it saw."""
+
+    name = "recorder"
+
+    def __init__(self):
+        from ppuu.controllers import IdmController
+
+        self.inner = IdmController()
+        self.seen: list[Observation] = []
+
+    def reset(self, n):
+        pass
+
+    def act(self, obs):
+        self.seen.append(obs)
+        return self.inner.act(obs)
+
+
+def stack_observations(obs: list[Observation]) -> Observation:
+    """One batched Observation of n single-agent ones (neighbours padded)."""
+    m = max(o.neighbours.centre.shape[1] for o in obs)
+
+    def pad(a, fill=0.0):
+        out = np.full((1, m) + a.shape[2:], fill, dtype=a.dtype)
+        out[:, : a.shape[1]] = a
+        return out
+
+    nb = Neighbours(*(np.concatenate([pad(getattr(o.neighbours, f)) for o in obs])
+                      for f in ("centre", "heading", "speed", "length", "width", "valid")))
+    cat = lambda f: np.concatenate([getattr(o, f) for o in obs])  # noqa: E731
+    return Observation(cat("rasters"), cat("states"), cat("length"), cat("width"), cat("lane_offset"),
+                       cat("lane_heading"), nb)
+
+
+def bench_planner(world, slot: str, vid: int, batch_sizes=(1, 150), repeats: int = 5) -> dict:
+    from ppuu.planning import make_dfm_km_mpc
+
+    start = int(world.log(slot).track(vid).frames[0])
+    rec = _Recorder()
+    Episode(world, EpisodeKey(slot, vid, "recorder", "replay", 0, start), rec,
+            EpisodeConfig(max_steps=max(batch_sizes))).run()
+    out = {}
+    for b in batch_sizes:
+        obs = stack_observations((rec.seen * (b // len(rec.seen) + 1))[:b])
+        planner = make_dfm_km_mpc(world.static_map)
+        planner.act(obs)  # warm-up
+        planner.timings.__init__()
+        for _ in range(repeats):
+            planner.reset(b)
+            planner.act(obs)
+        t = planner.timings
+        out[f"batch_{b}"] = {"predict_ms": t.predict_ms / t.calls, "optimise_ms": t.optimise_ms / t.calls,
+                             "total_ms": (t.predict_ms + t.optimise_ms) / t.calls,
+                             "ms_per_ego": (t.predict_ms + t.optimise_ms) / t.calls / b}
+    return out
+
+
+def run_all(world, slot: str, quick: bool = False) -> dict:
+    torch.set_num_threads(1)
+    frames = 60 if quick else 400
+    vid = _busy_vehicle(world, slot)
+    f0 = int(world.log(slot).track(vid).frames[0]) + 20
+    from ppuu.raster import bench_rasteriser
+
+    results = {
+        "slot": slot,
+        "frames": frames,
+        "torch_threads": torch.get_num_threads(),
+        "sumo_raw": bench_sumo_raw(world, slot, frames),
+        "replay_floor": bench_replay_floor(world, slot, f0, frames, exclude=vid),
+        "cosim_replay": bench_cosim(world, slot, vid, "replay", frames),
+        "cosim_sumo": bench_cosim(world, slot, vid, "sumo", frames),
+        "render": bench_rasteriser(batch=150, repeats=3 if quick else 20),
+        "dfm_km_mpc": bench_planner(world, slot, vid, (1, 150) if not quick else (1, 8),
+                                    repeats=2 if quick else 5),
+    }
+    results["ratio_cosim_replay_to_floor"] = (results["cosim_replay"]["ms_per_step"]
+                                              / results["replay_floor"]["ms_per_step"])
+    return results

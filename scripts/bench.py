@@ -1,0 +1,48 @@
+#!/usr/bin/env python3
+"""Performance figures of the co-simulation, measured side by side in one run (see cosim/bench.py).
+
+  python scripts/bench.py --json bench.json      # the full set (a few minutes)
+  python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--quick", action="store_true", help="short runs (smoke test)")
+    p.add_argument("--slot", default="0500-0515")
+    p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
+    args = p.parse_args(argv)
+    from cosim.bench import run_all
+    from cosim.world import get_world
+
+    res = run_all(get_world(args.data), args.slot, quick=args.quick)
+    text = json.dumps(res, indent=2)
+    print(text)
+    f, s = res["replay_floor"], res["cosim_replay"]
+    mpc = res["dfm_km_mpc"]
+    raw = res['sumo_raw']
+    print(f"\nSUMO raw {raw['steps_per_s']:.0f} steps/s ({raw['mean_vehicles']:.0f} veh)"
+          f" | replay floor {f['ms_per_step']:.2f} ms ({f['mean_vehicles']:.0f} veh) | full replay step "
+          f"{s['ms_per_step']:.2f} ms (x{res['ratio_cosim_replay_to_floor']:.2f}) | full SUMO step "
+          f"{res['cosim_sumo']['ms_per_step']:.2f} ms")
+    print(f"render {res['render']['rasters_per_s']:.0f} rasters/s (batch 150), "
+          f"{res['render']['ms_single']:.3f} ms single")
+    for b, m in mpc.items():
+        print(f"DFM-KM MPC {b}: predict {m['predict_ms']:.1f} ms + optimise {m['optimise_ms']:.1f} ms")
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -5,11 +5,13 @@ the same 10 Hz sampling, the same study area and a congestion pattern like the r
 
 - demand: Poisson arrivals per mainline lane plus the Powell Street on-ramp (`SlotSpec`), a vehicle mix
   of cars, trucks and motorcycles with NGSIM-like sizes (`VehicleMix`), written as a SUMO route file by
-  `write_demand` (deterministic for a seed);
+  `demand_xml` (deterministic for a seed);
 - congestion comes from a downstream bottleneck, a lower speed limit on the `down` buffer edge
   (sumo-notes §3), scheduled per slot, so queues spill back through the merge as on the real road;
 - the session uses the pinned options of DESIGN.md §6 (`cosim.sumo.SumoSession`) with LC2013 and a 3 s
-  lane-change duration, so every lane change is continuous;
+  lane-change duration, so every lane change is continuous; each vehicle's lateral speed is kept
+  proportional to its forward speed (`VehicleMix.lat_speed_factor`), so that cars crawling in a jam
+  do not slide sideways;
 - after a warm-up, every vehicle whose front bumper is inside the study area x in [0, 503] m (the ramp
   included) is written every 0.1 s, with NGSIM's Preceding / Following / Space_Headway /
   Time_Headway computed from the recorded positions.
@@ -41,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.network import DEFAULT_NET, RAMP_LANE, REPO_ROOT, RoadMap
+from cosim.ngsim import NGSIM_DTYPE, write_ngsim
 from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
 
 FT = 0.3048
@@ -64,7 +67,7 @@ _RAMP_ROUTE = ("ramp", "aux", "main2", "down")
 _BOTTLENECK_EDGE = "down"
 _BOTTLENECK_EVERY = 10  # steps between updates of the bottleneck's speed limit (1 s)
 _MIN_BOTTLENECK_SPEED = 0.5  # [m/s]; a limit of 0 would stop the downstream edge for good
-_VCLASS_CODE = {"motorcycle": 1, "passenger": 2, "truck": 3}
+_VCLASS_CODE = {"motorcycle": 1, "passenger": 2, "hov": 2, "truck": 3}
 
 
 # -- specifications ------------------------------------------------------------------------------
@@ -186,6 +189,14 @@ SLOTS: dict[str, SlotSpec] = {
 """The three I-80 slots, with growing congestion."""
 
 
+def slot_spec(name: str) -> SlotSpec:
+    """The SlotSpec of a slot name in SLOTS, or a ValueError listing the known ones."""
+    try:
+        return SLOTS[name]
+    except KeyError:
+        raise ValueError(f"unknown slot {name!r}: expected one of {', '.join(SLOTS)}") from None
+
+
 @dataclass(frozen=True)
 class TrackingNoise:
     """Position noise that mimics video tracking: per vehicle, an AR(1) process per axis."""
@@ -206,10 +217,12 @@ def _clipped_normal(rng: np.random.Generator, mean: float, sd: float, lo: float,
     return np.clip(rng.normal(mean, sd, n), lo, hi)
 
 
-def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
+def demand_xml(spec: SlotSpec, end_s: float, seed: int, hov_lane: bool = False) -> str:
     """The SUMO route file (vTypes, routes, Poisson flows) of a slot, as text.  Deterministic in seed.
 
-    end_s [s] is the simulation time at which the flows stop.
+    end_s [s] is the simulation time at which the flows stop.  hov_lane: the net restricts NGSIM lane
+    1 to HOVs (i80_hov.net.xml); its flow then carries cars of vClass "hov" and motorcycles (a
+    passenger car inserted onto the restricted lane is a fatal SUMO error).
     """
     mix = spec.mix
     shares = np.array([mix.car_share, mix.truck_share, mix.moto_share])
@@ -220,42 +233,56 @@ def demand_xml(spec: SlotSpec, end_s: float, seed: int) -> str:
         raise ValueError(f"slot {spec.name}: need 6 non-negative lane flows and a ramp flow")
     rng = np.random.default_rng([seed, 0x1800])  # sizes only; SUMO's own --seed draws the rest
     n_car, n_truck, n_moto = mix.types_per_class
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f"<!-- I-80 demand of slot {spec.name}, seed {seed} (cosim/record.py) -->", "<routes>"]
-    lc = f'maxSpeedLat="{mix.lat_speed_max:.4f}"'
-    lines.append('    <vTypeDistribution id="mix">')
     car_l = _clipped_normal(rng, *mix.car_length, n_car)
     car_w = _clipped_normal(rng, *mix.car_width, n_car)
     car_tau = _clipped_normal(rng, *mix.car_tau, n_car)
-    for i in range(n_car):
-        lines.append(
-            f'        <vType id="car{i:02d}" vClass="passenger" length="{car_l[i]:.2f}" '
+    truck_l = rng.uniform(*mix.truck_length, n_truck)
+    lat = f'maxSpeedLat="{mix.lat_speed_max:.4f}"'
+
+    def cars(prefix: str, vclass: str, share: float) -> list[str]:
+        return [
+            f'        <vType id="{prefix}{i:02d}" vClass="{vclass}" length="{car_l[i]:.2f}" '
             f'width="{car_w[i]:.2f}" minGap="2.0" accel="2.6" decel="4.5" emergencyDecel="9.0" '
             f'sigma="0.5" tau="{car_tau[i]:.2f}" speedFactor="normc(1.0,0.1,0.8,1.2)" '
-            f'{lc} probability="{shares[0] / n_car:.6f}"/>'
-        )
-    truck_l = rng.uniform(*mix.truck_length, n_truck)
+            f'{lat} probability="{share / n_car:.6f}"/>'
+            for i in range(n_car)
+        ]
+
+    def motos(prefix: str, share: float) -> list[str]:
+        return [
+            f'        <vType id="{prefix}{i:02d}" vClass="motorcycle" length="{mix.moto_length:.2f}" '
+            f'width="{mix.moto_width:.2f}" minGap="1.5" accel="3.5" decel="6.0" emergencyDecel="9.0" '
+            f'sigma="0.5" tau="{mix.moto_tau:.2f}" speedFactor="normc(1.05,0.1,0.8,1.25)" '
+            f'{lat} probability="{share / n_moto:.6f}"/>'
+            for i in range(n_moto)
+        ]
+
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
+             f"<!-- I-80 demand of slot {spec.name}, seed {seed} (cosim/record.py) -->", "<routes>"]
+    lines.append('    <vTypeDistribution id="mix">')
+    lines += cars("car", "passenger", shares[0])
     for i in range(n_truck):
         lines.append(
             f'        <vType id="truck{i:02d}" vClass="truck" length="{truck_l[i]:.2f}" '
             f'width="{mix.truck_width:.2f}" minGap="2.5" accel="1.3" decel="4.0" emergencyDecel="7.0" '
-            f'sigma="0.5" tau="{mix.truck_tau:.2f}" maxSpeed="27.0" speedFactor="normc(0.95,0.05,0.8,1.1)" '
-            f'{lc} probability="{shares[1] / n_truck:.6f}"/>'
+            f'sigma="0.5" tau="{mix.truck_tau:.2f}" maxSpeed="27.0" '
+            f'speedFactor="normc(0.95,0.05,0.8,1.1)" {lat} probability="{shares[1] / n_truck:.6f}"/>'
         )
-    for i in range(n_moto):
-        lines.append(
-            f'        <vType id="moto{i:02d}" vClass="motorcycle" length="{mix.moto_length:.2f}" '
-            f'width="{mix.moto_width:.2f}" minGap="1.5" accel="3.5" decel="6.0" emergencyDecel="9.0" '
-            f'sigma="0.5" tau="{mix.moto_tau:.2f}" speedFactor="normc(1.05,0.1,0.8,1.25)" '
-            f'{lc} probability="{shares[2] / n_moto:.6f}"/>'
-        )
+    lines += motos("moto", shares[2])
     lines.append("    </vTypeDistribution>")
+    if hov_lane:
+        hov_share = shares[0] / (shares[0] + shares[2])
+        lines.append('    <vTypeDistribution id="hov">')
+        lines += cars("hov", "hov", hov_share)
+        lines += motos("hovmoto", 1.0 - hov_share)
+        lines.append("    </vTypeDistribution>")
     lines.append(f'    <route id="main" edges="{" ".join(_MAIN_ROUTE)}"/>')
     lines.append(f'    <route id="ramp" edges="{" ".join(_RAMP_ROUTE)}"/>')
     for ngsim_lane, q in enumerate(spec.lane_flow_vph, start=1):
         if q > 0:
             lines.append(
-                f'    <flow id="lane{ngsim_lane}" type="mix" route="main" begin="0" end="{end_s:.1f}" '
+                f'    <flow id="lane{ngsim_lane}" type="{"hov" if hov_lane and ngsim_lane == 1 else "mix"}" '
+                f'route="main" begin="0" end="{end_s:.1f}" '
                 f'period="exp({q / 3600.0:.6f})" departLane="{6 - ngsim_lane}" departSpeed="max" '
                 f'departPos="base"/>'
             )
@@ -395,9 +422,7 @@ def record(
     seed: SUMO's --seed and the seed of the vehicle sizes and the noise.  noise: optional tracking
     noise (off by default).  progress: True for a tqdm bar, or a callback (frames done, total).
     """
-    from cosim.ngsim import NGSIM_DTYPE
-
-    spec = SLOTS[spec] if isinstance(spec, str) else spec
+    spec = slot_spec(spec) if isinstance(spec, str) else spec
     if minutes <= 0:
         raise ValueError(f"minutes must be positive, got {minutes}")
     net_file = Path(net_file)
@@ -430,7 +455,8 @@ def record(
 
     with tempfile.TemporaryDirectory(prefix="i80-demand-") as tmp:
         demand = Path(tmp) / f"{spec.name}.rou.xml"
-        demand.write_text(demand_xml(spec, end_s, seed))
+        hov_lane = any(lane.allow_hov_only for lane in roadmap.lanes)
+        demand.write_text(demand_xml(spec, end_s, seed, hov_lane=hov_lane))
         demand_sha = _sha256_file(demand)
         session = SumoSession(net_file, config=SumoConfig(seed=seed), route_files=[demand])
         with session:
@@ -624,8 +650,6 @@ def slot_file_names(slot: str) -> tuple[str, str]:
 def write_recording(rec: Recording, out_dir: str | Path, stem: str | None = None) -> tuple[Path, Path]:
     """Write rec as out_dir/<stem>.txt (NGSIM format) and out_dir/<stem>.json (provenance), both
     atomically.  stem defaults to "trajectories-<slot>"."""
-    from cosim.ngsim import write_ngsim
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = stem or f"trajectories-{rec.meta['slot']}"
@@ -676,7 +700,7 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
     SUMO records a fresh file instead of reusing a stale one.  Concurrent callers (a process pool)
     wait on a lock instead of recording twice.  The default 2-minute slot takes about 20-40 s once.
     """
-    spec = SLOTS[slot]
+    spec = slot_spec(slot)
     net_file = Path(net_file)
     key = _recording_key(spec, minutes, seed, net_file)
     out_dir = cache_dir()

@@ -43,6 +43,7 @@ cache-sized; egos are independent, so chunking does not change the plan.
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 import time
@@ -60,7 +61,8 @@ from ppuu.costs import (
     jerk_cost,
     km_cost,
 )
-from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES
+from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, RasterSpec
+
 
 @dataclass(frozen=True)
 class DfmKmMpcConfig:
@@ -88,8 +90,10 @@ class DfmKmMpcConfig:
     """Time step [s]."""
     backend: str = "sparse"
     """'sparse' (hand-written gradient at the non-zero pixels) or 'autograd' (slow reference)."""
-    chunk_pixels: int = 1 << 17
-    """Target size (steps x padded pixels) of one chunk of egos optimised together."""
+    chunk_egos: int = 4
+    """Egos optimised together by the sparse backend (their pixel lists share one padded length;
+    larger chunks amortise per-call overheads, smaller ones stay in cache).  Results do not depend
+    on it beyond float rounding."""
 
     def __post_init__(self):
         if self.horizon < 2 or self.iterations < 0:
@@ -104,6 +108,8 @@ class DfmKmMpcConfig:
                 f"DfmKmMpcConfig.action_mean/std: expected two values, std > 0, got "
                 f"{self.action_mean}, {self.action_std}"
             )
+        if self.chunk_egos < 1:
+            raise ValueError(f"DfmKmMpcConfig.chunk_egos must be >= 1, got {self.chunk_egos}")
         if self.backend not in ("sparse", "autograd"):
             raise ValueError(f"DfmKmMpcConfig.backend: 'sparse' or 'autograd', got {self.backend!r}")
 
@@ -128,28 +134,66 @@ class PlanResult:
 # The sparse C^km with its analytic gradient
 
 
+class _Workspace:
+    """Arrays reused across planning steps.
+
+    Fresh multi-megabyte allocations are returned to the OS when freed and page-faulted in again on
+    the next use, which costs more than the arithmetic done in them; a planner called every step
+    keeps them instead.  `get` hands out views of the first prod(shape) elements of a per-name buffer
+    (contents undefined).
+    """
+
+    def __init__(self):
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        n = math.prod(shape)
+        buf = self._bufs.get(name)
+        if buf is None or buf.dtype != dtype or buf.size < n:
+            buf = np.empty(max(n, int(1.25 * buf.size) if buf is not None else n), dtype=dtype)
+            self._bufs[name] = buf
+        return buf[:n].reshape(shape)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_tables(spec: RasterSpec, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and left offsets [m] of each flattened pixel (rows * cols + 1,); the last is a pad
+    placed far outside any mask (it contributes exactly zero whatever its value)."""
+    fwd, left = (t.numpy() for t in spec.pixel_offsets(dtype=torch.float64))
+    tab_f = np.append(np.repeat(fwd, spec.cols), _FAR).astype(dtype)
+    tab_l = np.append(np.tile(left, spec.rows), 0.0).astype(dtype)
+    tab_f.setflags(write=False)
+    tab_l.setflags(write=False)
+    return tab_f, tab_l
+
+
+_FAR = 1.0e4
+"""Forward offset [m] of padding entries: outside every mask."""
+
+
 class SparseKmObjective:
     """C^km of a plan as a function of its z-scored actions, at the frames' non-zero pixels only.
 
     Built once per planning step from ego_states (B, 5), ref_states (B, T, 5), frames
     (B, T, 3|4, rows, cols) in [0, 1] and lengths, widths (B,) [m] (CPU tensors; the computation
-    runs in ego_states' dtype); then `grad(z)` returns dJ/dz and `terms(z)` the raw terms and the
-    total, for z-scored plans z (B, 2, T) (channel-major, so that the cumulative sums of the
-    closed-form KM are matmuls along the last axis).  Equal to kinematics.rollout followed by
-    costs.km_cost (tested in float64).
+    runs in ego_states' dtype); then `grad(z)` returns dJ/dz, `optimise(z, ...)` runs the planner's
+    descent and `terms(z)` returns the raw terms and the total, for z-scored plans z (B, 2, T)
+    (channel-major, so that the cumulative sums of the closed-form KM are matmuls along the last
+    axis).  Equal to kinematics.rollout followed by costs.km_cost (tested in float64).
 
-    Per step s = (ego, t) the pixels are "entries" e of a padded list of length P: one per non-zero
-    lane/off-road pixel (mask M^side) and one per non-zero vehicle pixel (mask M^car, whose lateral
-    factor is capped at 1).  With the scaled pose matrix W_s (2, 3) = [[kx c, kx s, kx e1],
+    Per step s = (ego, t) the pixels are "entries" e of a padded list of length P = Pc + Ps: first
+    the non-zero vehicle pixels (mask M^car, lateral factor capped at 1), then the lane/off-road
+    pixels (M^side).  With the scaled pose matrix W_s (2, 3) = [[kx c, kx s, kx e1],
     [-ky s, ky c, ky e2]] and [f, l, -1] the entry's offsets [m] from the reference centre,
 
         b = W_s [f, l, -1]^T = (kx B_1, ky B_2),   r = (d_x kx - |b_1|, d_y ky - |b_2|)^+,
-        m = r_x min(r_y, cap),   cost_s = sum_e w_e m^alpha / I_x(s)
+        m = r_x r_y (r_y capped at 1 for vehicle entries),   cost_s = sum_e v_e m^alpha / I_x(s)
 
-    (kx = 1/(d_x - l/2), ky = 1/(d_y - w/2), cap = 1 for vehicle entries and inf otherwise, w_e the
-    entry's weighted channel values), so dcost_s/dW_s = -(1/I_x) sum_e sign(b) dcost/dr [f, l, -1]
-    is a second batched matmul.  The pixel-sized work runs in torch on buffers allocated once; the
-    per-step chain (T x a few numbers per ego) runs in NumPy, whose per-call overhead is ~3x lower.
+    (kx = 1/(d_x - l/2), ky = 1/(d_y - w/2), v_e the entry's weighted channel values^p), so
+    dcost_s/dW_s = -(1/I_x) sum_e sign(b) (dcost/dr) [f, l, -1] is a second batched matmul.  The
+    pixel-sized work runs in torch on reused buffers; the per-step chain (a few numbers per step
+    and ego) runs in NumPy, whose per-call overhead is ~3x lower.  With a shared `workspace` (the
+    planner's), building another objective invalidates this one.
     """
 
     def __init__(
@@ -163,6 +207,7 @@ class SparseKmObjective:
         action_mean: torch.Tensor,
         action_std: torch.Tensor,
         dt: float,
+        workspace: _Workspace | None = None,
     ):
         tdtype = ego_states.dtype
         dtype = np.float64 if tdtype == torch.float64 else np.float32
@@ -170,26 +215,28 @@ class SparseKmObjective:
         self.cfg, self.B, self.T, self.dt = cost, B, T, dt
         self.tdtype, self.dtype = tdtype, dtype
         self.alpha = float(cost.alpha)
+        self.ws = workspace or _Workspace()
 
         def arr(t):
-            return t.detach().to(torch.float64).cpu().numpy().astype(dtype)
+            return t.detach().cpu().to(torch.float64).numpy()
 
         ego = arr(ego_states)
         lengths_np, widths_np = arr(lengths).reshape(B), arr(widths).reshape(B)
         std = arr(action_std).reshape(1, 2, 1)
-        self.std = std
-        self.std_dt = std * dt
-        self.mean_dt = arr(action_mean).reshape(1, 2, 1) * dt
-        self.half_l = (lengths_np / 2)[:, None]  # (B, 1)
-        self.len_b = lengths_np[:, None]
+        self.std_dt = (std * dt).astype(dtype)
+        self.mean_dt = (arr(action_mean).reshape(1, 2, 1) * dt).astype(dtype)
+        self.half_l = (lengths_np / 2)[:, None].astype(dtype)  # (B, 1)
+        self.len_b = lengths_np[:, None].astype(dtype)
         # Positions are kept relative to the ego's start (float32 precision at x ~ 500 m).
         theta0 = np.arctan2(ego[:, 3], ego[:, 2])
-        self.base = np.stack([ego[:, 4], theta0], axis=1)[:, :, None]  # (B, 2, 1): v0, theta0
-        ref = ref_states.detach().to(torch.float64).cpu().numpy()
+        self.base = np.stack([ego[:, 4], theta0], axis=1)[:, :, None].astype(dtype)  # (B, 2, 1)
+        ref = arr(ref_states)
         ur = ref[..., 2:4] / np.linalg.norm(ref[..., 2:4], axis=-1, keepdims=True)
         self.theta_r = np.arctan2(ur[..., 1], ur[..., 0]).astype(dtype)  # (B, T)
         cr = ref[..., 0:2] + lengths_np[:, None, None] / 2 * ur - ego[:, None, 0:2]
-        self.cr = np.ascontiguousarray(cr.transpose(0, 2, 1)).astype(dtype)  # (B, 2, T)
+        self.cdtype = np.complex128 if dtype == np.float64 else np.complex64
+        self.ur_conj = np.exp(-1j * self.theta_r).astype(self.cdtype)  # (B, T)
+        self.cr = (cr[..., 0] + 1j * cr[..., 1]).astype(self.cdtype)  # (B, T) reference centres
         # x @ tri_up = cumsum along the last axis; g @ tri_inc = reverse inclusive cumsum,
         # g @ tri_strict = reverse exclusive cumsum.
         ones = np.ones((T, T), dtype=dtype)
@@ -198,14 +245,13 @@ class SparseKmObjective:
         self.tri_strict = np.tril(ones, -1)
         diff = np.eye(T, dtype=dtype)[1:] - np.eye(T, dtype=dtype)[:-1]
         self.jerk_mat = (2.0 * cost.jerk_weight / T) * (diff.T @ diff)  # d(w_j C_jerk)/dz = z @ this
-        dest = np.zeros((2, T), dtype=dtype)
-        dest[0, :] = -cost.destination_weight  # d(-w_d x_{T-1})/dx_k, reverse-cumsummed
-        dest[0, 0] += cost.destination_weight  # d(+w_d x_0)/dx_0
-        self.dest_grad = dest
+        dest = np.full(T, -cost.destination_weight)  # d(-w_d x_{T-1})/dx_k, reverse-cumsummed
+        dest[0] += cost.destination_weight  # d(+w_d x_0)/dx_0
+        self.dest_grad = dest.astype(self.cdtype)  # (x + iy) components
         # Lateral mask constants per ego (d_y does not depend on the speed).
         dy = widths_np / 2 + cost.lane_width
         ky = 1.0 / (dy - widths_np / 2)
-        self.ky, self.neg_ky = ky[:, None], -ky[:, None]
+        self.ky, self.neg_ky = ky[:, None].astype(dtype), -ky[:, None].astype(dtype)
         # Pose matrices and d k, shared with torch (the pixel-sized work) without copies.
         self.w_np = np.zeros((B, T, 2, 3), dtype=dtype)
         self.dk_np = np.zeros((B, T, 2, 1), dtype=dtype)
@@ -214,147 +260,175 @@ class SparseKmObjective:
         self.w_t = torch.from_numpy(self.w_np).view(B * T, 2, 3)
         self.dk_t = torch.from_numpy(self.dk_np).view(B * T, 2, 1)
         self.h_t = torch.from_numpy(self.h_np).view(B * T, 2, 3)
-        self._extract(frames)
         a = self.alpha
+        self.ix_const = (a + 1) / 2
         disc = discount_weights(T, cost.gamma, dtype=torch.float64).numpy()  # (T,)
         if cost.normalise:
             iy_side = 2 * dy ** (a + 1) / ((a + 1) * (dy - widths_np / 2) ** a)
             iy_car = 2 * (widths_np / 2 + (dy - widths_np / 2) / (a + 1))
-            group = np.stack([iy_car, iy_side, iy_side], axis=1) / cost.raster.pixel**2  # (B, 3)
+            group = np.stack([iy_car, iy_side], axis=1) / cost.raster.pixel**2  # (B, 2)
         else:
-            group = np.ones((B, 3))
-        # term_scale (S, 3, 1): k gamma^(t+1) / T / (I_y / pixel^2); the speed-dependent 1/I_x is
-        # applied per step after the pixel sums.
-        term_scale = cost.mask_scale * disc[None, :, None] / group[:, None, :]
-        self.term_scale = torch.from_numpy(term_scale.reshape(B * T, 3, 1).astype(dtype))
-        w = torch.tensor([cost.proximity_weight, cost.lane_weight, cost.offroad_weight], dtype=tdtype)
-        self.grad_weight = a * (self.values * (self.term_scale * w.reshape(1, 3, 1))).sum(1)  # (S, P)
+            group = np.ones((B, 2))
+        # (S, 2): k gamma^(t+1) / T / (I_y / pixel^2) for vehicle and side entries; the
+        # speed-dependent 1/I_x is applied per step after the pixel sums.
+        self.term_scale = (cost.mask_scale * disc[None, :, None] / group[:, None, :]).reshape(B * T, 2)
+        self._extract(frames)
 
     def _extract(self, frames):
-        """Non-zero pixels of each frame into padded per-step entry lists (S, ., P)."""
-        spec, tdtype = self.cfg.raster, self.tdtype
+        """Non-zero pixels of each frame into padded per-step entry lists (vehicles, then side)."""
+        spec, cfg, ws, dtype = self.cfg.raster, self.cfg, self.ws, self.dtype
         S, RC = self.B * self.T, spec.rows * spec.cols
-        img = frames[:, :, :3].to(tdtype).reshape(S, 3, RC).clamp_min(0.0)
+        img = frames.detach().cpu().reshape(S, frames.shape[2], RC)
+        img = img.numpy() if img.dtype == self.tdtype else img.to(self.tdtype).numpy()
         lanes, veh, off = img[:, CH_LANES], img[:, CH_VEHICLES], img[:, CH_OFFROAD]
-        # Entries 0..RC-1: lane/off-road pixels, RC..2RC-1: vehicle pixels, 2RC: a zero dummy.
-        occ = torch.cat([(lanes + off) > 0, veh > 0], dim=1)  # (S, 2RC)
-        counts = occ.sum(1)
-        P = max(int(counts.max()), 1)
-        rank = torch.cumsum(occ, 1) - 1
-        rank = torch.where(occ, rank, P)  # unoccupied entries go to a column that is dropped
-        entry = torch.full((S, P + 1), 2 * RC, dtype=torch.long)
-        entry.scatter_(1, rank, torch.arange(2 * RC).expand(S, 2 * RC))
-        entry = entry[:, :P].contiguous()  # (S, P) entry ids; 2RC pads
-        fwd, left = spec.pixel_offsets(dtype=tdtype)
-        coords = torch.stack(
-            [
-                fwd[:, None].expand(spec.rows, spec.cols).reshape(RC),
-                left[None, :].expand(spec.rows, spec.cols).reshape(RC),
-                torch.full((RC,), -1.0, dtype=tdtype),
-            ]
-        )
-        coords = torch.cat([coords, coords, torch.tensor([[0.0], [0.0], [-1.0]], dtype=tdtype)], dim=1)
-        self.xy_t = coords.index_select(1, entry.reshape(-1)).reshape(3, S, P).transpose(0, 1).contiguous()
-        table = torch.zeros(S, 3, 2 * RC + 1, dtype=tdtype)  # (proximity, lane, offroad) values
-        table[:, 1, :RC] = lanes
-        table[:, 2, :RC] = off
-        table[:, 0, RC : 2 * RC] = veh
-        values = torch.gather(table, 2, entry[:, None, :].expand(S, 3, P))
-        self.values = values.pow_(self.cfg.image_power)  # (S, 3, P)
-        cap = torch.full((2 * RC + 1,), math.inf, dtype=tdtype)
-        cap[RC : 2 * RC] = 1.0
-        self.cap = cap[entry]  # (S, P): the flat nose of M^car
-        self.pixels = int(counts.sum())
-        self.padded = P
-        self._b = torch.empty(S, 2, P, dtype=tdtype)
-        self._r = torch.empty_like(self._b)
-        self._ry = torch.empty(S, P, dtype=tdtype)
-        self._m = torch.empty_like(self._ry)
+        car = ws.get("occ_car", (S, RC), np.bool_)
+        side = ws.get("occ_side", (S, RC), np.bool_)
+        np.greater(veh, 0.0, out=car)
+        np.greater(lanes, 0.0, out=side)
+        side |= off > 0.0
+        n_car = np.count_nonzero(car, axis=1)
+        n_side = np.count_nonzero(side, axis=1)
+        pc = int(n_car.max())
+        P = max(pc + int(n_side.max()), 1)
+        seg = np.arange(S)
+        tab_f, tab_l = _pixel_tables(spec, dtype)
+        xy = ws.get("xy", (S, 3, P), dtype)
+        xy[:, 0] = _FAR
+        xy[:, 1] = 0.0
+        xy[:, 2] = -1.0
+        gw = ws.get("gw", (S, P), dtype)  # alpha * d(total)/d(m^alpha): the gradient weights
+        v1 = ws.get("v1", (S, P), dtype)  # vehicles^p (vehicle entries) or lanes^p (side entries)
+        v2 = ws.get("v2", (S, P), dtype)  # off-road^p (side entries)
+        gw.fill(0.0)
+        v1.fill(0.0)
+        v2.fill(0.0)
+        a, p = self.alpha, cfg.image_power
+        for occ, counts, offset, chans, weights, scale in (
+            (car, n_car, 0, (veh, None), (cfg.proximity_weight, 0.0), self.term_scale[:, 0]),
+            (side, n_side, pc, (lanes, off), (cfg.lane_weight, cfg.offroad_weight), self.term_scale[:, 1]),
+        ):
+            flat = np.flatnonzero(occ)  # s * RC + pixel, sorted
+            start = np.cumsum(counts) - counts
+            pix = flat - np.repeat(seg * RC, counts)
+            col = np.arange(flat.shape[0]) - np.repeat(start - offset, counts)
+            dest = np.repeat(seg * P, counts) + col  # into (S, P)
+            dest3 = np.repeat(seg * 3 * P, counts) + col  # into (S, 3, P)
+            xy.reshape(-1)[dest3] = tab_f[pix]
+            xy.reshape(-1)[dest3 + P] = tab_l[pix]
+            val1 = chans[0].reshape(-1)[flat] ** p
+            v1.reshape(-1)[dest] = val1
+            g = weights[0] * val1
+            if chans[1] is not None:
+                val2 = chans[1].reshape(-1)[flat] ** p
+                v2.reshape(-1)[dest] = val2
+                g += weights[1] * val2
+            gw.reshape(-1)[dest] = (a * g * np.repeat(scale, counts)).astype(dtype)
+        self.pc, self.padded, self.pixels = pc, P, int(n_car.sum() + n_side.sum())
+        self.xy_t = torch.from_numpy(xy)
+        self.gw_t = torch.from_numpy(gw)
+        self.v1_t, self.v2_t = torch.from_numpy(v1), torch.from_numpy(v2)
+        self._b = torch.from_numpy(ws.get("b", (S, 2, P), dtype))
+        self._r = torch.from_numpy(ws.get("r", (S, 2, P), dtype))
+        self._m = torch.from_numpy(ws.get("m", (S, P), dtype))
+        self._t = torch.from_numpy(ws.get("t", (S, P), dtype))
+        self._open = torch.from_numpy(ws.get("open", (S, pc), dtype))
 
     # -- the per-step chain (NumPy) -------------------------------------------------------------
 
     def _forward(self, z):
-        """KM rollout and pose matrices for z (B, 2, T); fills w_np, dk_np; returns the cache."""
+        """KM rollout and pose matrices for z (B, 2, T); fills w_np, dk_np; returns the cache.
+
+        Planar vectors are complex numbers here (x + iy): a heading is exp(i theta), and rotating
+        into a heading's frame is a product with its conjugate.
+        """
         inc = z * self.std_dt + self.mean_dt  # (B, 2, T): a0 dt, a1 dt
         a1dt = inc[:, 1].copy()
         np.arctan(a1dt, out=inc[:, 1])  # heading increments atan(a1 dt)
-        after = np.add.accumulate(inc, axis=2) + self.base  # (v, theta) after each step
+        after = np.add.accumulate(inc, axis=2)
+        after += self.base  # (v, theta) after each step
         before = after - inc
-        cb, sb = np.cos(before[:, 1]), np.sin(before[:, 1])
-        vel = np.empty_like(before)
-        np.multiply(before[:, 0], cb, out=vel[:, 0])
-        np.multiply(before[:, 0], sb, out=vel[:, 1])
-        pos = vel @ self.tri_up_dt  # (B, 2, T) positions after each step, rel. to the start
-        theta, speed = after[:, 1], after[:, 0]
-        ca, sa = np.cos(theta), np.sin(theta)
-        q = pos - self.cr
-        qu = q[:, 0] * ca + q[:, 1] * sa  # (KM rear-centre - reference centre) . u_s
-        e1 = qu + self.half_l
-        e2 = q[:, 1] * ca - q[:, 0] * sa
-        dphi = theta - self.theta_r
-        c, s = np.cos(dphi), np.sin(dphi)
-        dx = (np.maximum(speed, self.cfg.min_speed) + self.len_b) * self.cfg.safe_time + self.cfg.safe_margin
+        ub = np.empty(before.shape[::2], dtype=self.cdtype)  # heading before each step (B, T)
+        np.cos(before[:, 1], out=ub.real)
+        np.sin(before[:, 1], out=ub.imag)
+        pos = (ub * before[:, 0]) @ self.tri_up_dt  # positions after each step, rel. to the start
+        ua = np.empty_like(ub)  # KM heading after each step
+        np.cos(after[:, 1], out=ua.real)
+        np.sin(after[:, 1], out=ua.imag)
+        rel = ua * self.ur_conj  # (c, s): the KM heading in the reference frame
+        qe = (pos - self.cr) * np.conj(ua)  # (q.u, q.n): rear-centre - reference centre, KM frame
+        c, s, qu, e2 = rel.real, rel.imag, qe.real, qe.imag
+        cfg = self.cfg
+        dx = np.maximum(after[:, 0], cfg.min_speed)
+        dx += self.len_b
+        dx *= cfg.safe_time
+        dx += cfg.safe_margin
         kx = 1.0 / (dx - self.half_l)
         w = self.w_np
         np.multiply(kx, c, out=w[:, :, 0, 0])
         np.multiply(kx, s, out=w[:, :, 0, 1])
-        np.multiply(kx, e1, out=w[:, :, 0, 2])
+        np.multiply(kx, qu + self.half_l, out=w[:, :, 0, 2])  # kx e1
         np.multiply(self.neg_ky, s, out=w[:, :, 1, 0])
         np.multiply(self.ky, c, out=w[:, :, 1, 1])
         np.multiply(self.ky, e2, out=w[:, :, 1, 2])
         dxkx = self.dk_np[:, :, 0, 0]
         np.multiply(dx, kx, out=dxkx)
-        if self.cfg.normalise:
-            a = self.alpha
-            inv_ix = ((a + 1) / 2) / (dx * dxkx**a)  # 1 / I_x
+        if cfg.normalise:
+            inv_ix = self.ix_const / (dx * dxkx**self.alpha)  # 1 / I_x
         else:
             inv_ix = np.ones_like(dx)
-        return a1dt, before, cb, sb, pos, ca, sa, qu, e2, c, s, kx, inv_ix
+        return a1dt, before, ub, pos, ua, qu, e2, c, s, kx, inv_ix
 
-    def _pixels_grad(self):
-        """-dcost/dW into h_np (unnormalised), from the pose matrices in w_np, dk_np."""
-        b, r, ry, m = self._b, self._r, self._ry, self._m
+    def _masks(self):
+        """b = W [f, l, -1] and r = (d k - |b|)^+ with the vehicle entries' r_y capped at 1."""
+        b, r, pc = self._b, self._r, self.pc
         torch.bmm(self.w_t, self.xy_t, out=b)
         torch.abs(b, out=r)
         torch.sub(self.dk_t, r, out=r).clamp_min_(0.0)
-        rx, r_y = r[:, 0], r[:, 1]
-        torch.minimum(r_y, self.cap, out=ry)
+        if pc:
+            ry_car = r[:, 1, :pc]
+            torch.lt(ry_car, 1.0, out=self._open)  # 1 off the flat nose, where r_y has a slope
+            ry_car.clamp_max_(1.0)
+        return b, r
+
+    def _pixels_grad(self):
+        """-(I_x) dcost/dW into h_np, from the pose matrices in w_np, dk_np."""
+        b, r = self._masks()
+        m, t, pc = self._m, self._t, self.pc
+        rx, ry = r[:, 0], r[:, 1]
         torch.mul(rx, ry, out=m)
-        if self.alpha != 2.0:
+        if self.alpha == 1.0:
+            torch.gt(m, 0.0, out=m)  # m^0, taken as 0 outside the mask
+        elif self.alpha != 2.0:
             m.pow_(self.alpha - 1.0)
-        m.mul_(self.grad_weight)  # alpha w m^(alpha-1) = dcost/dm
-        if self.alpha == 1.0:  # m^0 = 1 does not vanish outside the mask: zero the clamped entries
-            m.mul_(torch.gt(rx, 0.0, out=torch.empty_like(m)))
-            m.mul_(torch.gt(r_y, 0.0, out=torch.empty_like(m)))
-        # In place, r becomes dcost/dr: r_y <- dcost/dm 1[r_y < cap] r_x, r_x <- dcost/dm min(r_y, cap).
-        torch.lt(r_y, self.cap, out=r_y)
-        r_y.mul_(m).mul_(rx)
-        torch.mul(m, ry, out=rx)
-        torch.copysign(r, b, out=r)  # = -dcost/db (sign of b; r >= 0)
-        torch.bmm(r, self.xy_t.transpose(1, 2), out=self.h_t)
+        m.mul_(self.gw_t)  # d cost / d m
+        torch.mul(m, ry, out=t)  # d cost / d r_x
+        torch.mul(m, rx, out=ry)  # d cost / d r_y (r_y is no longer needed)
+        if pc:
+            ry[:, :pc].mul_(self._open)
+        torch.copysign(t, b[:, 0], out=b[:, 0])  # sign(b) dcost/dr = -dcost/db
+        torch.copysign(ry, b[:, 1], out=b[:, 1])
+        torch.bmm(b, self.xy_t.transpose(1, 2), out=self.h_t)
 
     def _grad_np(self, z):
         """dJ/dz (B, 2, T) at z (B, 2, T), NumPy."""
-        a1dt, before, cb, sb, pos, ca, sa, qu, e2, c, s, kx, inv_ix = self._forward(z)
+        a1dt, before, ub, pos, ua, qu, e2, c, s, kx, inv_ix = self._forward(z)
         self._pixels_grad()
-        h = self.h_np  # (B, T, 2, 3) = -dcost/dW times I_x
+        h = self.h_np  # (B, T, 2, 3) = -I_x dcost/dW, W = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]]
         fx, fy = kx * inv_ix, self.ky * inv_ix
-        hx0, hx1, hx2 = (h[:, :, 0, k] * fx for k in range(3))
-        hy0, hy1, hy2 = (h[:, :, 1, k] * fy for k in range(3))
-        # dcost/d(c, s, e1, e2) = -(entries of W's gradient chained through W = (kx, ky) [...]).
-        gc = -(hx0 + hy1)
-        gs = hy0 - hx1
-        ge1, ge2 = -hx2, -hy2
-        # To the KM state: e1 = q.u + l/2, e2 = q.n, (c, s) = (cos, sin)(theta - theta_r).
-        gth = c * gs - s * gc + ge1 * e2 - ge2 * qu
-        gpos = np.empty_like(pos)
-        np.subtract(ge1 * ca, ge2 * sa, out=gpos[:, 0])
-        np.add(ge1 * sa, ge2 * ca, out=gpos[:, 1])
-        # Through the closed-form KM: positions are cumulative sums of v_before (cos, sin)(th_before).
-        gcum = gpos @ self.tri_inc + self.dest_grad
-        gh = np.empty_like(pos)
-        np.multiply(cb * gcum[:, 0] + sb * gcum[:, 1], self.dt, out=gh[:, 0])  # d/d(v increments)
-        np.multiply((cb * gcum[:, 1] - sb * gcum[:, 0]) * before[:, 0], self.dt, out=gh[:, 1])
+        minus_gc = h[:, :, 0, 0] * fx + h[:, :, 1, 1] * fy
+        gs = h[:, :, 1, 0] * fy - h[:, :, 0, 1] * fx
+        minus_ge = np.empty_like(ua)  # -(dcost/de1 + i dcost/de2)
+        np.multiply(h[:, :, 0, 2], fx, out=minus_ge.real)
+        np.multiply(h[:, :, 1, 2], fy, out=minus_ge.imag)
+        # To the KM state: e1 = q.u + l/2, e2 = q.n, (c, s) = (cos, sin)(theta - theta_r), so
+        # dcost/dtheta = c gs - s gc + ge1 e2 - ge2 (q.u) and dcost/dq = (ge1 + i ge2) u.
+        gth = c * gs + s * minus_gc + (minus_ge.imag * qu - minus_ge.real * e2)
+        # Through the closed-form KM: positions are cumulative sums of v_before u_before dt.
+        gcum = self.dest_grad - (minus_ge * ua) @ self.tri_inc  # dcost/d(velocity increments)
+        gw = gcum * np.conj(ub)  # (d/dv_before, v_before d/dtheta_before) / dt
+        gh = np.empty_like(before)
+        np.multiply(gw.real, self.dt, out=gh[:, 0])
+        np.multiply(gw.imag, before[:, 0] * self.dt, out=gh[:, 1])
         gh[:, 1] += gth
         ginc = gh @ self.tri_strict
         ginc[:, 1] += gth
@@ -364,7 +438,6 @@ class SparseKmObjective:
         return ginc
 
     def _optimise_np(self, z, iterations: int, lr: float, clip: float):
-        """`iterations` clipped gradient steps from z (B, 2, T); returns the new z."""
         z = z.copy()
         for _ in range(iterations):
             g = self._grad_np(z)
@@ -374,40 +447,42 @@ class SparseKmObjective:
             z -= lr * g
         return z
 
+    def _np(self, z: torch.Tensor) -> np.ndarray:
+        return np.ascontiguousarray(z.detach().cpu().numpy(), dtype=self.dtype)
+
     # -- public (torch) -------------------------------------------------------------------------
 
     def grad(self, z: torch.Tensor) -> torch.Tensor:
         """dJ/dz (B, 2, T) of the total C^km at z (B, 2, T)."""
-        g = self._grad_np(z.detach().cpu().numpy().astype(self.dtype))
-        return torch.from_numpy(g).to(self.tdtype)
+        return torch.from_numpy(self._grad_np(self._np(z)))
 
     def optimise(self, z: torch.Tensor, iterations: int, lr: float, clip: float) -> torch.Tensor:
-        """Run the planner's gradient descent from z (B, 2, T) (inf-norm clip per ego)."""
-        out = self._optimise_np(z.detach().cpu().numpy().astype(self.dtype), iterations, lr, clip)
-        return torch.from_numpy(out).to(self.tdtype)
+        """The planner's descent from z (B, 2, T): z <- z - lr g with g clipped per ego to
+        max |g| <= clip (torch's inf-norm clip_grad_norm_: g * min(1, clip / (max|g| + 1e-6)))."""
+        return torch.from_numpy(self._optimise_np(self._np(z), iterations, lr, clip))
 
     def terms(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         """Raw C^km terms and the weighted total, each (B,), at z (B, 2, T)."""
-        B, T = self.B, self.T
-        zn = z.detach().cpu().numpy().astype(self.dtype)
-        *_, pos, _, _, _, _, _, _, _, inv_ix = self._forward(zn)
-        b, r = self._b, self._r
-        torch.bmm(self.w_t, self.xy_t, out=b)
-        torch.sub(self.dk_t, b.abs(), out=r).clamp_min_(0.0)
-        m_a = (r[:, 0] * torch.minimum(r[:, 1], self.cap)).pow(self.alpha)  # (S, P)
-        per_step = torch.bmm(self.values, m_a[:, :, None]) * self.term_scale  # (S, 3, 1)
-        inv_ix_t = torch.from_numpy(np.ascontiguousarray(inv_ix)).to(self.tdtype)
-        mask_terms = (per_step.reshape(B, T, 3) * inv_ix_t[..., None]).sum(1)
+        B, T, pc = self.B, self.T, self.pc
+        zn = self._np(z)
+        *_, pos, _, _, _, _, _, _, inv_ix = self._forward(zn)
+        _, r = self._masks()
+        m_a = (r[:, 0] * r[:, 1]).pow_(self.alpha)  # (S, P)
+        scale = torch.from_numpy(self.term_scale * inv_ix.reshape(-1, 1))  # (S, 2)
+        prox = (m_a[:, :pc] * self.v1_t[:, :pc]).sum(1) * scale[:, 0]
+        lane = (m_a[:, pc:] * self.v1_t[:, pc:]).sum(1) * scale[:, 1]
+        offroad = (m_a[:, pc:] * self.v2_t[:, pc:]).sum(1) * scale[:, 1]
+        mask_terms = torch.stack([prox, lane, offroad], dim=1).reshape(B, T, 3).sum(1)
         out = {
             "proximity": mask_terms[:, 0],
             "lane": mask_terms[:, 1],
             "offroad": mask_terms[:, 2],
-            "jerk": jerk_cost(z.detach().to(self.tdtype).transpose(1, 2)),
-            "destination": torch.from_numpy(-(pos[:, 0, -1] - pos[:, 0, 0])).to(self.tdtype),
+            "jerk": jerk_cost(torch.from_numpy(zn).transpose(1, 2)),
+            "destination": torch.from_numpy(-(pos[:, -1].real - pos[:, 0].real)),
         }
         weights = self.cfg.weights
         out["total"] = sum(weights[key] * out[key] for key in KM_TERMS)
-        return out
+        return {k: v.to(self.tdtype) for k, v in out.items()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -419,6 +494,7 @@ class DfmKmMpc:
 
     def __init__(self, config: DfmKmMpcConfig | None = None):
         self.config = config or DfmKmMpcConfig()
+        self._workspace = _Workspace()
 
     def _stats(self, dtype, device):
         mean = torch.tensor(self.config.action_mean, dtype=dtype, device=device)
@@ -499,31 +575,16 @@ class DfmKmMpc:
 
     # -- sparse backend -------------------------------------------------------------------------
 
-    def _chunks(self, frames: torch.Tensor) -> list[slice]:
-        """Consecutive groups of egos whose padded pixel lists stay near chunk_pixels."""
-        img = frames[:, :, :3]
-        occ = ((img[:, :, CH_LANES] > 0) | (img[:, :, CH_OFFROAD] > 0)).sum((-2, -1))
-        occ = occ + (img[:, :, CH_VEHICLES] > 0).sum((-2, -1))
-        per_ego = occ.amax(1).tolist()  # padded length if alone
-        T = frames.shape[1]
-        out, start, worst = [], 0, 0
-        for b, n in enumerate(per_ego):
-            worst_new = max(worst, n)
-            if b > start and (b - start + 1) * T * worst_new > self.config.chunk_pixels:
-                out.append(slice(start, b))
-                start, worst_new = b, n
-            worst = worst_new
-        out.append(slice(start, len(per_ego)))
-        return out
-
     def _optimise_sparse(self, ego_states, ref_states, frames, lengths, widths, z0):
         cfg = self.config
         mean, std = self._stats(ego_states.dtype, ego_states.device)
         zs, terms = [], []
-        for sl in self._chunks(frames):
+        B, n = ego_states.shape[0], cfg.chunk_egos
+        for sl in (slice(i, min(i + n, B)) for i in range(0, B, n)):
             obj = SparseKmObjective(
                 ego_states[sl], ref_states[sl], frames[sl], lengths[sl], widths[sl], cfg.cost, mean, std,
                 cfg.dt,
+                workspace=self._workspace,
             )
             z = obj.optimise(z0[sl].transpose(1, 2), cfg.iterations, cfg.lr, cfg.grad_clip)
             z = z.clamp(-cfg.action_clip, cfg.action_clip)
@@ -565,7 +626,7 @@ def _clip(g: torch.Tensor, limit: float, dims: tuple[int, ...]) -> torch.Tensor:
 # Benchmark
 
 
-def _bench_scene(batch: int, horizon: int = 30, seed: int = 0, dtype=torch.float32):
+def _bench_scene(batch: int, horizon: int = 30, seed: int = 0, dtype=torch.float32, first_lane: int = 2):
     """A synthetic I-80-like scene: 6 lanes of 3.7 m, off-road on both sides, traffic at constant
     velocity, rendered around each ego's constant-velocity reference with anti-aliased edges.
     Returns (ego_states (B,5), ref_states (B,T,5), frames (B,T,3,117,24), lengths, widths)."""
@@ -574,7 +635,7 @@ def _bench_scene(batch: int, horizon: int = 30, seed: int = 0, dtype=torch.float
     gen = torch.Generator().manual_seed(seed)
     lanes, lw, dt = 6, 3.7, kinematics.DT
     b = torch.arange(batch)
-    lane = b % lanes
+    lane = (b + first_lane) % lanes
     v = 8.0 + (b * 7 % 20).to(dtype)
     ego = torch.stack(
         [torch.full((batch,), 100.0), -(lane.to(dtype) + 0.5) * lw, torch.ones(batch), torch.zeros(batch), v],

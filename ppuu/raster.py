@@ -25,7 +25,7 @@ fraction of a pixel: the summed intensity of a feature is invariant to sub-pixel
   filtered map holds at every point the coverage of a p x p pixel centred there (axis-aligned in the
   world, which for highway headings of a few degrees is the ego's pixel), and `render_static` samples
   it bilinearly at the pixel centres (`grid_sample`, `align_corners=False`, fine cell k centred at
-  x_min + (k + 0.5) cell).
+  origin + (k + 0.5) cell, so sampling reproduces the cell values at cell centres).
 * Lane markings are painted `MapConfig.line_width` = 0.15 m wide; coverage is multiplied by
   `line_gain` = p / line_width (4.11, close to PPUU's x4) and clamped to 1, so the lane channel reads
   "how much of one line crosses this pixel": a line centred on a pixel column reads 1.0, a line on a
@@ -45,18 +45,26 @@ fraction of a pixel: the summed intensity of a feature is invariant to sub-pixel
   the ego; a pixel projected onto the axes of a box at 45 degrees is sqrt(2) p wide, and without the
   wider ramp there the summed coverage would be up to 3.5% off the box's area (aliasing of the ramp's
   kinks).  With it, the sum is within 1% of the area at any angle and sub-pixel offset for
-  vehicle-sized boxes (tested).  Each vehicle is evaluated only over the pixels of its own bounding
-  window (ragged rows x a fixed number of columns, no Python loop over vehicles) and scatter-added
-  into the raster; overlapping vehicles combine by clamp(sum, 1), which is exact for vehicles that
-  touch without overlapping.
+  vehicle-sized boxes (tested).  Each vehicle is evaluated only over a window of pixels around it
+  (rows x columns of the largest window in its size group: cars, or long vehicles), with no Python
+  loop over vehicles, and scatter-added into the raster; overlapping vehicles combine by
+  clamp(sum, 1), which is exact for vehicles that touch without overlapping.  Vehicles that cannot
+  touch an ego's raster are culled before that (`select_neighbours`, conservative).
 
-Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5) (round half up).  On CUDA, `scatter_add_`
-uses atomics, so float sums may differ in the last bit between runs; on CPU all results are
-deterministic.
+Use: `StaticMap.build(markings, drivable, bounds)` once per road, then `Rasteriser(map).render(...)`
+for full observations from one world list of vehicles, or the parts (`render_static`,
+`render_vehicles`, `render_ego`).  Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5)
+(round half up).  On CPU all results are deterministic; on CUDA `scatter_add_` uses atomics, so
+overlapping vehicles' float sums may differ in the last bit between runs.
+
+Speed (`bench_rasteriser`, one thread, a 6-lane jam with ~38 vehicles near each ego, full uint8
+observations including neighbour selection): about 6 ms per batch of 150 (~24,000 rasters/s) and
+0.6 ms for a single raster on the 2-core development machine.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -196,7 +204,7 @@ class StaticMap:
         bounds: (x_min, x_max, y_min, y_max) [m] of the world area to cover.
         """
         config = config or MapConfig()
-        _check_config(config, spec)
+        _check_config(config)
         x_min, x_max, y_min, y_max = _check_bounds(bounds)
         cell = spec.pixel / config.fine_factor
         # One ring cell on each side, outside the bounds.
@@ -238,7 +246,7 @@ class StaticMap:
 # ----------------------------------------------------------------------------------------------
 
 
-def _check_config(config: MapConfig, spec: RasterSpec) -> None:
+def _check_config(config: MapConfig) -> None:
     if not isinstance(config.fine_factor, int) or config.fine_factor < 1:
         raise ValueError(f"MapConfig.fine_factor must be an integer >= 1, got {config.fine_factor}")
     if not config.line_width > 0:
@@ -469,7 +477,8 @@ def render_static(static_map: StaticMap, centres: torch.Tensor, headings: torch.
     -> (n, 2, rows, cols) float in [0, 1]: [:, 0] lane markings, [:, 1] off-road.
     """
     _check_poses(centres, headings)
-    return _sample_static(static_map.channels, static_map, centres, headings).transpose(0, 1).clone()
+    raw = _sample_static(static_map.channels, static_map, centres, headings)
+    return raw.transpose(0, 1).contiguous()
 
 
 def _sample_static(
@@ -480,6 +489,8 @@ def _sample_static(
     n = centres.shape[0]
     h, w = channels.shape[1:]
     dtype, device = channels.dtype, channels.device
+    if n == 0:
+        return torch.empty((2, 0, spec.rows, spec.cols), dtype=dtype, device=device)
     centres = centres.to(dtype=dtype, device=device)
     headings = headings.to(dtype=dtype, device=device)
     # grid_sample's normalised coordinates (align_corners=False): -1 and +1 are the outer edges of the
@@ -534,55 +545,67 @@ def _splat_boxes(
     ego_centres = ego_centres.to(dtype=dtype, device=device)
     ego_headings = ego_headings.to(dtype=dtype, device=device)
     boxes = boxes.to(dtype=dtype, device=device)
-    consts = torch.tensor(
-        [rows / 2 - 0.5, cols / 2 - 0.5, rows - 1, cols - 1, 1.0, -1.0], dtype=dtype, device=device
-    )
-    centre_px, last_px, conj = consts[0:2], consts[2:4], consts[4:6]
-    # Ego-frame offset (f, l) of each box centre and its heading (cos, sin) relative to the ego, as
-    # complex products with the conjugate ego heading: (d_x + i d_y)(u_x - i u_y) = f + i l.
-    rel = torch.cat([boxes[:, 0:2] - ego_centres, boxes[:, 2:4]], dim=1).view(n_pairs, 2, 2)
-    ego_conj = torch.view_as_complex(ego_headings * conj).unsqueeze(1)
-    local = torch.view_as_real(torch.view_as_complex(rel) * ego_conj)  # (K, 2, 2)
-    pix = torch.sub(centre_px, local[:, 0], alpha=1.0 / p)  # (row, col) of the centre, continuous
-    cs = local[:, 1]  # (cos, sin)
-    acs = cs.abs()
-    half = boxes[:, 4:6] * (0.5 / p)  # (length, width) / 2 in pixels
+    ex, ey = ego_headings[:, 0], ego_headings[:, 1]
+    dx = boxes[:, 0] - ego_centres[:, 0]
+    dy = boxes[:, 1] - ego_centres[:, 1]
+    # The box centre in continuous pixel coordinates (row, col) and its heading in the ego frame.
+    r_c = torch.addcmul(dx * ex, dy, ey).mul_(-1.0 / p).add_(rows / 2 - 0.5)
+    c_c = torch.addcmul(dy * ex, dx, ey, value=-1.0).mul_(-1.0 / p).add_(cols / 2 - 0.5)
+    cos = torch.addcmul(boxes[:, 2] * ex, boxes[:, 3], ey)
+    sin = torch.addcmul(boxes[:, 3] * ex, boxes[:, 2], ey, value=-1.0)
+    half_l = boxes[:, 4] * (0.5 / p)  # half extents in pixels
+    half_w = boxes[:, 5] * (0.5 / p)
     # Along each box axis the coverage is a linear ramp of width `ramp` pixels (see the module
     # docstring: 1 for aligned boxes, where it is exact, sqrt(2) at 45 degrees), so it is zero beyond
     # ramp / 2 outside the box: that bounds the window.
-    ramp = acs.prod(1).square_().mul_(4.0 * (_RAMP_45 - 1.0)).add_(1.0).unsqueeze(1)  # (K, 1)
-    reach = torch.add(half, ramp, alpha=0.5)
-    ext = torch.addcmul(reach[:, :1] * acs, reach[:, 1:], acs.flip(1))  # (row, col) half extents
-    lo = torch.sub(pix, ext).ceil_().clamp_(min=0.0)
-    count = torch.add(pix, ext).floor_().clamp_(max=last_px).sub_(lo).add_(1.0).clamp_(min=0.0)
+    acos, asin = cos.abs(), sin.abs()
+    ramp = (acos * asin).square_().mul_(4.0 * (_RAMP_45 - 1.0)).add_(1.0)
+    reach_l = torch.add(half_l, ramp, alpha=0.5)
+    reach_w = torch.add(half_w, ramp, alpha=0.5)
+    ext_r = torch.addcmul(reach_l * acos, reach_w, asin)
+    ext_c = torch.addcmul(reach_l * asin, reach_w, acos)
+    r_lo = torch.sub(r_c, ext_r).ceil_().clamp_(min=0.0)
+    c_lo = torch.sub(c_c, ext_c).ceil_().clamp_(min=0.0)
+    n_rows = torch.add(r_c, ext_r).floor_().clamp_(max=rows - 1).sub_(r_lo).add_(1.0).clamp_(min=0.0)
+    n_cols = torch.add(c_c, ext_c).floor_().clamp_(max=cols - 1).sub_(c_lo).add_(1.0).clamp_(min=0.0)
     # 1-D coverage along an axis, for a box of half size h and the ramp width r (pixels):
     #   clamp((h + r/2 - |d|) / r, 0, s) = s * clamp((h + r/2 - |d|) / (s r), 0, 1),  s = min(2h / r, 1)
     # (s < 1 only for boxes thinner than the ramp).  The factors s_l * s_w * scale go into the length
     # axis (clamped to [0, m] instead of [0, 1]); 1 / (s r) into each axis's offsets.
-    s_r = torch.clamp(half * 2.0, max=ramp)  # s * r
-    gain = s_r.reciprocal()
-    m = (s_r / ramp).prod(1, keepdim=True).mul_(scale)
-    gain[:, :1] *= m
-    # (K, 13): row/col centre, cos/sin, gains, offsets (h + r/2) * gain, m, first row/col, counts.
-    geometry = torch.cat([pix, cs, gain, reach * gain, m, lo, count], dim=1)
+    sr_l = torch.minimum(half_l * 2.0, ramp)  # s_l * r
+    sr_w = torch.minimum(half_w * 2.0, ramp)
+    m = (sr_l * sr_w).div_(ramp.square()).mul_(scale)
+    g_l = m / sr_l
+    g_w = sr_w.reciprocal()
+    geometry = torch.stack(
+        [r_c, c_c, cos, sin, g_l, g_w, g_l * reach_l, g_w * reach_w, m, r_lo, c_lo]
+    )  # (11, K)
     base = ego_idx.to(device) * ego_stride
-    visible = (count > 0).all(1)
-    long = visible & (count[:, 0] > _SHORT_ROWS)
-    short = visible & ~long
-    stats = torch.cat(
-        [
-            (count * short.unsqueeze(1)).amax(0),
-            (count * long.unsqueeze(1)).amax(0),
-            torch.stack([short.sum(), long.sum()]).to(dtype),
-        ]
-    )
-    h_short, w_short, h_long, w_long, k_short, k_long = (int(v) for v in stats.tolist())
-    one = (k_short + k_long) * max(h_short, h_long) * max(w_short, w_long)
-    two = k_short * h_short * w_short + k_long * h_long * w_long
-    if k_long == 0 or k_short == 0 or one < two + _GROUP_OVERHEAD:
-        groups = [(visible, k_short + k_long, max(h_short, h_long), max(w_short, w_long))]
+    visible = (n_rows > 0) & (n_cols > 0)
+    if n_pairs < _GROUP_MIN_PAIRS:
+        stats = torch.stack([(n_rows * visible).max(), (n_cols * visible).max(), visible.sum().to(dtype)])
+        h, w, k = (int(v) for v in stats.tolist())
+        groups = [(visible, k, h, w)]
     else:
-        groups = [(short, k_short, h_short, w_short), (long, k_long, h_long, w_long)]
+        long = visible & (n_rows > _SHORT_ROWS)
+        short = visible & ~long
+        stats = torch.stack(
+            [
+                (n_rows * short).max(),
+                (n_cols * short).max(),
+                (n_rows * long).max(),
+                (n_cols * long).max(),
+                short.sum().to(dtype),
+                long.sum().to(dtype),
+            ]
+        )
+        h_short, w_short, h_long, w_long, k_short, k_long = (int(v) for v in stats.tolist())
+        one = (k_short + k_long) * max(h_short, h_long) * max(w_short, w_long)
+        two = k_short * h_short * w_short + k_long * h_long * w_long
+        if k_long == 0 or k_short == 0 or one < two + _GROUP_OVERHEAD:
+            groups = [(visible, k_short + k_long, max(h_short, h_long), max(w_short, w_long))]
+        else:
+            groups = [(short, k_short, h_short, w_short), (long, k_long, h_long, w_long)]
     for mask, k, h, w in groups:
         if k == 0:
             continue
@@ -590,7 +613,7 @@ def _splat_boxes(
             _splat_window(target, geometry, base, h, w, spec)
         else:
             sel = torch.nonzero(mask).flatten()
-            _splat_window(target, geometry.index_select(0, sel), base[sel], h, w, spec)
+            _splat_window(target, geometry.index_select(1, sel), base[sel], h, w, spec)
 
 
 _SHORT_ROWS = 12
@@ -598,6 +621,9 @@ _SHORT_ROWS = 12
 
 _GROUP_OVERHEAD = 20_000
 """Pixel evaluations that a second group must save to be worth its fixed cost."""
+
+_GROUP_MIN_PAIRS = 500
+"""Below this many pairs one group is always cheapest (the bookkeeping would cost more)."""
 
 
 def _splat_window(
@@ -610,56 +636,55 @@ def _splat_window(
     so nothing needs masking.  Pairs run along the last axis, so element-wise work is contiguous.
     """
     rows, cols = spec.rows, spec.cols
-    n_pairs = geometry.shape[0]
+    r_c, c_c, cos, sin, g_l, g_w, o_l, o_w, m, r_lo, c_lo = geometry
     dtype, device = geometry.dtype, geometry.device
-    pix, cs, gain, offset, m, lo = (
-        geometry[:, 0:2],
-        geometry[:, 2:4],
-        geometry[:, 4:6],
-        geometry[:, 6:8],
-        geometry[:, 8:9],
-        geometry[:, 9:11],
-    )
-    consts = torch.tensor([rows - h, cols - w, 1.0, -1.0], dtype=dtype, device=device)
-    start = torch.minimum(lo, consts[0:2])
-    # Pixel (start_row + q, start_col + k) lies (di, dj) = (pix - start) - (q, k) pixels (forward,
-    # left) from the box centre: along = di cos + dj sin, across = dj cos - di sin, i.e.
-    # (along + i across) = (di + i dj)(cos - i sin), affine in q and k.
-    cs_conj = cs * consts[2:4]  # (cos, -sin)
-    at0 = torch.view_as_real(torch.view_as_complex(pix - start) * torch.view_as_complex(cs_conj))
-    terms = torch.stack(
-        [
-            at0 * gain,  # (along, across) at q = k = 0, times the gains
-            gain * cs_conj,  # - d/dq
-            gain * cs.flip(1),  # - d/dk
-            offset,
-            torch.cat([m, torch.ones_like(m)], dim=1),  # upper clamps
-        ]
-    ).transpose(1, 2).contiguous().view(5, 2, 1, 1, n_pairs)
-    q = torch.arange(h, dtype=dtype, device=device).view(1, h, 1, 1)
-    k = torch.arange(w, dtype=dtype, device=device).view(1, 1, w, 1)
-    dist = torch.addcmul(torch.addcmul(terms[0], q, terms[1], value=-1.0), k, terms[2], value=-1.0)
-    cov = torch.sub(terms[3], dist.abs_(), out=dist)  # (2, h, w, K)
-    cov = torch.clamp(cov, min=torch.zeros((), dtype=dtype, device=device), max=terms[4], out=cov)
-    coverage = torch.mul(cov[0], cov[1])  # (h, w, K)
-    strides = torch.tensor([cols, 1], device=device)
-    first = base + (start.long() * strides).sum(1)
+    r_start = torch.clamp(r_lo, max=rows - h)
+    c_start = torch.clamp(c_lo, max=cols - w)
+    # Pixel (r_start + q, c_start + k) lies (di, dj) = (r_c - r_start - q, c_c - c_start - k) pixels
+    # (forward, left) from the box centre: along = di cos + dj sin, across = dj cos - di sin, affine
+    # in q and k.
+    di0 = r_c - r_start
+    dj0 = c_c - c_start
+    along0 = torch.addcmul(di0 * cos, dj0, sin).mul_(g_l)
+    across0 = torch.addcmul(dj0 * cos, di0, sin, value=-1.0).mul_(g_w)
+    q = torch.arange(h, dtype=dtype, device=device).view(h, 1, 1)
+    k = torch.arange(w, dtype=dtype, device=device).view(1, w, 1)
+    along = torch.addcmul(torch.addcmul(along0, q, g_l * cos, value=-1.0), k, g_l * sin, value=-1.0)
+    across = torch.addcmul(torch.addcmul(across0, q, g_w * sin), k, g_w * cos, value=-1.0)
+    cov = torch.sub(o_l, along.abs_(), out=along)  # (h, w, K)
+    cov = torch.minimum(cov, m, out=cov).clamp_(min=0.0)
+    cov.mul_(torch.sub(o_w, across.abs_(), out=across).clamp_(0.0, 1.0))
+    first = base + r_start.long() * cols + c_start.long()
     window = (torch.arange(h, device=device) * cols).view(h, 1, 1) + torch.arange(w, device=device).view(
         1, w, 1
     )
-    target.scatter_add_(0, (first + window).view(-1), coverage.view(-1))
+    target.scatter_add_(0, torch.add(first, window).view(-1), cov.view(-1))
 
 
 def _check_boxes(boxes: torch.Tensor, what: str) -> None:
+    """Shape, finiteness, positive sizes and unit headings of (..., 6) boxes, with one sync."""
     if boxes.shape[-1] != len(BOX_FIELDS):
         raise ValueError(f"{what} must have {len(BOX_FIELDS)} columns {BOX_FIELDS}, got {boxes.shape}")
     if boxes.numel() == 0:
         return
-    if not bool(torch.isfinite(boxes).all()):
-        raise ValueError(f"{what} contain NaN or inf")
-    if not bool((boxes[..., 4:6] > 0).all()):
-        raise ValueError(f"{what}: length and width must be > 0 m")
-    _check_unit(boxes[..., 2:4], f"{what} headings")
+    flat = boxes.reshape(-1, len(BOX_FIELDS))
+    norm_err = flat[:, 2:4].square().sum(1).sub_(1.0).abs_()
+    total, smallest, worst = torch.stack([flat.sum(), flat[:, 4:6].amin(), norm_err.amax()]).tolist()
+    if math.isfinite(total) and smallest > 0 and worst <= 2 * _HEADING_TOL:
+        return
+    # Slow path: name the first offending row.
+    bad_value = ~torch.isfinite(flat).all(1)
+    if bool(bad_value.any()):
+        row = int(torch.nonzero(bad_value)[0])
+        raise ValueError(f"{what} row {row}: NaN or inf in {flat[row].tolist()}")
+    bad_size = (flat[:, 4:6] <= 0).any(1)
+    if bool(bad_size.any()):
+        row = int(torch.nonzero(bad_size)[0])
+        raise ValueError(f"{what} row {row}: length and width must be > 0 m, got {flat[row, 4:6].tolist()}")
+    row = int(torch.argmax(norm_err))
+    raise ValueError(
+        f"{what} row {row}: headings must be unit vectors (u_x, u_y), got {flat[row, 2:4].tolist()}"
+    )
 
 
 @torch.no_grad()
@@ -694,6 +719,13 @@ def render_vehicles(
     return out.clamp_(max=1.0)
 
 
+@functools.lru_cache(maxsize=16)
+def _pixel_offsets(spec: RasterSpec, dtype: torch.dtype, device: torch.device):
+    """`spec.pixel_offsets()` in pixels, cached (read-only): forward (rows,), left (cols,)."""
+    forward, left = spec.pixel_offsets(dtype=dtype, device=device)
+    return forward / spec.pixel, left / spec.pixel
+
+
 @torch.no_grad()
 def render_ego(lengths: torch.Tensor, widths: torch.Tensor, spec: RasterSpec = DEFAULT_SPEC):
     """The ego's own footprint: a box of length x width [m] centred in the raster, aligned with it.
@@ -724,18 +756,18 @@ def _ego_footprint(lengths, widths, spec: RasterSpec, scale: float = 1.0, offset
     centre = spec.rows // 2
     reach = min(int(math.ceil(float(lengths.max()) / (2 * spec.pixel) + 0.5)), centre + 1)
     band = slice(max(centre - reach, 0), min(centre + reach + 1, spec.rows))
-    forward, left = spec.pixel_offsets(dtype=dtype, device=lengths.device)
-    along = _footprint(forward[band], lengths, spec.pixel) * scale
-    across = _footprint(left, widths, spec.pixel)
+    forward, left = _pixel_offsets(spec, dtype, lengths.device)
+    along = _footprint(forward[band], lengths * (0.5 / spec.pixel)).mul_(scale)
+    across = _footprint(left, widths * (0.5 / spec.pixel))
     torch.addcmul(out[:, band], along.unsqueeze(2), across.unsqueeze(1), out=out[:, band])
     return out
 
 
-def _footprint(offsets: torch.Tensor, size: torch.Tensor, pixel: float) -> torch.Tensor:
-    """Exact 1-D coverage (n, k) of pixels centred at offsets (k,) [m] by [-size/2, size/2] (n,)."""
-    half = (size / (2 * pixel)).unsqueeze(1)
-    cov = (half + 0.5 - (offsets / pixel).abs().unsqueeze(0)).clamp_(min=0.0)
-    return torch.minimum(cov, (2 * half).clamp(max=1.0))
+def _footprint(offsets: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+    """Exact 1-D coverage (n, k) of pixels centred at offsets (k,) by [-half, half] (n,), in pixels."""
+    half = half.unsqueeze(1)
+    cov = torch.sub(half + 0.5, offsets.abs())
+    return torch.minimum(cov, (2 * half).clamp_(max=1.0), out=cov).clamp_(min=0.0)
 
 
 def _exclusion_tensor(exclude, n: int, device) -> torch.Tensor | None:
@@ -785,18 +817,22 @@ def select_neighbours(
     if vehicles.ndim != 2:
         raise ValueError(f"vehicles must be (V, 6), got {tuple(vehicles.shape)}")
     _check_boxes(vehicles, "vehicles")
-    ex = _exclusion_tensor(exclude, n, centres.device)
-    v = vehicles.shape[0]
+    return _select_pairs(centres, headings, vehicles, _exclusion_tensor(exclude, n, centres.device), spec)
+
+
+def _select_pairs(centres, headings, vehicles, ex, spec: RasterSpec):
+    """`select_neighbours` on checked input; ex (n, k) long or None."""
+    n, v = centres.shape[0], vehicles.shape[0]
     if ex is not None and ex.numel() and int(ex.max()) >= v:
         raise ValueError(f"exclude holds index {int(ex.max())} but there are only {v} vehicles")
     dtype = centres.dtype
-    veh = vehicles.to(dtype)
+    veh = vehicles.to(dtype=dtype, device=centres.device)
     dx = veh[:, 0].unsqueeze(0) - centres[:, 0:1]  # (n, V)
     dy = veh[:, 1].unsqueeze(0) - centres[:, 1:2]
     ux, uy = headings[:, 0:1], headings[:, 1:2]
-    reach = 0.5 * torch.hypot(veh[:, 4], veh[:, 5]) + spec.pixel  # (V,)
-    keep = (dx * ux + dy * uy).abs_() <= reach + spec.length / 2
-    keep &= (dy * ux - dx * uy).abs_() <= reach + spec.width / 2
+    reach = torch.hypot(veh[:, 4], veh[:, 5]).mul_(0.5).add_(spec.pixel)  # (V,)
+    keep = torch.addcmul(dx * ux, dy, uy).abs_() <= reach + spec.length / 2
+    keep &= torch.addcmul(dy * ux, dx, uy, value=-1.0).abs_() <= reach + spec.width / 2
     if ex is not None:
         # Route "-1" to a spare column so one scatter clears every excluded pair.
         padded = torch.cat([keep, torch.zeros((n, 1), dtype=torch.bool, device=keep.device)], 1)
@@ -839,15 +875,34 @@ class Rasteriser:
 
     Holds the static map; each `render` call takes the egos' poses and sizes and one world list of
     all vehicles.  Egos are processed in chunks of `chunk` so that memory stays bounded for n in the
-    thousands (and the working set stays in cache).
+    thousands (and the working set stays in cache).  The last ego footprint channel is cached: an
+    episode renders the same egos step after step.
     """
 
-    def __init__(self, static_map: StaticMap, chunk: int = 256):
+    def __init__(self, static_map: StaticMap, chunk: int = 512):
         if chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.static_map = static_map
         self.spec = static_map.spec
         self.chunk = chunk
+        self._ego_cache: tuple | None = None
+
+    def _footprint(self, lengths, widths, scale: float, offset: float) -> torch.Tensor:
+        lengths = torch.as_tensor(lengths)
+        widths = torch.as_tensor(widths)
+        cache = self._ego_cache
+        if (
+            cache is not None
+            and cache[2] == (scale, offset)
+            and cache[0].shape == lengths.shape
+            and cache[1].shape == widths.shape
+            and torch.equal(cache[0], lengths)
+            and torch.equal(cache[1], widths)
+        ):
+            return cache[3]
+        footprint = _ego_footprint(lengths, widths, self.spec, scale, offset)
+        self._ego_cache = (lengths.clone(), widths.clone(), (scale, offset), footprint)
+        return footprint
 
     @torch.no_grad()
     def render(
@@ -872,23 +927,30 @@ class Rasteriser:
         output where 255 v lies within float rounding of a half.
         """
         n = _check_poses(centres, headings)
-        spec = self.spec
-        smap = self.static_map
-        device = smap.device
+        if vehicles.ndim != 2:
+            raise ValueError(f"vehicles must be (V, 6), got {tuple(vehicles.shape)}")
+        _check_boxes(vehicles, "vehicles")
         byte = dtype == torch.uint8
         if not (byte or dtype.is_floating_point):
             raise ValueError(f"dtype must be torch.uint8 or a float dtype, got {dtype}")
+        spec = self.spec
+        smap = self.static_map
+        device = smap.device
         scale, offset = (255.0, 0.5) if byte else (1.0, 0.0)
         channels = smap.byte_ready() if byte else smap.channels
-        ego_idx, veh_idx = select_neighbours(centres, headings, vehicles, exclude, spec)
-        footprint = _ego_footprint(lengths, widths, spec, scale, offset)
+        footprint = self._footprint(lengths, widths, scale, offset)
         if footprint.shape[0] != n:
             raise ValueError(f"lengths and widths must be (n={n},), got ({footprint.shape[0]},)")
+        ex = _exclusion_tensor(exclude, n, centres.device)
+        ego_idx, veh_idx = _select_pairs(centres, headings, vehicles, ex, spec)
         out = torch.empty((n, 4, spec.rows, spec.cols), dtype=dtype, device=device)
         out[:, CH_EGO] = footprint
         plane = spec.rows * spec.cols
-        edges = torch.arange(0, n + self.chunk, self.chunk, device=ego_idx.device)
-        starts = torch.searchsorted(ego_idx, edges).tolist()
+        if n > self.chunk:
+            edges = torch.arange(0, n + self.chunk, self.chunk, device=ego_idx.device)
+            starts = torch.searchsorted(ego_idx, edges).tolist()
+        else:
+            starts = [0, len(ego_idx)]
         for c, e0 in enumerate(range(0, n, self.chunk)):
             e1 = min(e0 + self.chunk, n)
             raw = _sample_static(channels, smap, centres[e0:e1], headings[e0:e1])
@@ -950,8 +1012,10 @@ def jam_scene(
 def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed: int = 0) -> dict:
     """Time `Rasteriser.render` (uint8, full pipeline incl. neighbour selection) in a dense jam.
 
-    -> {"rasters_per_s", "ms_per_batch", "ms_single", "batch", "mean_neighbours", "threads"}:
-    median wall times over `repeats` batches of `batch` egos and over single-ego renders.
+    `jam_scene()`: 6 lanes, a vehicle every 8 m; egos are vehicles of the jam, each excluding itself.
+    -> {"rasters_per_s", "ms_per_batch", "ms_per_batch_best", "ms_single", "ms_single_best", "batch",
+    "mean_neighbours", "threads"}: median (and best) wall times over `repeats` batches of `batch` egos,
+    and over single-ego renders (cycling through different egos, so no cached footprint is reused).
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -959,32 +1023,38 @@ def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed
         static, vehicles = jam_scene(seed=seed)
         raster = Rasteriser(static)
         gen = torch.Generator().manual_seed(seed + 1)
-        # Egos drawn from the vehicles away from the ends of the jam, each excluding itself.
+        # Egos drawn from the vehicles away from the ends of the jam.
         inner = torch.nonzero((vehicles[:, 0] > 60) & (vehicles[:, 0] < 420)).flatten()
         pick = inner[torch.randperm(len(inner), generator=gen)[:batch]]
         if len(pick) < batch:
             pick = pick.repeat(batch // len(pick) + 1)[:batch]
         ego = vehicles[pick]
-        args = (ego[:, 0:2], ego[:, 2:4], ego[:, 4], ego[:, 5], vehicles, pick)
         ego_idx, _ = select_neighbours(ego[:, 0:2], ego[:, 2:4], vehicles, pick)
 
         def timed(fn, reps):
-            fn()
-            fn()
+            fn(0)
+            fn(1)
             times = []
-            for _ in range(reps):
+            for r in range(reps):
                 t0 = time.perf_counter()
-                fn()
+                fn(r)
                 times.append(time.perf_counter() - t0)
-            return float(np.median(times))
+            return float(np.median(times)), float(np.min(times))
 
-        t_batch = timed(lambda: raster.render(*args), repeats)
-        one = (ego[:1, 0:2], ego[:1, 2:4], ego[:1, 4], ego[:1, 5], vehicles, pick[:1])
-        t_single = timed(lambda: raster.render(*one), max(repeats * 10, 50))
+        def one(r):
+            k = r % batch
+            e = ego[k : k + 1]
+            raster.render(e[:, 0:2], e[:, 2:4], e[:, 4], e[:, 5], vehicles, pick[k : k + 1])
+
+        args = (ego[:, 0:2], ego[:, 2:4], ego[:, 4], ego[:, 5], vehicles, pick)
+        t_batch, best_batch = timed(lambda r: raster.render(*args), repeats)
+        t_single, best_single = timed(one, max(repeats * 10, 50))
         return {
             "rasters_per_s": batch / t_batch,
             "ms_per_batch": 1e3 * t_batch,
+            "ms_per_batch_best": 1e3 * best_batch,
             "ms_single": 1e3 * t_single,
+            "ms_single_best": 1e3 * best_single,
             "batch": batch,
             "mean_neighbours": len(ego_idx) / batch,
             "threads": threads,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from cosim.collision import box_corners, overlaps
-from cosim.network import DEFAULT_NET, REPO_ROOT, RoadMap
+from cosim.network import DEFAULT_NET, HOV_NET, REPO_ROOT, RoadMap
 from cosim.ngsim import FOOT, read_ngsim, to_tracks
 from cosim.record import (
     CACHE_ENV,
@@ -27,6 +27,8 @@ from cosim.record import (
 )
 
 MINUTES = 1.0
+QUICK = dataclasses.replace(SLOTS["0400-0415"], warmup_s=30.0)
+"""Free-flowing traffic after a short warm-up: for tests that need any recording, fast."""
 
 
 def make_dataset(argv: list[str]) -> int:
@@ -209,17 +211,34 @@ def test_flows_speeds_and_sizes_are_plausible(table):
     assert (rows["lane_id"] == 7).sum() > 100
 
 
-def test_congestion_grows_across_slots(table):
-    """The later slots are slower and stand still more often (30 s of each)."""
-    def stats(rows):
-        v = rows["v_vel"] * FOOT
-        return v.mean(), np.mean(v < 2.0)
+def congestion(rows) -> tuple[float, float, float]:
+    """(mean speed [m/s], share of rows below 2 m/s, mean vehicles per frame) of NGSIM rows."""
+    v = rows["v_vel"] * FOOT
+    return float(v.mean()), float(np.mean(v < 2.0)), len(rows) / len(np.unique(rows["frame_id"]))
 
-    early = stats(record("0400-0415", minutes=0.5, seed=3).rows)
-    mid = stats(table.rows[table.rows["frame_id"] <= 300])
-    late = stats(record("0515-0530", minutes=0.5, seed=3).rows)
+
+def test_congestion_grows_across_slots(table):
+    """The later slots are slower and denser; the first has no crawling traffic (30 s of each)."""
+    early = congestion(record("0400-0415", minutes=0.5, seed=3).rows)
+    mid = congestion(table.rows[table.rows["frame_id"] <= 300])
+    late = congestion(record("0515-0530", minutes=0.5, seed=3).rows)
     assert early[0] > 15.0 and early[0] > mid[0] > late[0], (early, mid, late)
-    assert early[1] < mid[1] < late[1], (early, mid, late)
+    assert early[2] < mid[2] < late[2], (early, mid, late)
+    assert early[1] < 0.01 and mid[1] > 0.02 and late[1] > 0.02, (early, mid, late)
+
+
+@pytest.mark.slow
+def test_congestion_grows_across_slots_over_five_minutes():
+    stats = {}
+    for slot in SLOTS:
+        rows = record(slot, minutes=5.0, seed=1).rows
+        v = rows["v_vel"] * FOOT
+        stats[slot] = (*congestion(rows), float(np.mean(v < 0.1)))
+    a, b, c = (stats[s] for s in ("0400-0415", "0500-0515", "0515-0530"))
+    assert a[0] > b[0] > c[0], stats  # mean speed
+    assert a[1] < b[1] < c[1], stats  # crawling share
+    assert a[3] <= b[3] and a[3] <= c[3], stats  # halting share
+    assert a[2] < b[2] < c[2], stats  # density
 
 
 def test_bottleneck_schedule():
@@ -238,7 +257,7 @@ def test_bottleneck_schedule():
 def test_same_seed_gives_identical_file_and_other_seed_differs(tmp_path):
     paths = []
     for name, seed in (("a", 5), ("b", 5), ("c", 6)):
-        rec = record("0400-0415", minutes=0.3, seed=seed)
+        rec = record(QUICK, minutes=0.3, seed=seed)
         paths.append(write_recording(rec, tmp_path / name)[0])
     a, b, c = (p.read_bytes() for p in paths)
     assert a == b
@@ -248,8 +267,8 @@ def test_same_seed_gives_identical_file_and_other_seed_differs(tmp_path):
 
 
 def test_tracking_noise_is_small_correlated_and_optional():
-    clean = record("0400-0415", minutes=0.2, seed=4).rows
-    noisy = record("0400-0415", minutes=0.2, seed=4, noise=TrackingNoise()).rows
+    clean = record(QUICK, minutes=0.3, seed=4).rows
+    noisy = record(QUICK, minutes=0.3, seed=4, noise=TrackingNoise()).rows
     np.testing.assert_array_equal(clean["vehicle_id"], noisy["vehicle_id"])
     dlat = noisy["local_x"] - clean["local_x"]
     dlon = noisy["local_y"] - clean["local_y"]
@@ -257,12 +276,23 @@ def test_tracking_noise_is_small_correlated_and_optional():
     same = clean["vehicle_id"][1:] == clean["vehicle_id"][:-1]
     assert np.corrcoef(dlat[1:][same], dlat[:-1][same])[0, 1] > 0.8  # temporally correlated
     assert np.abs(np.diff(noisy["local_x"])[same]).max() * FOOT < 0.5  # still no lateral jumps
-    again = record("0400-0415", minutes=0.2, seed=4, noise=TrackingNoise()).rows
+    again = record(QUICK, minutes=0.3, seed=4, noise=TrackingNoise()).rows
     np.testing.assert_array_equal(again, noisy)
 
 
+def test_records_on_the_hov_net():
+    """Lane 1 of i80_hov.net.xml admits HOVs only: its flow carries HOVs and motorcycles."""
+    rec = record(QUICK, minutes=0.2, seed=1, net_file=HOV_NET)
+    rows = rec.rows
+    assert rec.meta["network"]["file"] == "i80_hov.net.xml"
+    assert (rows["lane_id"] == 1).sum() > 100
+    assert set(np.unique(rows["v_class"][rows["lane_id"] == 1])) <= {1, 2}  # no trucks
+    assert 'vClass="hov"' in demand_xml(QUICK, 10.0, 1, hov_lane=True)
+    assert 'vClass="hov"' not in demand_xml(QUICK, 10.0, 1)
+
+
 def test_bad_arguments_are_rejected():
-    with pytest.raises(KeyError):
+    with pytest.raises(ValueError, match="unknown slot '0600-0615': expected one of 0400-0415"):
         record("0600-0615", minutes=1)
     with pytest.raises(ValueError, match="minutes"):
         record("0400-0415", minutes=0)

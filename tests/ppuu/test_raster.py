@@ -162,6 +162,13 @@ def test_touching_cars_leave_no_seam_and_overlaps_clamp():
     assert float(overlap.max()) == 1.0
 
 
+def test_rendering_carries_no_gradient():
+    c = torch.zeros(1, 2, requires_grad=True)
+    h = torch.tensor([[1.0, 0.0]], requires_grad=True)
+    out = render_vehicles(c, h, torch.tensor([[box(5, 0)]], requires_grad=True))
+    assert not out.requires_grad and float(out.sum()) > 0
+
+
 def test_padding_rows_are_ignored():
     c = torch.zeros(2, 2)
     h = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
@@ -404,6 +411,27 @@ def test_huge_batches_stay_exact():
     one = rast.render(vehicles[pick[:1], :2], vehicles[pick[:1], 2:4], vehicles[pick[:1], 4],
                       vehicles[pick[:1], 5], vehicles, exclude=pick[:1])
     assert torch.equal(many, one.expand_as(many))
+
+
+def test_footprint_follows_the_egos_sizes():
+    static, vehicles = jam_scene(seed=7)
+    rast = Rasteriser(static)
+    pick = torch.tensor([50, 120])
+    c, h = vehicles[pick, :2], vehicles[pick, 2:4]
+    for lengths, widths in [([4.6, 12.0], [1.8, 2.5]), ([3.9, 5.1], [1.6, 2.0]), ([3.9, 5.1], [1.6, 2.0])]:
+        lengths, widths = torch.tensor(lengths), torch.tensor(widths)
+        out = rast.render(c, h, lengths, widths, vehicles, exclude=pick, dtype=torch.float32)
+        assert torch.allclose(out[:, CH_EGO], render_ego(lengths, widths), atol=1e-6)
+
+
+def test_empty_inputs():
+    static, vehicles = jam_scene(seed=8)
+    rast = Rasteriser(static)
+    none = rast.render(torch.zeros(0, 2), torch.zeros(0, 2), torch.zeros(0), torch.zeros(0), vehicles)
+    assert none.shape == (0, 4, ROWS, COLS)
+    alone = rast.render(torch.tensor([[100.0, -1.85]]), torch.tensor([[1.0, 0.0]]), torch.tensor([4.6]),
+                        torch.tensor([1.8]), torch.zeros(0, 6))
+    assert int(alone[0, CH_VEHICLES].max()) == 0 and int(alone[0, CH_LANES].max()) >= 127
 
 
 def test_render_is_deterministic():

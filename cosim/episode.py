@@ -139,7 +139,7 @@ class Episode:
         self.start_frame = int(self.track.frames[0] if key.start_frame is None else key.start_frame)
         self.trace = EpisodeTrace() if config.record_frames else None
         self._steps = 0
-        self._costs: list[dict] = []
+        self._cost_inputs: list[tuple[np.ndarray, float]] = []
         self._speeds: list[float] = []
         self._ms_ctrl = 0.0
         self._ms_loop = 0.0
@@ -172,7 +172,11 @@ class Episode:
     @property
     def last_costs(self) -> dict:
         """PPUU costs of the last controlled step (empty before the first)."""
-        return self._costs[-1] if self._costs else {}
+        if not self._cost_inputs:
+            return {}
+        raster, speed = self._cost_inputs[-1]
+        costs = self.world.step_costs(raster[None], self.track.length, self.track.width, np.array([speed]))
+        return {k: float(v[0]) for k, v in costs.items()}
 
     def result(self, outcome: str) -> EpisodeResult:
         """The record of an episode driven from outside (the gymnasium env)."""
@@ -246,7 +250,8 @@ class Episode:
                 if controlled:
                     self._steps += 1
                     self._speeds.append(float(ego.state[4]))
-                    self._costs.append(self.world.step_costs(raster, ego.length, ego.width, ego.state[4]))
+                    # Costs are computed in one batch at the end (or on demand, `last_costs`).
+                    self._cost_inputs.append((raster, float(ego.state[4])))
                     self._final_x = float(ego.front[0])
                     self._ms_loop += (time.perf_counter() - t_step) * 1e3
                 if outcome is not None:
@@ -302,8 +307,12 @@ class Episode:
 
     def _result(self, outcome: str, error: str = "") -> EpisodeResult:
         steps = self._steps
-        costs = self._costs
-        mean = (lambda k: float(np.mean([c[k] for c in costs]))) if costs else (lambda k: 0.0)
+        if self._cost_inputs:
+            costs = self.world.step_costs(np.stack([r for r, _ in self._cost_inputs]), self.track.length,
+                                          self.track.width, np.array([v for _, v in self._cost_inputs]))
+            mean = lambda k: float(np.mean(costs[k]))  # noqa: E731
+        else:
+            mean = lambda k: 0.0  # noqa: E731
         x0, final_x = self._x_takeover, self._final_x
         kind, other = self._collision
         return EpisodeResult(

@@ -105,12 +105,17 @@ class VehicleMix:
     lat_speed_max: float = 3.7 / 3.0
     """Largest lateral speed of a lane change [m/s] (SUMO maxSpeedLat): a lane width in 3 s."""
     lat_speed_factor: float = 0.2
-    """Lateral speed of a lane change per unit of forward speed: the recorder keeps each vehicle's
-    maxSpeedLat at max(factor * v, standing * (1 - v / standing_below)) (clipped to lat_speed_max)
-    as it drives, so a moving car's lane change heads at most atan(0.2) = 11 degrees off the lane.
+    """Largest lateral speed of a lane change per unit of forward speed.  The recorder keeps each
+    vehicle's maxSpeedLat at max(f * v, standing * (1 - v / standing_below)), clipped to
+    lat_speed_max, with f = min(lat_speed_factor, lat_rear_sweep / length), so a moving car's lane
+    change heads at most atan(0.2) = 11 degrees off the lane and a 15 m truck's 3.4 degrees.
     Without it LC2013 moves a car that crawls in a jam sideways at 3.7 m / lanechange.duration, a
     crab walk no car can do (SUMO's lcMaxSpeedLatFactor does not bound LC2013's ordinary lane
     changes)."""
+    lat_rear_sweep: float = 0.9
+    """Bound [m] on length * tan(heading) of a lane change: how far the rear of a vehicle whose rear
+    follows its front (rear = front - length * heading) swings out; long vehicles change lanes at
+    flatter angles."""
     lat_speed_standing: float = 0.25
     """Lateral speed [m/s] of a lane change at standstill.  Not 0: a car stopped halfway through a
     lane change blocks two lanes until it finishes (0.02 m/s gridlocked the jam).  It fades out by
@@ -363,19 +368,26 @@ class _LateralSpeedLimiter:
     QUANTUM = 0.02  # [m/s]
 
     def __init__(self, mix: VehicleMix) -> None:
-        self.factor = mix.lat_speed_factor
+        self.mix = mix
         self.standing = mix.lat_speed_standing
         self.below = mix.lat_speed_standing_below
         self.hi = mix.lat_speed_max
         self.current: dict[str, int] = {}
+        self.factor: dict[str, float] = {}
 
     def update(self, veh, ids, speed: np.ndarray, arrived) -> None:
         for vid in arrived:
             self.current.pop(vid, None)
+            self.factor.pop(vid, None)
         if len(ids) == 0:
             return
+        for vid in ids:
+            if vid not in self.factor:
+                self.factor[vid] = min(self.mix.lat_speed_factor,
+                                       self.mix.lat_rear_sweep / veh.getLength(vid))
+        factor = np.array([self.factor[vid] for vid in ids])
         fade = self.standing * np.clip(1.0 - speed / self.below, 0.0, 1.0)
-        want = np.clip(np.maximum(self.factor * speed, fade), self.QUANTUM, self.hi)
+        want = np.clip(np.maximum(factor * speed, fade), self.QUANTUM, self.hi)
         bins = np.rint(want / self.QUANTUM).astype(np.int64)
         for vid, b in zip(ids, bins.tolist(), strict=True):
             if self.current.get(vid) != b:

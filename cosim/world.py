@@ -89,11 +89,13 @@ class World:
 
     # -- per-step helpers -------------------------------------------------------------------------
 
-    def step_costs(self, raster: np.ndarray, length: float, width: float, speed: float) -> dict:
-        """PPUU proximity, lane and off-road costs of one ego raster (4, 117, 24) uint8."""
-        frames = torch.from_numpy(raster[:3]).to(torch.float32).div_(255.0)
-        c = ppuu_cost(frames, torch.tensor(length), torch.tensor(width), torch.tensor(float(speed)))
-        return {k: float(v) for k, v in c.items()}
+    def step_costs(self, rasters: np.ndarray, length: float, width: float, speeds: np.ndarray) -> dict:
+        """PPUU proximity, lane and off-road costs (k,) of k ego rasters (k, 4, 117, 24) uint8 of one ego
+        at speeds (k,) [m/s]."""
+        frames = torch.from_numpy(np.ascontiguousarray(rasters[:, :3])).to(torch.float32).div_(255.0)
+        c = ppuu_cost(frames, torch.tensor(float(length)), torch.tensor(float(width)),
+                      torch.from_numpy(np.asarray(speeds, dtype=np.float32)))
+        return {k: v.numpy().astype(np.float64) for k, v in c.items()}
 
     def lane_frame(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lateral offset (n,) [m, + left] from the lane centre and the lane's unit direction (n, 2)."""

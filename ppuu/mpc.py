@@ -156,19 +156,18 @@ class _Workspace:
 
 
 @functools.lru_cache(maxsize=8)
-def _pixel_tables(spec: RasterSpec, dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Forward and left offsets [m] of each flattened pixel (rows * cols + 1,); the last is a pad
-    placed far outside any mask (it contributes exactly zero whatever its value)."""
+def _pixel_tables(spec: RasterSpec, dtype, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and left offsets [m] of each pixel of `steps` flattened frames, (steps * rows * cols,)."""
     fwd, left = (t.numpy() for t in spec.pixel_offsets(dtype=torch.float64))
-    tab_f = np.append(np.repeat(fwd, spec.cols), _FAR).astype(dtype)
-    tab_l = np.append(np.tile(left, spec.rows), 0.0).astype(dtype)
+    tab_f = np.tile(np.repeat(fwd, spec.cols), steps).astype(dtype)
+    tab_l = np.tile(np.tile(left, spec.rows), steps).astype(dtype)
     tab_f.setflags(write=False)
     tab_l.setflags(write=False)
     return tab_f, tab_l
 
 
 _FAR = 1.0e4
-"""Forward offset [m] of padding entries: outside every mask."""
+"""Forward offset [m] of padding entries: outside every mask, so they contribute exactly zero."""
 
 
 class SparseKmObjective:
@@ -275,7 +274,7 @@ class SparseKmObjective:
         self._extract(frames)
 
     def _extract(self, frames):
-        """Non-zero pixels of each frame into padded per-step entry lists (vehicles, then side)."""
+        """Non-zero pixels of each frame into padded per-step entry lists: vehicles, then side."""
         spec, cfg, ws, dtype = self.cfg.raster, self.cfg, self.ws, self.dtype
         S, RC = self.B * self.T, spec.rows * spec.cols
         img = frames.detach().cpu().reshape(S, frames.shape[2], RC)
@@ -286,47 +285,44 @@ class SparseKmObjective:
         np.greater(veh, 0.0, out=car)
         np.greater(lanes, 0.0, out=side)
         side |= off > 0.0
-        n_car = np.count_nonzero(car, axis=1)
-        n_side = np.count_nonzero(side, axis=1)
+        n_car, n_side = np.count_nonzero(car, axis=1), np.count_nonzero(side, axis=1)
         pc = int(n_car.max())
         P = max(pc + int(n_side.max()), 1)
-        seg = np.arange(S)
-        tab_f, tab_l = _pixel_tables(spec, dtype)
+        tab_f, tab_l = _pixel_tables(spec, dtype, S)
         xy = ws.get("xy", (S, 3, P), dtype)
         xy[:, 0] = _FAR
         xy[:, 1] = 0.0
         xy[:, 2] = -1.0
-        gw = ws.get("gw", (S, P), dtype)  # alpha * d(total)/d(m^alpha): the gradient weights
-        v1 = ws.get("v1", (S, P), dtype)  # vehicles^p (vehicle entries) or lanes^p (side entries)
-        v2 = ws.get("v2", (S, P), dtype)  # off-road^p (side entries)
+        gw = ws.get("gw", (S, P), dtype)  # alpha * the total's weight of m^alpha
+        values = ws.get("values", (S, 2, P), dtype)  # (vehicles | lanes, off-road)^p
         gw.fill(0.0)
-        v1.fill(0.0)
-        v2.fill(0.0)
+        values.fill(0.0)
+        slots = ws.get("slots", (S, P), np.bool_)
         a, p = self.alpha, cfg.image_power
+        cols = np.arange(P)
         for occ, counts, offset, chans, weights, scale in (
-            (car, n_car, 0, (veh, None), (cfg.proximity_weight, 0.0), self.term_scale[:, 0]),
+            (car, n_car, 0, (veh,), (cfg.proximity_weight,), self.term_scale[:, 0]),
             (side, n_side, pc, (lanes, off), (cfg.lane_weight, cfg.offroad_weight), self.term_scale[:, 1]),
         ):
             flat = np.flatnonzero(occ)  # s * RC + pixel, sorted
-            start = np.cumsum(counts) - counts
-            pix = flat - np.repeat(seg * RC, counts)
-            col = np.arange(flat.shape[0]) - np.repeat(start - offset, counts)
-            dest = np.repeat(seg * P, counts) + col  # into (S, P)
-            dest3 = np.repeat(seg * 3 * P, counts) + col  # into (S, 3, P)
-            xy.reshape(-1)[dest3] = tab_f[pix]
-            xy.reshape(-1)[dest3 + P] = tab_l[pix]
-            val1 = chans[0].reshape(-1)[flat] ** p
-            v1.reshape(-1)[dest] = val1
-            g = weights[0] * val1
-            if chans[1] is not None:
-                val2 = chans[1].reshape(-1)[flat] ** p
-                v2.reshape(-1)[dest] = val2
-                g += weights[1] * val2
-            gw.reshape(-1)[dest] = (a * g * np.repeat(scale, counts)).astype(dtype)
+            # Step s fills columns offset .. offset + counts[s] - 1 of row s: boolean assignment
+            # fills in row-major order, which is the order of `flat`.
+            slots[:, :offset] = False
+            np.less(cols[: P - offset], counts[:, None], out=slots[:, offset:])
+            xy[:, 0][slots] = tab_f[flat]
+            xy[:, 1][slots] = tab_l[flat]
+            g = None
+            for k, (chan, weight) in enumerate(zip(chans, weights, strict=True)):
+                v = np.ascontiguousarray(chan).reshape(-1)[flat]
+                v = v * v if p == 2.0 else v**p
+                values[:, k][slots] = v
+                g = v * (a * weight) if g is None else g + v * (a * weight)
+            g *= np.repeat(scale.astype(dtype), counts)
+            gw[slots] = g
         self.pc, self.padded, self.pixels = pc, P, int(n_car.sum() + n_side.sum())
         self.xy_t = torch.from_numpy(xy)
         self.gw_t = torch.from_numpy(gw)
-        self.v1_t, self.v2_t = torch.from_numpy(v1), torch.from_numpy(v2)
+        self.values_t = torch.from_numpy(values)
         self._b = torch.from_numpy(ws.get("b", (S, 2, P), dtype))
         self._r = torch.from_numpy(ws.get("r", (S, 2, P), dtype))
         self._m = torch.from_numpy(ws.get("m", (S, P), dtype))
@@ -463,15 +459,16 @@ class SparseKmObjective:
 
     def terms(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         """Raw C^km terms and the weighted total, each (B,), at z (B, 2, T)."""
-        B, T, pc = self.B, self.T, self.pc
+        B, T = self.B, self.T
         zn = self._np(z)
         *_, pos, _, _, _, _, _, _, inv_ix = self._forward(zn)
-        _, r = self._masks()
-        m_a = (r[:, 0] * r[:, 1]).pow_(self.alpha)  # (S, P)
         scale = torch.from_numpy(self.term_scale * inv_ix.reshape(-1, 1))  # (S, 2)
-        prox = (m_a[:, :pc] * self.v1_t[:, :pc]).sum(1) * scale[:, 0]
-        lane = (m_a[:, pc:] * self.v1_t[:, pc:]).sum(1) * scale[:, 1]
-        offroad = (m_a[:, pc:] * self.v2_t[:, pc:]).sum(1) * scale[:, 1]
+        _, r = self._masks()
+        m_a = (r[:, 0] * r[:, 1]).pow_(self.alpha)[:, :, None]  # (S, P, 1)
+        pc = self.pc
+        prox = torch.bmm(self.values_t[:, :1, :pc], m_a[:, :pc])[:, 0, 0] * scale[:, 0]
+        side = torch.bmm(self.values_t[:, :, pc:], m_a[:, pc:])[..., 0] * scale[:, 1:2]
+        lane, offroad = side[:, 0], side[:, 1]
         mask_terms = torch.stack([prox, lane, offroad], dim=1).reshape(B, T, 3).sum(1)
         out = {
             "proximity": mask_terms[:, 0],
@@ -530,8 +527,13 @@ class DfmKmMpc:
             raise ValueError(
                 f"prev_plan: expected (B={B}, T={cfg.horizon}, 2), got {tuple(prev_plan.shape)}"
             )
+        if ego_states.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"ego_states: expected float32 or float64, got {ego_states.dtype}")
         if not bool(torch.isfinite(ego_states).all()) or not bool(torch.isfinite(ref_states).all()):
             raise ValueError("ego_states/ref_states: non-finite values")
+        lo, hi = torch.aminmax(frames)
+        if not (bool(lo >= 0) and bool(hi <= 1)):  # also catches NaN
+            raise ValueError(f"frames: values must lie in [0, 1], got [{float(lo)}, {float(hi)}]")
 
     def initial_plan(self, ego_states: torch.Tensor, prev_plan: torch.Tensor | None = None) -> torch.Tensor:
         """Starting z (B, T, 2): physical zero action, or the shifted previous plan (warm start)."""
@@ -561,14 +563,22 @@ class DfmKmMpc:
         (used only with warm_start).  The computation runs in ego_states' dtype.
         """
         self._check(ego_states, ref_states, frames, lengths, widths, prev_plan)
+        device = ego_states.device
+        if self.config.backend == "sparse" and device.type != "cpu":  # the sparse path is CPU code
+            ego_states, ref_states, frames, lengths, widths = (
+                t.cpu() for t in (ego_states, ref_states, frames, lengths, widths)
+            )
+            prev_plan = None if prev_plan is None else prev_plan.cpu()
         with torch.no_grad():
             z0 = self.initial_plan(ego_states, prev_plan)
             if self.config.backend == "autograd":
                 z, terms = self._optimise_autograd(ego_states, ref_states, frames, lengths, widths, z0)
             else:
                 z, terms = self._optimise_sparse(ego_states, ref_states, frames, lengths, widths, z0)
-            actions = self.denormalise(z)
+            actions = self.denormalise(z.to(ego_states.dtype))
             states = kinematics.rollout(ego_states, actions, self.config.dt)
+        actions, states = actions.to(device), states.to(device)
+        terms = {k: v.to(device) for k, v in terms.items()}
         return PlanResult(
             actions=actions, first=actions[:, 0], cost=terms["total"], terms=terms, states=states
         )

@@ -886,6 +886,7 @@ class Rasteriser:
         self.spec = static_map.spec
         self.chunk = chunk
         self._ego_cache: tuple | None = None
+        self._single: _SingleEgo | None = None
 
     def _footprint(self, lengths, widths, scale: float, offset: float) -> torch.Tensor:
         lengths = torch.as_tensor(lengths)
@@ -965,6 +966,267 @@ class Rasteriser:
         return out
 
     __call__ = render
+
+    def render_single(self, centre, heading, length: float, width: float, vehicles, exclude=None) -> np.ndarray:
+        """One ego's uint8 observation, in NumPy: the per-step path of a co-simulation.
+
+        centre (2,) [m] geometric centre, heading (2,) unit, length, width [m] of the ego; vehicles
+        (V, 6) float array of BOX_FIELDS (world frame), all vehicles (the cull is built in); exclude:
+        None, or the index (or indices) into `vehicles` of those the ego must not see (itself).
+        -> (4, rows, cols) uint8 np.ndarray, the same raster as `render(...)[0]` of the float32-rounded
+        inputs to within one count (float rounding of 255 v + 0.5 near an integer; the ego channel is
+        exact).  At n = 1 the torch path costs ~0.7 ms of per-op overhead; this one ~0.1 ms.
+        """
+        if self._single is None:
+            self._single = _SingleEgo(self.static_map)
+        return self._single.render(centre, heading, length, width, vehicles, exclude)
+
+
+class _SingleEgo:
+    """`Rasteriser.render_single`: the same raster as `Rasteriser.render`, in NumPy for one ego.
+
+    Holds a flat NumPy view of the map's byte-ready channels (shared with the torch tensor on CPU),
+    the ego-frame pixel offsets in fine cells, and the last ego footprint.  Static channels: bilinear
+    samples with grid_sample's convention (align_corners=False, border padding: cell k centred at
+    origin + (k + 1/2) cell, coordinates clamped to the outer cells).  Vehicles: `_splat_window`'s
+    coverage over one window size for all kept vehicles, summed with `np.bincount`.
+    """
+
+    def __init__(self, static_map: StaticMap):
+        spec = static_map.spec
+        byte = static_map.byte_ready().detach().to("cpu").contiguous()
+        self._byte = byte  # keeps the memory that `flat` views alive
+        h, w = byte.shape[1:]
+        self.spec = spec
+        self.flat = byte.numpy().reshape(-1)  # (2 H W,) float32: channel, row (y), column (x)
+        self.shape = (h, w)
+        self.origin = static_map.origin
+        self.cell = static_map.cell
+        forward, left = (t.numpy() for t in spec.pixel_offsets(dtype=torch.float64))
+        plane = spec.rows * spec.cols
+        # (3, rows * cols): forward and left offsets of each pixel centre [fine cells], and ones, so
+        # that one (2, 3) @ (3, rows * cols) product gives the sampling coordinates.
+        self.terms = np.stack(
+            [np.repeat(forward, spec.cols) / self.cell, np.tile(left, spec.rows) / self.cell, np.ones(plane)]
+        )
+        self.clamp_hi = np.array([[w - 1.0], [h - 1.0]])
+        self.corner_hi = np.array([[w - 2], [h - 2]], dtype=np.intp)
+        # Flat offsets of the 4 bilinear corners in both channels, (2, 4, 1).
+        self.corners = (np.array([0, 1, w, w + 1])[None, :] + np.array([0, h * w])[:, None])[:, :, None]
+        # Largest extent [fine cells] of the view along its own axes, for the inside test.
+        self.reach = (float(np.abs(forward).max()) / self.cell, float(np.abs(left).max()) / self.cell)
+        self.window = (np.arange(spec.rows)[:, None] * spec.cols + np.arange(spec.cols)[None, :])[:, :, None]
+        self.cull = np.array([spec.length / 2 + spec.pixel, spec.width / 2 + spec.pixel])
+        self.pixel_centre = np.array([[spec.rows / 2 - 0.5], [spec.cols / 2 - 0.5]])
+        self.pixel_last = np.array([[spec.rows - 1.0], [spec.cols - 1.0]])
+        self._ego_key: tuple[float, float] | None = None
+        self._ego: np.ndarray | None = None
+
+    def render(self, centre, heading, length, width, vehicles, exclude) -> np.ndarray:
+        spec = self.spec
+        c, u = self._check_ego(centre, heading, length, width)
+        boxes = _check_boxes_np(vehicles)
+        out = np.empty((4, spec.rows, spec.cols), dtype=np.uint8)
+        flat_out = out.reshape(4, -1)
+        self._static(c, u, flat_out)
+        self._vehicles(c, u, boxes, exclude, flat_out[CH_VEHICLES])
+        out[CH_EGO] = self._footprint(length, width)
+        return out
+
+    def _check_ego(self, centre, heading, length, width) -> tuple[np.ndarray, np.ndarray]:
+        c = np.asarray(centre, dtype=np.float64)
+        u = np.asarray(heading, dtype=np.float64)
+        if c.shape != (2,) or u.shape != (2,):
+            raise ValueError(f"ego centre and heading must be (2,), got {c.shape} and {u.shape}")
+        if not (math.isfinite(c[0]) and math.isfinite(c[1])):
+            raise ValueError(f"ego centre must be finite, got {c.tolist()}")
+        if not abs(u[0] * u[0] + u[1] * u[1] - 1.0) <= 2 * _HEADING_TOL:  # also catches NaN
+            raise ValueError(f"ego heading must be a unit vector (u_x, u_y), got {u.tolist()}")
+        if not (length > 0 and width > 0 and math.isfinite(length) and math.isfinite(width)):
+            raise ValueError(f"ego length and width must be finite and > 0 m, got {length}, {width}")
+        return c, u
+
+    def _static(self, c: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+        """Lane markings and off-road at the pixel centres into out (4, rows * cols) uint8."""
+        h, w = self.shape
+        ux, uy = u
+        # Continuous fine-cell coordinates (x, y) of every pixel centre: grid_sample's unnormalised
+        # coordinate is (world - origin) / cell - 1/2.
+        x = (c[0] - self.origin[0]) / self.cell - 0.5
+        y = (c[1] - self.origin[1]) / self.cell - 0.5
+        g = np.array([[ux, -uy, x], [uy, ux, y]]) @ self.terms  # (2, P)
+        # Border padding clamps to the outer cells, and the lower corner stops one short of the last
+        # cell (where the fraction then is 1).  Both are no-ops when the whole view lies inside the
+        # map, which a scalar bound on the view's extent tells cheaply.
+        fx_reach, fy_reach = self.reach
+        ex = abs(ux) * fx_reach + abs(uy) * fy_reach
+        ey = abs(uy) * fx_reach + abs(ux) * fy_reach
+        inside = ex + 1e-3 <= x <= w - 1 - 1e-3 - ex and ey + 1e-3 <= y <= h - 1 - 1e-3 - ey
+        if not inside:
+            np.maximum(g, 0.0, out=g)
+            np.minimum(g, self.clamp_hi, out=g)
+        i0 = g.astype(np.intp)  # floor, as g >= 0
+        if not inside:
+            np.minimum(i0, self.corner_hi, out=i0)
+        np.subtract(g, i0, out=g)
+        fx, fy = g.astype(np.float32)
+        first = i0[1] * w
+        first += i0[0]
+        v = self.flat.take(first + self.corners)  # (2 channels, 4 corners, P) float32
+        top = v[:, 1] - v[:, 0]
+        top *= fx
+        top += v[:, 0]
+        bottom = v[:, 3] - v[:, 2]
+        bottom *= fx
+        bottom += v[:, 2]
+        bottom -= top
+        bottom *= fy
+        bottom += top
+        # Samples of 255 v + 1/2 (>= 1/2): truncation (the cast) is round-half-up.
+        out[CH_LANES] = bottom[0]
+        out[CH_OFFROAD] = bottom[1]
+
+    def _vehicles(self, c: np.ndarray, u: np.ndarray, boxes: np.ndarray, exclude, out: np.ndarray) -> None:
+        """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) into out (rows * cols,) uint8."""
+        spec = self.spec
+        rows, cols, p = spec.rows, spec.cols, spec.pixel
+        ux, uy = u
+        # Ego frame: forward = d . u, left = d . n with n = (-u_y, u_x) for the centres, the same
+        # rotation for the headings (cos, sin of the box's angle to the ego).
+        rot = np.array([[ux, uy, 0.0, 0.0], [-uy, ux, 0.0, 0.0], [0.0, 0.0, ux, uy], [0.0, 0.0, -uy, ux]])
+        local = rot @ boxes[:, 0:4].T  # (4, V): forward, left [m], cos, sin
+        local[0] -= ux * c[0] + uy * c[1]
+        local[1] -= ux * c[1] - uy * c[0]
+        # `select_neighbours`' conservative cull: the bounding circle (half diagonal + 1 pixel) must
+        # reach the raster's rectangle.
+        reach = np.hypot(boxes[:, 4], boxes[:, 5])
+        reach *= 0.5
+        dist = np.abs(local[0:2])
+        dist -= reach
+        keep = dist[0] <= self.cull[0]
+        keep &= dist[1] <= self.cull[1]
+        if exclude is not None:
+            self._exclude(keep, exclude)
+        kept = np.flatnonzero(keep)
+        if kept.size == 0:
+            out[:] = 0
+            return
+        local = local[:, kept]  # (4, K)
+        half = boxes[kept, 4:6].T * (0.5 / p)  # (2, K): half length, half width [pixels]
+        # The box centre in continuous pixel coordinates (row, col).
+        centre = self.pixel_centre - local[0:2] / p
+        ab = np.abs(local[2:4])  # (2, K): |cos|, |sin|
+        ramp = ab[0] * ab[1]
+        ramp *= ramp
+        ramp *= 4.0 * (_RAMP_45 - 1.0)
+        ramp += 1.0
+        reach = half + 0.5 * ramp  # (2, K): along the box's length, across it
+        ext = reach[0] * ab
+        ext += reach[1] * ab[::-1]  # (2, K): bounding box half extents, rows and columns
+        lo = np.ceil(centre - ext)
+        np.maximum(lo, 0.0, out=lo)
+        count = np.floor(centre + ext)
+        np.minimum(count, self.pixel_last, out=count)
+        count -= lo
+        count += 1.0  # (2, K): rows, columns of each box's window
+        # Boxes that miss the raster (the cull is conservative) evaluate to exactly 0 on any real
+        # pixel; they only must not set the window size.
+        np.maximum(count, 0.0, out=count)
+        count[:, (count == 0.0).any(0)] = 0.0
+        n_rows, n_cols = (int(v) for v in count.max(1))
+        if n_rows == 0:
+            out[:] = 0
+            return
+        # 1-D coverage clamp((h + r/2 - |d|) / r, 0, s), s = min(2h / r, 1), written as
+        # clamp(o - g |d|, 0, top) with gains g = (s_l s_w 255 / (s_l r), 1 / (s_w r)), offsets o = g
+        # (h + r/2) and tops (s_l s_w 255, 1) (see `_splat_boxes`).
+        sr = np.minimum(2.0 * half, ramp)  # (2, K): s r
+        top = np.empty_like(sr)
+        np.multiply(sr[0], sr[1], out=top[0])
+        top[0] /= ramp * ramp
+        top[0] *= 255.0
+        top[1] = 1.0
+        gain = top / sr
+        offset = gain * reach
+        start = np.minimum(lo, [[rows - n_rows], [cols - n_cols]])
+        d0 = centre - start  # (2, K): (row, col) offset of the box centre from the window's corner
+        # Pixel (start_r + q, start_c + j) is (di, dj) = (d0_r - q, d0_c - j) pixels (forward, left)
+        # from the box centre: along = di cos + dj sin, across = dj cos - di sin, times the gains.
+        # Pairs run along the last axis, so that element-wise work is contiguous.
+        cos, sin = local[2], local[3]
+        di = d0[0] - np.arange(n_rows, dtype=np.float64)[:, None]  # (n_rows, K)
+        dj = d0[1] - np.arange(n_cols, dtype=np.float64)[:, None]  # (n_cols, K)
+        by_row = np.empty((2, n_rows, 1, kept.size))
+        np.multiply(di, cos * gain[0], out=by_row[0, :, 0])
+        np.multiply(di, -sin * gain[1], out=by_row[1, :, 0])
+        by_col = np.empty((2, 1, n_cols, kept.size))
+        np.multiply(dj, sin * gain[0], out=by_col[0, 0])
+        np.multiply(dj, cos * gain[1], out=by_col[1, 0])
+        val = by_row + by_col  # (2, n_rows, n_cols, K)
+        np.abs(val, out=val)
+        np.subtract(offset[:, None, None], val, out=val)
+        np.maximum(val, 0.0, out=val)
+        np.minimum(val, top[:, None, None], out=val)
+        cov = val[0]
+        cov *= val[1]
+        first = start[0] * cols
+        first += start[1]
+        index = self.window[:n_rows, :n_cols] + first.astype(np.intp)
+        cars = np.bincount(index.ravel(), weights=cov.ravel(), minlength=rows * cols)
+        cars += 0.5
+        np.minimum(cars, 255.5, out=cars)
+        out[:] = cars
+
+    @staticmethod
+    def _exclude(keep: np.ndarray, exclude) -> None:
+        """Clear `keep` (V,) at the excluded indices (int or integer sequence; -1 = none)."""
+        if isinstance(exclude, (int, np.integer)):
+            ex = np.array([exclude])
+        else:
+            ex = np.asarray(exclude).reshape(-1)
+            if ex.size == 0:
+                return
+            if ex.dtype.kind not in "iu":
+                raise ValueError(f"exclude must hold integer vehicle indices, got dtype {ex.dtype}")
+        if int(ex.max()) >= len(keep):
+            raise ValueError(f"exclude holds index {int(ex.max())} but there are only {len(keep)} vehicles")
+        keep[ex[ex >= 0]] = False
+
+    def _footprint(self, length: float, width: float) -> np.ndarray:
+        """(rows, cols) uint8 ego footprint, `_ego_footprint`'s float32 arithmetic (exact), cached."""
+        key = (float(np.float32(length)), float(np.float32(width)))
+        if key != self._ego_key:
+            spec = self.spec
+            forward, left = (t.numpy() for t in _pixel_offsets(spec, torch.float32, torch.device("cpu")))
+            scale = np.float32(0.5 / spec.pixel)
+            along = _footprint_np(forward, np.float32(key[0]) * scale) * np.float32(255.0)
+            across = _footprint_np(left, np.float32(key[1]) * scale)
+            byte = np.float32(0.5) + along[:, None] * across[None, :]
+            self._ego = byte.astype(np.uint8)
+            self._ego_key = key
+        return self._ego
+
+
+def _footprint_np(offsets: np.ndarray, half: np.float32) -> np.ndarray:
+    """`_footprint` for one size, float32: 1-D coverage of pixels at offsets (k,) by [-half, half]."""
+    cov = (half + np.float32(0.5)) - np.abs(offsets)
+    np.minimum(cov, min(np.float32(2.0) * half, np.float32(1.0)), out=cov)
+    return np.maximum(cov, np.float32(0.0), out=cov)
+
+
+def _check_boxes_np(vehicles) -> np.ndarray:
+    """(V, 6) float64 boxes; `_check_boxes`' checks, its message on failure."""
+    boxes = np.asarray(vehicles, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] != len(BOX_FIELDS):
+        raise ValueError(f"vehicles must be (V, {len(BOX_FIELDS)}) as {BOX_FIELDS}, got {boxes.shape}")
+    if boxes.shape[0] == 0:
+        return boxes
+    heading = boxes[:, 2:4]
+    norm_err = np.abs(np.einsum("ij,ij->i", heading, heading) - 1.0).max()
+    if math.isfinite(boxes.sum()) and boxes[:, 4:6].min() > 0 and norm_err <= 2 * _HEADING_TOL:
+        return boxes
+    _check_boxes(torch.from_numpy(boxes), "vehicles")  # raises, naming the row
+    raise ValueError("vehicles failed validation")  # unreachable unless the checks disagree
 
 
 # ----------------------------------------------------------------------------------------------

@@ -27,6 +27,9 @@ from ppuu.kinematics import ACTION_HIGH, ACTION_LOW
 from ppuu.observation import CONTEXT
 from ppuu.raster_spec import DEFAULT_SPEC
 
+STATE_LOW = np.array([-1000.0, -200.0, -1.0, -1.0, -60.0], dtype=np.float32)
+"""Bounds of a state row (x, y [m], u_x, u_y, v [m/s]): well beyond the network and any speed."""
+STATE_HIGH = np.array([2000.0, 200.0, 1.0, 1.0, 100.0], dtype=np.float32)
 LANE_WEIGHT = 0.2
 OFFROAD_WEIGHT = 1.0
 
@@ -55,7 +58,8 @@ class I80Env(gym.Env):
         spec = DEFAULT_SPEC
         self.observation_space = gym.spaces.Dict({
             "rasters": gym.spaces.Box(0, 255, (CONTEXT, 4, spec.rows, spec.cols), dtype=np.uint8),
-            "states": gym.spaces.Box(-np.inf, np.inf, (CONTEXT, 5), dtype=np.float32),
+            "states": gym.spaces.Box(np.tile(STATE_LOW, (CONTEXT, 1)), np.tile(STATE_HIGH, (CONTEXT, 1)),
+                                     dtype=np.float32),
         })
         self.action_space = gym.spaces.Box(np.array(ACTION_LOW, dtype=np.float32),
                                            np.array(ACTION_HIGH, dtype=np.float32), dtype=np.float32)

@@ -401,8 +401,11 @@ class SparseKmObjective:
         torch.mul(m, rx, out=ry)  # d cost / d r_y (r_y is no longer needed)
         if pc:
             ry[:, :pc].mul_(self._open)
-        torch.copysign(t, b[:, 0], out=b[:, 0])  # sign(b) dcost/dr = -dcost/db
-        torch.copysign(ry, b[:, 1], out=b[:, 1])
+        # sign(b) dcost/dr = -dcost/db, with sign(0) = 0 as autograd takes it: at the first
+        # iteration the KM pose equals the reference and the centre row has b_x = 0 exactly.
+        torch.sign(b, out=b)
+        torch.mul(t, b[:, 0], out=b[:, 0])
+        torch.mul(ry, b[:, 1], out=b[:, 1])
         torch.bmm(b, self.xy_t.transpose(1, 2), out=self.h_t)
 
     def _grad_np(self, z):

@@ -358,7 +358,7 @@ class _Columns:
         return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in self.blocks.items()}
 
 
-class _LateralSpeedLimiter:
+class LateralSpeedLimiter:
     """Keeps every vehicle's maxSpeedLat a function of its speed (see VehicleMix.lat_speed_factor).
 
     Values are quantised to 0.02 m/s and only sent to SUMO when they change, so a step costs a few
@@ -476,7 +476,7 @@ def record(
             veh = sim.vehicle
             options = session.command()[1:]
             version = sim.getVersion()[1]
-            limiter = _LateralSpeedLimiter(spec.mix)
+            limiter = LateralSpeedLimiter(spec.mix)
             for step in range(warmup_steps + n_frames):
                 if schedule and step % _BOTTLENECK_EVERY == 0:
                     sim.edge.setMaxSpeed(_BOTTLENECK_EDGE, bottleneck_speed(spec, step * STEP_LENGTH))

@@ -215,6 +215,8 @@ class SparseKmObjective:
         self.tdtype, self.dtype = tdtype, dtype
         self.alpha = float(cost.alpha)
         self.ws = workspace or _Workspace()
+        # Half-width of the dead zone of sign(b) (b is dimensionless: ~0.02-0.3 per metre).
+        self.sign_eps = 1e-9 if dtype == np.float64 else 1e-4
 
         def arr(t):
             return t.detach().cpu().to(torch.float64).numpy()
@@ -401,9 +403,11 @@ class SparseKmObjective:
         torch.mul(m, rx, out=ry)  # d cost / d r_y (r_y is no longer needed)
         if pc:
             ry[:, :pc].mul_(self._open)
-        # sign(b) dcost/dr = -dcost/db, with sign(0) = 0 as autograd takes it: at the first
-        # iteration the KM pose equals the reference and the centre row has b_x = 0 exactly.
-        torch.sign(b, out=b)
+        # sign(b) dcost/dr = -dcost/db.  |b| has a kink at 0, which the centre row (f = 0) sits on
+        # whenever the KM pose equals the reference, e.g. at the first iteration; like autograd's
+        # sign(0) = 0 we take the symmetric subgradient there, for |b| within a few rounding errors
+        # (the ramp clamp(b, -eps, eps); the 1/eps is applied to h).
+        b.clamp_(-self.sign_eps, self.sign_eps)
         torch.mul(t, b[:, 0], out=b[:, 0])
         torch.mul(ry, b[:, 1], out=b[:, 1])
         torch.bmm(b, self.xy_t.transpose(1, 2), out=self.h_t)
@@ -412,7 +416,8 @@ class SparseKmObjective:
         """dJ/dz (B, 2, T) at z (B, 2, T), NumPy."""
         a1dt, before, ub, pos, ua, qu, e2, c, s, kx, inv_ix = self._forward(z)
         self._pixels_grad()
-        h = self.h_np  # (B, T, 2, 3) = -I_x dcost/dW, W = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]]
+        h = self.h_np  # (B, T, 2, 3) = -I_x eps dcost/dW, W = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]]
+        inv_ix = inv_ix * (1.0 / self.sign_eps)
         fx, fy = kx * inv_ix, self.ky * inv_ix
         minus_gc = h[:, :, 0, 0] * fx + h[:, :, 1, 1] * fy
         gs = h[:, :, 1, 0] * fy - h[:, :, 0, 1] * fx

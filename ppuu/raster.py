@@ -1016,7 +1016,15 @@ class _SingleEgo:
         # Largest extent [fine cells] of the view along its own axes, for the inside test.
         self.reach = (float(np.abs(forward).max()) / self.cell, float(np.abs(left).max()) / self.cell)
         self.window = (np.arange(spec.rows)[:, None] * spec.cols + np.arange(spec.cols)[None, :])[:, :, None]
-        self.cull = np.array([spec.length / 2 + spec.pixel, spec.width / 2 + spec.pixel])
+        # Cull bounds [pixels]: half the raster plus one pixel, beyond the box's half diagonal.
+        self.cull = (spec.rows / 2 + 1.0, spec.cols / 2 + 1.0)
+        self.sign_q = np.array([[-1.0], [1.0]])
+        self._windows: dict[tuple[int, int], np.ndarray] = {}
+        # [:, :, n_rows, n_cols]: the last window start (rows, columns) that stays on the raster.
+        self.window_limit = np.stack(
+            np.meshgrid(spec.rows - np.arange(spec.rows + 1.0), spec.cols - np.arange(spec.cols + 1.0),
+                        indexing="ij")
+        )[:, None]
         self.pixel_centre = np.array([[spec.rows / 2 - 0.5], [spec.cols / 2 - 0.5]])
         self.pixel_last = np.array([[spec.rows - 1.0], [spec.cols - 1.0]])
         self._ego_key: tuple[float, float] | None = None
@@ -1087,22 +1095,39 @@ class _SingleEgo:
         out[CH_OFFROAD] = bottom[1]
 
     def _vehicles(self, c: np.ndarray, u: np.ndarray, boxes: np.ndarray, exclude, out: np.ndarray) -> None:
-        """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) into out (rows * cols,) uint8."""
-        spec = self.spec
-        rows, cols, p = spec.rows, spec.cols, spec.pixel
+        """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) into out (rows * cols,) uint8.
+
+        `_splat_boxes`' formula, in pixels: for a box at the continuous pixel position (r_c, c_c),
+        (cos, sin) its heading in the ego frame, half sizes h (length, width) and half ramp width
+        rh = (1 + (sqrt(2) - 1) sin^2(2 phi)) / 2, the pixel (r, k) at (di, dj) = (r_c - r, c_c - k)
+        is covered  clamp(o_l - g_l |di cos + dj sin|, 0, t) * clamp(o_w - g_w |dj cos - di sin|, 0, 1)
+        with g = (t / (2 min(h_l, rh)), 1 / (2 min(h_w, rh))), o = g (h + rh) and
+        t = 255 min(h_l, rh) min(h_w, rh) / rh^2 (the uint8 scale; < 255 only for boxes thinner
+        than the ramp).  Every box is evaluated over the same window of rows x columns, the largest
+        that any visible box needs, moved back where it would leave the raster.
+        """
+        rows, cols = self.spec.rows, self.spec.cols
         ux, uy = u
-        # Ego frame: forward = d . u, left = d . n with n = (-u_y, u_x) for the centres, the same
-        # rotation for the headings (cos, sin of the box's angle to the ego).
-        rot = np.array([[ux, uy, 0.0, 0.0], [-uy, ux, 0.0, 0.0], [0.0, 0.0, ux, uy], [0.0, 0.0, -uy, ux]])
-        local = rot @ boxes[:, 0:4].T  # (4, V): forward, left [m], cos, sin
-        local[0] -= ux * c[0] + uy * c[1]
-        local[1] -= ux * c[1] - uy * c[0]
+        # One product takes the boxes to the ego frame in pixels: rows 0, 1 the offsets of the box
+        # centre from the ego's, in rows and columns (forward and left are -row and -column); rows 2,
+        # 3 its heading's cos and sin to the ego; rows 4, 5 its half length and width.
+        q = 1.0 / self.spec.pixel
+        frame = np.array(
+            [
+                [-ux * q, -uy * q, 0.0, 0.0, 0.0, 0.0],
+                [uy * q, -ux * q, 0.0, 0.0, 0.0, 0.0],
+                [0.0, 0.0, ux, uy, 0.0, 0.0],
+                [0.0, 0.0, -uy, ux, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.5 * q, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * q],
+            ]
+        )
+        local = frame @ boxes.T  # (6, V)
+        local[0:2] -= frame[0:2, 0:2] @ c[:, None]
         # `select_neighbours`' conservative cull: the bounding circle (half diagonal + 1 pixel) must
         # reach the raster's rectangle.
-        reach = np.hypot(boxes[:, 4], boxes[:, 5])
-        reach *= 0.5
         dist = np.abs(local[0:2])
-        dist -= reach
+        dist -= np.hypot(local[4], local[5])
         keep = dist[0] <= self.cull[0]
         keep &= dist[1] <= self.cull[1]
         if exclude is not None:
@@ -1111,18 +1136,18 @@ class _SingleEgo:
         if kept.size == 0:
             out[:] = 0
             return
-        local = local[:, kept]  # (4, K)
-        half = boxes[kept, 4:6].T * (0.5 / p)  # (2, K): half length, half width [pixels]
-        # The box centre in continuous pixel coordinates (row, col).
-        centre = self.pixel_centre - local[0:2] / p
-        ab = np.abs(local[2:4])  # (2, K): |cos|, |sin|
-        ramp = ab[0] * ab[1]
-        ramp *= ramp
-        ramp *= 4.0 * (_RAMP_45 - 1.0)
-        ramp += 1.0
-        reach = half + 0.5 * ramp  # (2, K): along the box's length, across it
+        local = local[:, kept]  # (6, K)
+        centre = local[0:2] + self.pixel_centre  # (2, K): row, column
+        trig = local[2:4]
+        half = local[4:6]
+        ab = np.abs(trig)
+        rh = ab[0] * ab[1]
+        rh *= rh
+        rh *= 2.0 * (_RAMP_45 - 1.0)
+        rh += 0.5
+        reach = half + rh  # (2, K): along the box's length, across it
         ext = reach[0] * ab
-        ext += reach[1] * ab[::-1]  # (2, K): bounding box half extents, rows and columns
+        ext += reach[1] * ab[::-1]  # (2, K): half extents of the bounding box, rows and columns
         lo = np.ceil(centre - ext)
         np.maximum(lo, 0.0, out=lo)
         count = np.floor(centre + ext)
@@ -1131,51 +1156,66 @@ class _SingleEgo:
         count += 1.0  # (2, K): rows, columns of each box's window
         # Boxes that miss the raster (the cull is conservative) evaluate to exactly 0 on any real
         # pixel; they only must not set the window size.
-        np.maximum(count, 0.0, out=count)
-        count[:, (count == 0.0).any(0)] = 0.0
-        n_rows, n_cols = (int(v) for v in count.max(1))
+        count *= np.minimum(count[0], count[1]) > 0.0
+        n_rows, n_cols = (int(v) for v in count.max(1).tolist())
         if n_rows == 0:
             out[:] = 0
             return
-        # 1-D coverage clamp((h + r/2 - |d|) / r, 0, s), s = min(2h / r, 1), written as
-        # clamp(o - g |d|, 0, top) with gains g = (s_l s_w 255 / (s_l r), 1 / (s_w r)), offsets o = g
-        # (h + r/2) and tops (s_l s_w 255, 1) (see `_splat_boxes`).
-        sr = np.minimum(2.0 * half, ramp)  # (2, K): s r
-        top = np.empty_like(sr)
-        np.multiply(sr[0], sr[1], out=top[0])
-        top[0] /= ramp * ramp
-        top[0] *= 255.0
-        top[1] = 1.0
-        gain = top / sr
+        # Per-axis coverage clamp((h + rh - |d|) / (2 min(h, rh)), 0, 1), d = along or across [pixels],
+        # times 255 (2 min(h_l, rh)) (2 min(h_w, rh)) / (2 rh)^2 (< 255 only for boxes thinner than
+        # the ramp): `_splat_boxes`' coverage, factored.
+        mins = np.minimum(half, rh)  # (2, K)
+        gain = 0.5 / mins
         offset = gain * reach
-        start = np.minimum(lo, [[rows - n_rows], [cols - n_cols]])
-        d0 = centre - start  # (2, K): (row, col) offset of the box centre from the window's corner
-        # Pixel (start_r + q, start_c + j) is (di, dj) = (d0_r - q, d0_c - j) pixels (forward, left)
-        # from the box centre: along = di cos + dj sin, across = dj cos - di sin, times the gains.
-        # Pairs run along the last axis, so that element-wise work is contiguous.
-        cos, sin = local[2], local[3]
-        di = d0[0] - np.arange(n_rows, dtype=np.float64)[:, None]  # (n_rows, K)
-        dj = d0[1] - np.arange(n_cols, dtype=np.float64)[:, None]  # (n_cols, K)
-        by_row = np.empty((2, n_rows, 1, kept.size))
-        np.multiply(di, cos * gain[0], out=by_row[0, :, 0])
-        np.multiply(di, -sin * gain[1], out=by_row[1, :, 0])
-        by_col = np.empty((2, 1, n_cols, kept.size))
-        np.multiply(dj, sin * gain[0], out=by_col[0, 0])
-        np.multiply(dj, cos * gain[1], out=by_col[1, 0])
-        val = by_row + by_col  # (2, n_rows, n_cols, K)
-        np.abs(val, out=val)
-        np.subtract(offset[:, None, None], val, out=val)
-        np.maximum(val, 0.0, out=val)
-        np.minimum(val, top[:, None, None], out=val)
-        cov = val[0]
-        cov *= val[1]
-        first = start[0] * cols
-        first += start[1]
-        index = self.window[:n_rows, :n_cols] + first.astype(np.intp)
+        start = np.minimum(lo, self.window_limit[:, :, n_rows, n_cols])
+        d0 = centre - start  # (2, K): box centre from the window's corner, in rows and columns
+        # Window pixel (q, k) lies at (di, dj) = (d0_r - q, d0_c - k) from the box centre, where
+        # g_l along = g_l (di cos + dj sin) and g_w across = g_w (dj cos - di sin) are affine in
+        # (q, k): v = b + q a_q + k a_k.  One batched product with the window's (1, q, k) evaluates
+        # o - v and o + v (whose minimum is o - |v|) and the flat pixel indices, pairs along the
+        # last axis.
+        cos, sin = trig
+        coef = np.empty((5, 3, kept.size))
+        plus = coef[2:4]
+        np.multiply(gain, trig * self.sign_q, out=plus[:, 1])  # a_q: (-g_l cos, g_w sin)
+        np.multiply(gain, trig[::-1], out=plus[:, 2])
+        plus[:, 2] *= -1.0  # a_k: (-g_l sin, -g_w cos)
+        # b puts v = 0 at the box centre (q, k) = d0.
+        np.multiply(plus[:, 1], d0[0], out=plus[:, 0])
+        plus[:, 0] += plus[:, 2] * d0[1]
+        np.negative(plus, out=coef[0:2])
+        coef[0:2, 0] += offset
+        plus[:, 0] += offset
+        np.multiply(start[0], cols, out=coef[4, 0])
+        coef[4, 0] += start[1]
+        coef[4, 1] = cols
+        coef[4, 2] = 1.0
+        val = np.matmul(self._window_terms(n_rows, n_cols), coef)  # (5, n_rows * n_cols, K)
+        cov = np.minimum(val[0:2], val[2:4])
+        np.maximum(cov, 0.0, out=cov)
+        np.minimum(cov, 1.0, out=cov)
+        cov = np.multiply(cov[0], cov[1], out=cov[0])
+        index = val[4].astype(np.intp)
+        # 255 s_l s_w per box, s = min(h, rh) / rh; 1 for every box at least a ramp wide.
+        thin = half < rh
+        if thin.any():
+            s = np.where(thin, half / rh, 1.0)
+            cov *= s[0] * s[1]
         cars = np.bincount(index.ravel(), weights=cov.ravel(), minlength=rows * cols)
+        cars *= 255.0
         cars += 0.5
         np.minimum(cars, 255.5, out=cars)
         out[:] = cars
+
+    def _window_terms(self, n_rows: int, n_cols: int) -> np.ndarray:
+        """(n_rows * n_cols, 3) [1, q, k] of a window's pixels, row-major (cached per size)."""
+        terms = self._windows.get((n_rows, n_cols))
+        if terms is None:
+            q, k = np.meshgrid(np.arange(n_rows, dtype=np.float64), np.arange(n_cols, dtype=np.float64),
+                               indexing="ij")
+            terms = np.stack([np.ones(q.size), q.ravel(), k.ravel()], axis=1)
+            self._windows[(n_rows, n_cols)] = terms
+        return terms
 
     @staticmethod
     def _exclude(keep: np.ndarray, exclude) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cosim.record import LateralSpeedLimiter, VehicleMix
 from cosim.sumo import SumoSession, VehicleStates
 from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
 from cosim.traffic.log import LogIndex
@@ -31,6 +32,9 @@ class SumoProvider:
         self._entered: set[int] = set()
         self._pending_release: list[tuple[str, float]] = []
         self.driving: list[str] = []
+        # LC2013 slides slow cars sideways at up to 1.2 m/s (a crab walk the recorder measured); the same
+        # speed-dependent cap on lateral speed as in the recordings keeps lane changes car-like.
+        self._lateral = LateralSpeedLimiter(VehicleMix())
         install_routes_and_types(session)
 
     def place(self, frame: int) -> None:
@@ -69,8 +73,12 @@ class SumoProvider:
 
     def observe(self) -> VehicleStates:
         alive = self._alive
+        before = self.driving
         self.driving = [sumo_id(v) for v in sorted(self._entered) if sumo_id(v) in alive]
-        return self.session.read_state(self.driving)
+        states = self.session.read_state(self.driving)
+        gone = set(before) - set(self.driving)
+        self._lateral.update(self.session.sim.vehicle, list(states.ids), states.speed, gone)
+        return states
 
     def close(self) -> None:
         self._entered = set()

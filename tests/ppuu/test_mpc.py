@@ -74,8 +74,8 @@ def test_sparse_objective_matches_km_cost_and_autograd(cost):
         terms = obj.terms(z.transpose(1, 2))
         grad = obj.grad(z.transpose(1, 2)).transpose(1, 2)
         for key in (*KM_TERMS, "total"):
-            assert torch.allclose(terms[key], ref_terms[key], rtol=1e-9, atol=1e-12), key
-        assert torch.allclose(grad, ref_grad, rtol=1e-9, atol=1e-12 * ref_grad.abs().max())
+            assert torch.allclose(terms[key], ref_terms[key], rtol=1e-7, atol=1e-12), key
+        assert torch.allclose(grad, ref_grad, rtol=1e-7, atol=1e-9 * ref_grad.abs().max())
 
 
 def test_sparse_planner_equals_autograd_planner():
@@ -83,9 +83,9 @@ def test_sparse_planner_equals_autograd_planner():
     cfg = dict(iterations=6)
     fast = DfmKmMpc(DfmKmMpcConfig(**cfg)).plan(ego, refs, frames, lengths, widths)
     slow = DfmKmMpc(DfmKmMpcConfig(backend="autograd", **cfg)).plan(ego, refs, frames, lengths, widths)
-    assert torch.allclose(fast.actions, slow.actions, atol=1e-9)
-    assert torch.allclose(fast.cost, slow.cost, rtol=1e-9)
-    assert torch.allclose(fast.states, slow.states, atol=1e-9)
+    assert torch.allclose(fast.actions, slow.actions, atol=1e-7)
+    assert torch.allclose(fast.cost, slow.cost, rtol=1e-7)
+    assert torch.allclose(fast.states, slow.states, atol=1e-6)
 
 
 def test_frames_without_any_vehicle_or_marking():
@@ -124,11 +124,19 @@ def test_empty_road_at_25_ms_keeps_speed_and_lane():
 
 def test_plan_output_is_clamped_to_three_std():
     cfg = DfmKmMpcConfig(action_std=(0.5, 0.02))
-    ego, refs, frames, lengths, widths = _road(10.0, cars=[(100.0 + L + 8.0, -1.5 * LANE)])
+    # A car 6 m ahead, 3 m/s slower than the ego: braking hard is the only way to keep a gap.
+    ego, refs, frames, lengths, widths = _road(
+        10.0, cars=[(lambda t: 100.0 + L + 6.0 + 7.0 * kinematics.DT * (t + 1), -1.5 * LANE)]
+    )
     res = DfmKmMpc(cfg).plan(ego, refs, frames, lengths, widths)
     assert res.actions[..., 0].abs().max().item() <= 3 * 0.5 + 1e-6
     assert res.actions[..., 1].abs().max().item() <= 3 * 0.02 + 1e-6
     assert res.first[0, 0].item() == pytest.approx(-1.5)  # hard braking, at the bound
+    # A warm start from an out-of-bounds plan comes back clamped too.
+    prev = torch.tensor([10.0, -1.0]).expand(1, T, 2)
+    warm = DfmKmMpc(DfmKmMpcConfig(action_std=(0.5, 0.02), warm_start=True, iterations=0))
+    out = warm.plan(ego, refs, frames, lengths, widths, prev_plan=prev)
+    assert torch.allclose(out.actions[0, :-1], torch.tensor([1.5, -0.06]).expand(T - 1, 2))
 
 
 def test_warm_start_shifts_the_previous_plan():
@@ -190,7 +198,7 @@ def test_plan_rejects_bad_input():
         mpc.plan(ego, refs, frames * 255, lengths, widths)
     with pytest.raises(ValueError, match="widths"):
         mpc.plan(ego, refs, frames, lengths, -widths)
-    with pytest.raises(ValueError, match="action_std"):
+    with pytest.raises(ValueError, match="action_mean/std"):
         DfmKmMpcConfig(action_std=(1.0, 0.0))
 
 

@@ -115,6 +115,8 @@ def leaders(obs: Observation, cfg: IdmConfig) -> tuple[np.ndarray, np.ndarray]:
     heading = st[:, 2:4]
     centre = st[:, :2] + 0.5 * obs.length[:, None] * heading
     nb = obs.neighbours
+    if nb.centre.shape[1] == 0:
+        return np.full(len(st), np.inf), np.zeros(len(st))
     d = nb.centre - centre[:, None, :]
     forward = np.einsum("nmk,nk->nm", d, heading)
     lateral = d[..., 1] * heading[:, None, 0] - d[..., 0] * heading[:, None, 1]

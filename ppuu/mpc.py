@@ -276,7 +276,12 @@ class SparseKmObjective:
         self._extract(frames)
 
     def _extract(self, frames):
-        """Non-zero pixels of each frame into padded per-step entry lists: vehicles, then side."""
+        """Non-zero pixels of each frame into padded per-step entry lists.
+
+        Row s of the (S, P) lists holds step s's vehicle entries left-aligned and its lane/off-road
+        entries right-aligned, P = max_s(vehicles + side), so that only the columns where both
+        kinds can occur need a per-entry flat-nose cap.
+        """
         spec, cfg, ws, dtype = self.cfg.raster, self.cfg, self.ws, self.dtype
         S, RC = self.B * self.T, spec.rows * spec.cols
         img = frames.detach().cpu().reshape(S, frames.shape[2], RC)
@@ -288,48 +293,63 @@ class SparseKmObjective:
         np.greater(lanes, 0.0, out=side)
         side |= off > 0.0
         n_car, n_side = np.count_nonzero(car, axis=1), np.count_nonzero(side, axis=1)
-        pc = int(n_car.max())
-        P = max(pc + int(n_side.max()), 1)
+        P = max(int((n_car + n_side).max()), 1)
         tab_f, tab_l = _pixel_tables(spec, dtype, S)
         xy = ws.get("xy", (S, 3, P), dtype)
         xy[:, 0] = _FAR
         xy[:, 1] = 0.0
         xy[:, 2] = -1.0
         gw = ws.get("gw", (S, P), dtype)  # alpha * the total's weight of m^alpha
-        values = ws.get("values", (S, 2, P), dtype)  # (vehicles | lanes, off-road)^p
+        values = ws.get("values", (S, 3, P), dtype)  # (vehicles, lanes, off-road)^p
         gw.fill(0.0)
         values.fill(0.0)
         slots = ws.get("slots", (S, P), np.bool_)
         a, p = self.alpha, cfg.image_power
         cols = np.arange(P)
-        for occ, counts, offset, chans, weights, scale in (
-            (car, n_car, 0, (veh,), (cfg.proximity_weight,), self.term_scale[:, 0]),
-            (side, n_side, pc, (lanes, off), (cfg.lane_weight, cfg.offroad_weight), self.term_scale[:, 1]),
+        for occ, counts, chans, scale in (
+            (car, n_car, ((0, veh, cfg.proximity_weight),), self.term_scale[:, 0]),
+            (side, n_side, ((1, lanes, cfg.lane_weight), (2, off, cfg.offroad_weight)), self.term_scale[:, 1]),  # noqa: E501
         ):
             flat = np.flatnonzero(occ)  # s * RC + pixel, sorted
-            # Step s fills columns offset .. offset + counts[s] - 1 of row s: boolean assignment
-            # fills in row-major order, which is the order of `flat`.
-            slots[:, :offset] = False
-            np.less(cols[: P - offset], counts[:, None], out=slots[:, offset:])
+            # Boolean assignment fills in row-major order, which is the order of `flat`.
+            if occ is car:
+                np.less(cols, counts[:, None], out=slots)
+            else:
+                np.greater_equal(cols, (P - counts)[:, None], out=slots)
             xy[:, 0][slots] = tab_f[flat]
             xy[:, 1][slots] = tab_l[flat]
             g = None
-            for k, (chan, weight) in enumerate(zip(chans, weights, strict=True)):
+            for k, chan, weight in chans:
                 v = np.ascontiguousarray(chan).reshape(-1)[flat]
                 v = v * v if p == 2.0 else v**p
                 values[:, k][slots] = v
                 g = v * (a * weight) if g is None else g + v * (a * weight)
             g *= np.repeat(scale.astype(dtype), counts)
             gw[slots] = g
-        self.pc, self.padded, self.pixels = pc, P, int(n_car.sum() + n_side.sum())
+        # Columns [0, cap_all) hold only vehicles (or padding), [cap_all, cap_end) both kinds.
+        cap_end = int(n_car.max())
+        cap_all = min(cap_end, int((P - n_side).min()))
+        self.cap_all, self.cap_end = cap_all, cap_end
+        cap = ws.get("cap", (S, cap_end - cap_all), dtype)
+        np.less(cols[cap_all:cap_end], n_car[:, None], out=slots[:, : cap_end - cap_all])
+        np.copyto(cap, np.where(slots[:, : cap_end - cap_all], 1.0, np.inf))
+        self.padded, self.pixels = P, int(n_car.sum() + n_side.sum())
         self.xy_t = torch.from_numpy(xy)
         self.gw_t = torch.from_numpy(gw)
         self.values_t = torch.from_numpy(values)
+        self.cap_t = torch.from_numpy(cap)
         self._b = torch.from_numpy(ws.get("b", (S, 2, P), dtype))
         self._r = torch.from_numpy(ws.get("r", (S, 2, P), dtype))
         self._m = torch.from_numpy(ws.get("m", (S, P), dtype))
         self._t = torch.from_numpy(ws.get("t", (S, P), dtype))
-        self._open = torch.from_numpy(ws.get("open", (S, pc), dtype))
+        self._open = torch.from_numpy(ws.get("open", (S, cap_end), dtype))
+        # Views used every iteration, made once (a view costs about a microsecond).
+        r, b = self._r, self._b
+        self._rx, self._ry, self._b0, self._b1 = r[:, 0], r[:, 1], b[:, 0], b[:, 1]
+        self._ry_all, self._open_all = r[:, 1, :cap_all], self._open[:, :cap_all]
+        self._ry_mix, self._open_mix = r[:, 1, cap_all:cap_end], self._open[:, cap_all:cap_end]
+        self._ry_cap = r[:, 1, :cap_end]
+        self._xy_tt = self.xy_t.transpose(1, 2)
 
     # -- the per-step chain (NumPy) -------------------------------------------------------------
 
@@ -378,21 +398,23 @@ class SparseKmObjective:
 
     def _masks(self):
         """b = W [f, l, -1] and r = (d k - |b|)^+ with the vehicle entries' r_y capped at 1."""
-        b, r, pc = self._b, self._r, self.pc
+        b, r = self._b, self._r
         torch.bmm(self.w_t, self.xy_t, out=b)
         torch.abs(b, out=r)
         torch.sub(self.dk_t, r, out=r).clamp_min_(0.0)
-        if pc:
-            ry_car = r[:, 1, :pc]
-            torch.lt(ry_car, 1.0, out=self._open)  # 1 off the flat nose, where r_y has a slope
-            ry_car.clamp_max_(1.0)
+        # open = 1 off the flat nose, where r_y has a slope.
+        if self.cap_all:
+            torch.lt(self._ry_all, 1.0, out=self._open_all)
+            self._ry_all.clamp_max_(1.0)
+        if self.cap_end > self.cap_all:
+            torch.lt(self._ry_mix, self.cap_t, out=self._open_mix)
+            torch.minimum(self._ry_mix, self.cap_t, out=self._ry_mix)
         return b, r
 
     def _pixels_grad(self):
-        """-(I_x) dcost/dW into h_np, from the pose matrices in w_np, dk_np."""
-        b, r = self._masks()
-        m, t, pc = self._m, self._t, self.pc
-        rx, ry = r[:, 0], r[:, 1]
+        """-(I_x / eps) dcost/dW into h_np, from the pose matrices in w_np, dk_np."""
+        b, _ = self._masks()
+        m, t, rx, ry = self._m, self._t, self._rx, self._ry
         torch.mul(rx, ry, out=m)
         if self.alpha == 1.0:
             torch.gt(m, 0.0, out=m)  # m^0, taken as 0 outside the mask
@@ -401,16 +423,16 @@ class SparseKmObjective:
         m.mul_(self.gw_t)  # d cost / d m
         torch.mul(m, ry, out=t)  # d cost / d r_x
         torch.mul(m, rx, out=ry)  # d cost / d r_y (r_y is no longer needed)
-        if pc:
-            ry[:, :pc].mul_(self._open)
+        if self.cap_end:
+            self._ry_cap.mul_(self._open)
         # sign(b) dcost/dr = -dcost/db.  |b| has a kink at 0, which the centre row (f = 0) sits on
         # whenever the KM pose equals the reference, e.g. at the first iteration; like autograd's
         # sign(0) = 0 we take the symmetric subgradient there, for |b| within a few rounding errors
         # (the ramp clamp(b, -eps, eps); the 1/eps is applied to h).
         b.clamp_(-self.sign_eps, self.sign_eps)
-        torch.mul(t, b[:, 0], out=b[:, 0])
-        torch.mul(ry, b[:, 1], out=b[:, 1])
-        torch.bmm(b, self.xy_t.transpose(1, 2), out=self.h_t)
+        torch.mul(t, self._b0, out=self._b0)
+        torch.mul(ry, self._b1, out=self._b1)
+        torch.bmm(b, self._xy_tt, out=self.h_t)
 
     def _grad_np(self, z):
         """dJ/dz (B, 2, T) at z (B, 2, T), NumPy."""
@@ -473,10 +495,9 @@ class SparseKmObjective:
         scale = torch.from_numpy(self.term_scale * inv_ix.reshape(-1, 1))  # (S, 2)
         _, r = self._masks()
         m_a = (r[:, 0] * r[:, 1]).pow_(self.alpha)[:, :, None]  # (S, P, 1)
-        pc = self.pc
-        prox = torch.bmm(self.values_t[:, :1, :pc], m_a[:, :pc])[:, 0, 0] * scale[:, 0]
-        side = torch.bmm(self.values_t[:, :, pc:], m_a[:, pc:])[..., 0] * scale[:, 1:2]
-        lane, offroad = side[:, 0], side[:, 1]
+        sums = torch.bmm(self.values_t, m_a)[..., 0]  # (S, 3)
+        prox = sums[:, 0] * scale[:, 0]
+        lane, offroad = sums[:, 1] * scale[:, 1], sums[:, 2] * scale[:, 1]
         mask_terms = torch.stack([prox, lane, offroad], dim=1).reshape(B, T, 3).sum(1)
         out = {
             "proximity": mask_terms[:, 0],

@@ -82,7 +82,7 @@ class ConstantVelocityPredictor:
         centre = nb.centre[:, None] + (nb.speed[..., None] * nb.heading)[:, None] * k  # (n, T, m, 2)
         rep = lambda a: np.broadcast_to(a[:, None], (a.shape[0], horizon) + a.shape[1:])  # noqa: E731
         boxes = _boxes(centre, rep(nb.heading), rep(nb.length), rep(nb.width))
-        valid = torch.from_numpy(np.ascontiguousarray(rep(nb.valid)))
+        valid = torch.from_numpy(np.array(rep(nb.valid)))
         return ref, render_future(self.static_map, ref, torch.from_numpy(obs.length), boxes, valid)
 
 

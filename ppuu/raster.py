@@ -1019,6 +1019,9 @@ class _SingleEgo:
         # Cull bounds [pixels]: half the raster plus one pixel, beyond the box's half diagonal.
         self.cull = (spec.rows / 2 + 1.0, spec.cols / 2 + 1.0)
         self.sign_q = np.array([[-1.0], [1.0]])
+        self._frame = np.zeros((6, 6))
+        self._frame[4, 4] = self._frame[5, 5] = 0.5 / spec.pixel
+        self._shift = np.zeros((2, 1))
         self._windows: dict[tuple[int, int], np.ndarray] = {}
         # [:, :, n_rows, n_cols]: the last window start (rows, columns) that stays on the raster.
         self.window_limit = np.stack(
@@ -1032,36 +1035,24 @@ class _SingleEgo:
 
     def render(self, centre, heading, length, width, vehicles, exclude) -> np.ndarray:
         spec = self.spec
-        c, u = self._check_ego(centre, heading, length, width)
+        pose = _check_ego_np(centre, heading, length, width)
         boxes = _check_boxes_np(vehicles)
         out = np.empty((4, spec.rows, spec.cols), dtype=np.uint8)
         flat_out = out.reshape(4, -1)
-        self._static(c, u, flat_out)
-        self._vehicles(c, u, boxes, exclude, flat_out[CH_VEHICLES])
+        self._static(pose, flat_out)
+        self._vehicles(pose, boxes, exclude, flat_out[CH_VEHICLES])
         out[CH_EGO] = self._footprint(length, width)
         return out
 
-    def _check_ego(self, centre, heading, length, width) -> tuple[np.ndarray, np.ndarray]:
-        c = np.asarray(centre, dtype=np.float64)
-        u = np.asarray(heading, dtype=np.float64)
-        if c.shape != (2,) or u.shape != (2,):
-            raise ValueError(f"ego centre and heading must be (2,), got {c.shape} and {u.shape}")
-        if not (math.isfinite(c[0]) and math.isfinite(c[1])):
-            raise ValueError(f"ego centre must be finite, got {c.tolist()}")
-        if not abs(u[0] * u[0] + u[1] * u[1] - 1.0) <= 2 * _HEADING_TOL:  # also catches NaN
-            raise ValueError(f"ego heading must be a unit vector (u_x, u_y), got {u.tolist()}")
-        if not (length > 0 and width > 0 and math.isfinite(length) and math.isfinite(width)):
-            raise ValueError(f"ego length and width must be finite and > 0 m, got {length}, {width}")
-        return c, u
-
-    def _static(self, c: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
-        """Lane markings and off-road at the pixel centres into out (4, rows * cols) uint8."""
+    def _static(self, pose: tuple[float, float, float, float], out: np.ndarray) -> None:
+        """Lane markings and off-road at the pixel centres of the ego at pose (c_x, c_y, u_x, u_y)
+        into out (4, rows * cols) uint8."""
         h, w = self.shape
-        ux, uy = u
+        cx, cy, ux, uy = pose
         # Continuous fine-cell coordinates (x, y) of every pixel centre: grid_sample's unnormalised
         # coordinate is (world - origin) / cell - 1/2.
-        x = (c[0] - self.origin[0]) / self.cell - 0.5
-        y = (c[1] - self.origin[1]) / self.cell - 0.5
+        x = (cx - self.origin[0]) / self.cell - 0.5
+        y = (cy - self.origin[1]) / self.cell - 0.5
         g = np.array([[ux, -uy, x], [uy, ux, y]]) @ self.terms  # (2, P)
         # Border padding clamps to the outer cells, and the lower corner stops one short of the last
         # cell (where the fraction then is 1).  Both are no-ops when the whole view lies inside the
@@ -1094,8 +1085,10 @@ class _SingleEgo:
         out[CH_LANES] = bottom[0]
         out[CH_OFFROAD] = bottom[1]
 
-    def _vehicles(self, c: np.ndarray, u: np.ndarray, boxes: np.ndarray, exclude, out: np.ndarray) -> None:
-        """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) into out (rows * cols,) uint8.
+    def _vehicles(self, pose: tuple[float, float, float, float], boxes: np.ndarray, exclude,
+                  out: np.ndarray) -> None:
+        """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) as seen by the ego at pose
+        (c_x, c_y, u_x, u_y), into out (rows * cols,) uint8.
 
         `_splat_boxes`' formula, in pixels: for a box at the continuous pixel position (r_c, c_c),
         (cos, sin) its heading in the ego frame, half sizes h (length, width) and half ramp width
@@ -1107,23 +1100,23 @@ class _SingleEgo:
         that any visible box needs, moved back where it would leave the raster.
         """
         rows, cols = self.spec.rows, self.spec.cols
-        ux, uy = u
+        cx, cy, ux, uy = pose
         # One product takes the boxes to the ego frame in pixels: rows 0, 1 the offsets of the box
         # centre from the ego's, in rows and columns (forward and left are -row and -column); rows 2,
         # 3 its heading's cos and sin to the ego; rows 4, 5 its half length and width.
         q = 1.0 / self.spec.pixel
-        frame = np.array(
-            [
-                [-ux * q, -uy * q, 0.0, 0.0, 0.0, 0.0],
-                [uy * q, -ux * q, 0.0, 0.0, 0.0, 0.0],
-                [0.0, 0.0, ux, uy, 0.0, 0.0],
-                [0.0, 0.0, -uy, ux, 0.0, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.5 * q, 0.0],
-                [0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * q],
-            ]
-        )
+        frame = self._frame  # zeros but for the entries set here and the constant half-size rows
+        frame[0, 0] = frame[1, 1] = -ux * q
+        frame[0, 1] = -uy * q
+        frame[1, 0] = uy * q
+        frame[2, 2] = frame[3, 3] = ux
+        frame[2, 3] = uy
+        frame[3, 2] = -uy
         local = frame @ boxes.T  # (6, V)
-        local[0:2] -= frame[0:2, 0:2] @ c[:, None]
+        shift = self._shift
+        shift[0, 0] = -(ux * cx + uy * cy) * q
+        shift[1, 0] = (uy * cx - ux * cy) * q
+        local[0:2] -= shift
         # `select_neighbours`' conservative cull: the bounding circle (half diagonal + 1 pixel) must
         # reach the raster's rectangle.
         dist = np.abs(local[0:2])
@@ -1174,18 +1167,18 @@ class _SingleEgo:
         # (q, k): v = b + q a_q + k a_k.  One batched product with the window's (1, q, k) evaluates
         # o - v and o + v (whose minimum is o - |v|) and the flat pixel indices, pairs along the
         # last axis.
-        cos, sin = trig
         coef = np.empty((5, 3, kept.size))
         plus = coef[2:4]
         np.multiply(gain, trig * self.sign_q, out=plus[:, 1])  # a_q: (-g_l cos, g_w sin)
         np.multiply(gain, trig[::-1], out=plus[:, 2])
         plus[:, 2] *= -1.0  # a_k: (-g_l sin, -g_w cos)
-        # b puts v = 0 at the box centre (q, k) = d0.
-        np.multiply(plus[:, 1], d0[0], out=plus[:, 0])
-        plus[:, 0] += plus[:, 2] * d0[1]
-        np.negative(plus, out=coef[0:2])
-        coef[0:2, 0] += offset
-        plus[:, 0] += offset
+        # b puts v = 0 at the box centre (q, k) = d0: b = -(d0_r a_q + d0_c a_k).
+        minus = coef[0:2]
+        np.multiply(plus[:, 1], d0[0], out=minus[:, 0])
+        minus[:, 0] += plus[:, 2] * d0[1]  # -b
+        np.negative(plus[:, 1:], out=minus[:, 1:])
+        np.subtract(offset, minus[:, 0], out=plus[:, 0])  # o + v = (o + b) + q a_q + k a_k
+        minus[:, 0] += offset  # o - v = (o - b) - q a_q - k a_k
         np.multiply(start[0], cols, out=coef[4, 0])
         coef[4, 0] += start[1]
         coef[4, 1] = cols
@@ -1221,6 +1214,10 @@ class _SingleEgo:
     def _exclude(keep: np.ndarray, exclude) -> None:
         """Clear `keep` (V,) at the excluded indices (int or integer sequence; -1 = none)."""
         if isinstance(exclude, (int, np.integer)):
+            if -1 <= exclude < len(keep):
+                if exclude >= 0:
+                    keep[exclude] = False
+                return
             ex = np.array([exclude])
         else:
             ex = np.asarray(exclude).reshape(-1)
@@ -1245,6 +1242,23 @@ class _SingleEgo:
             self._ego = byte.astype(np.uint8)
             self._ego_key = key
         return self._ego
+
+
+def _check_ego_np(centre, heading, length, width) -> tuple[float, float, float, float]:
+    """(c_x, c_y, u_x, u_y) of one ego, checked (`_check_poses` for one ego, plus its size)."""
+    c = np.asarray(centre, dtype=np.float64)
+    u = np.asarray(heading, dtype=np.float64)
+    if c.shape != (2,) or u.shape != (2,):
+        raise ValueError(f"ego centre and heading must be (2,), got {c.shape} and {u.shape}")
+    cx, cy = c.tolist()
+    ux, uy = u.tolist()
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"ego centre must be finite, got {[cx, cy]}")
+    if not abs(ux * ux + uy * uy - 1.0) <= 2 * _HEADING_TOL:  # also catches NaN
+        raise ValueError(f"ego heading must be a unit vector (u_x, u_y), got {[ux, uy]}")
+    if not (length > 0 and width > 0 and math.isfinite(length) and math.isfinite(width)):
+        raise ValueError(f"ego length and width must be finite and > 0 m, got {length}, {width}")
+    return cx, cy, ux, uy
 
 
 def _footprint_np(offsets: np.ndarray, half: np.float32) -> np.ndarray:

@@ -1,0 +1,68 @@
+"""SumoSession: pinned options, state arrays, clear errors, the one-libsumo-per-process guard."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cosim.network import DEFAULT_NET
+from cosim.sumo import SumoConfig, SumoError, SumoSession, pinned_options
+from cosim.traffic.base import install_routes_and_types
+
+
+def test_pinned_options():
+    opts = pinned_options(SumoConfig(seed=7))
+    pairs = dict(zip(opts[::2], opts[1::2], strict=False))
+    assert pairs["--step-length"] == "0.1" and pairs["--seed"] == "7"
+    assert pairs["--time-to-teleport"] == "-1" and pairs["--collision.action"] == "warn"
+    assert pairs["--collision.mingap-factor"] == "0" and pairs["--collision.check-junctions"] == "true"
+    assert pairs["--lanechange.duration"] == "3.0" and "--random" not in opts
+    sub = pinned_options(SumoConfig(sublane_resolution=0.8))
+    assert "--lateral-resolution" in sub and "--lanechange.duration" not in sub
+
+
+def _drive(session, n=20):
+    install_routes_and_types(session)
+    session.sim.vehicle.add("a", "main", typeID="car", depart="now", departLane="2", departSpeed="20")
+    for _ in range(n):
+        session.step()
+    return session.read_state()
+
+
+def test_state_arrays_in_the_world_frame():
+    with SumoSession(DEFAULT_NET) as s:
+        st = _drive(s)
+        assert st.ids == ("a",) and st.front.shape == (1, 2)
+        assert np.allclose(st.heading, [[1.0, 0.0]], atol=1e-6)
+        assert st.lane_id[0].endswith("_2") and abs(st.front[0, 1] - (-12.95)) < 1e-6
+        assert np.allclose(st.rear, st.front - st.length[:, None] * st.heading)
+        assert s.time == pytest.approx(2.0)
+
+
+def test_deterministic_and_traci_equals_libsumo():
+    with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3)) as s:
+        a = _drive(s, 50)
+    with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3)) as s:
+        b = _drive(s, 50)
+    with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3), backend="traci") as s:
+        c = _drive(s, 50)
+    assert np.array_equal(a.front, b.front) and np.allclose(a.front, c.front)
+
+
+def test_second_libsumo_session_is_refused():
+    with SumoSession(DEFAULT_NET):
+        with pytest.raises(SumoError, match="already running"):
+            SumoSession(DEFAULT_NET).start()
+    with SumoSession(DEFAULT_NET) as s:  # after close, a new one starts
+        s.step()
+
+
+def test_clear_errors_for_missing_or_broken_nets(tmp_path):
+    with pytest.raises(SumoError, match="no such file"):
+        SumoSession(tmp_path / "nope.net.xml").start()
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text("<net><edge id='x'")
+    with pytest.raises(SumoError, match="not a valid SUMO network"):
+        SumoSession(bad).start()
+    with pytest.raises(SumoError, match="not running"):
+        SumoSession(DEFAULT_NET).step()

@@ -7,6 +7,8 @@ boxes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -58,17 +60,13 @@ class EgoRenderer:
         return out.numpy()
 
     def render_one(self, centre, heading, length: float, width: float, others: VehicleStates) -> np.ndarray:
-        """(4, 117, 24) uint8 raster of one ego."""
+        """(4, 117, 24) uint8 raster of one ego: the per-step path, `Rasteriser.render_single` (NumPy,
+        ~0.15 ms; the batched torch path costs ~0.7 ms of per-op overhead at n = 1)."""
         h = np.asarray(heading, dtype=np.float64)
-        h = h / np.linalg.norm(h)
+        h = h / math.hypot(h[0], h[1])
         centre = np.asarray(centre, dtype=np.float64)
         boxes = np.column_stack([others.centre, others.heading, others.length, others.width]) if len(others) \
             else np.zeros((0, 6))
-        # Cull in NumPy first: the rasteriser's own (exact) cull then sees tens of vehicles, not hundreds.
+        # A cheap pre-cull along x; render_single's own (exact) cull then sees tens of vehicles.
         near = np.abs(boxes[:, 0] - centre[0]) < CULL_RADIUS
-        out = self.rasteriser.render(
-            torch.from_numpy(centre[None].astype(np.float32)), torch.from_numpy(h[None].astype(np.float32)),
-            torch.tensor([length], dtype=torch.float32), torch.tensor([width], dtype=torch.float32),
-            torch.from_numpy(boxes[near].astype(np.float32)),
-        )
-        return out[0].numpy()
+        return self.rasteriser.render_single(centre, h, float(length), float(width), boxes[near])

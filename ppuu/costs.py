@@ -52,17 +52,20 @@ pixels, integrated in closed form over the plane,
     I_x = 2 d_x^(alpha+1) / ((alpha+1) (d_x - l/2)^alpha),
     I_y^side = 2 d_y^(alpha+1) / ((alpha+1) (d_y - w/2)^alpha),   I_y^car = 2 (w/2 + (d_y - w/2) / (alpha+1)),
 
-with k = 10 and p = 2.  Why: (1) each term is then a mask-weighted obstacle density of order 0..1
-(a 4.5 m x 1.8 m car touching the nose at 25 m/s gives C_prox,t ~ 0.34, an ego centred between two
-1-px lane lines C_lane,t ~ 1.8, an ego fully off-road C_off,t ~ 10), so 91.2 / 2.88 / 3.06 put
-proximity an order of magnitude above the road terms, the jerk (0.1 * O(0.1-1)) and destination
-(0.001 * ~75 m) terms stay small tie-breakers, and the gradients w.r.t. the normalised actions are O(0.1-10), the range where the planner's
-inf-norm clip at 1 and its step 0.48 were tuned; the bare dot product is ~400 times larger, so the
-clip would turn every step into a sign step and jerk and destination would vanish.  (2) Unlike the
-reference's pixel sum, Z does not depend on the pose (only on the detached speed and the sizes), so it
-adds no spurious gradient as the mask slides out of the raster, and the planner can evaluate the cost
-at the non-zero pixels only (`ppuu.mpc`).  `normalise=False, mask_scale=1` gives the paper's literal
-dot product.
+with k = 10 and p = 2 (the reference's factor and image power).  Why:
+(1) each term is then a mask-weighted obstacle density of order 0..1 (a 4.5 m x 1.8 m car touching
+the nose at 25 m/s gives C_prox,t ~ 0.34, an ego centred between two 1-px lane lines C_lane,t ~ 1.8,
+an ego fully off-road C_off,t ~ 10), so 91.2 / 2.88 / 3.06 put proximity an order of magnitude above
+the road terms while jerk (0.1 * O(0.1-1)) and destination (0.001 * ~75 m) stay tie-breakers, and
+the gradients w.r.t. the z-scored actions are O(0.1-10), around the planner's inf-norm clip at 1.
+Measured with the planner (ppuu.mpc, paper hyper-parameters): with a stopped car 28 m ahead at
+10 m/s, k = 10 brakes at the -3 std bound and keeps a 7 m gap; k = 1 brakes at -0.5 m/s^2 and runs
+into it within the plan; the bare dot product (~400x larger) clips every step to a sign step, so a
+lane line rendered one column off-centre makes the plan brake and drift 0.6 m sideways on an empty
+road, where k = 10 keeps speed and lane.  (2) Unlike the reference's pixel sum, Z does not depend on
+the pose (only on the detached speed and the sizes): it adds no spurious gradient as the mask slides
+out of the raster, and the planner can evaluate the cost at the non-zero pixels only.
+`normalise=False, mask_scale=1` gives the paper's literal dot product.
 
 Extra terms, on the plan (B, T, 2) in the units the jerk is measured in (the planner passes z-scored
 actions) and on the states:

@@ -13,6 +13,14 @@ minimises the paper's C^km (`ppuu.costs`) over the action sequence by plain grad
 
 Defaults: T = 30, N = 27, lr = 0.48, the paper's weights 91.2 / 2.88 / 3.06 / 0.1 / 0.001, gamma 0.99.
 
+*A property of the method.*  The frames are fixed for the zero-action reference.  When that
+reference drives through an obstacle within the horizon (for a stopped car at the raster's edge,
+36 m ahead, a closing speed above ~12 m/s), the later frames show the obstacle behind the ego; M^car
+is symmetric, so the descent from z = 0 can be pulled through it (accelerate) instead of stopping.
+An obstacle that stays ahead in the reference frames makes the plan brake (tested).  Likewise M^side
+reaches d_y = w/2 + 3.7 m sideways, so an ego in a lane next to the off-road area is pushed one lane
+away from it.
+
 *Action normalisation.*  The optimisation runs on z-scored actions z = (a - mean) / std, as the
 reference implementation does, so that one learning rate and one clip serve an acceleration of
 ~1 m/s^2 and a turning strength of ~0.05 rad/s alike; the jerk term is measured in z too.  The
@@ -23,22 +31,29 @@ Gradient descent is the paper's plain step (the reference fork defaults to Adam)
 reference's inf-norm clip at 1.
 
 *Speed.*  A straightforward autograd loop over 30 x 117 x 24 masks costs ~0.5 s per planning step on
-one CPU thread (reference/cpu-cost-model.md).  `SparseKmObjective` evaluates the same C^km (equal to
-`ppuu.costs.km_cost` to float precision, tested in float64) in a few fused tensor ops per iteration:
+one CPU thread with a step-by-step KM (reference/cpu-cost-model.md; ~0.1 s with the closed form:
+`backend="autograd"`).  `SparseKmObjective` evaluates the same C^km (equal to costs.km_cost after
+kinematics.rollout to ~1e-9 relative in float64, value and gradient, tested) without autograd:
 
 - the frames do not change across iterations, so their non-zero pixels are extracted once per plan
-  into padded per-(ego, step) lists: offsets [f, l] in metres from the reference centre, the channel
-  values^p and, for vehicle pixels, the flat-nose floor w/2 of |B_2|;
-- per iteration the pose of each step becomes a 3x2 matrix, B = [f, l, -1] @ [[c, -s], [s, c],
-  [e1, e2]] is one batched matmul, and the masks and their derivative w.r.t. B are elementwise;
-- the derivative w.r.t. the pose matrix is a second matmul, chained by hand through the pose to the
-  KM states and, through the closed-form KM (cumulative sums = triangular matmuls), to z;
-- the normaliser Z factors into a speed-dependent part applied per step after the pixel sums, and
-  a per-ego part folded into the pixel weights.
+  into padded per-step lists of "entries": offsets (f, l) [m] from the reference centre, the
+  weighted channel values^p, vehicle entries (M^car, flat nose) apart from lane/off-road ones;
+- per iteration the KM pose of each step becomes a 2x3 matrix W (shift, rotation and the masks'
+  1/(d - l/2) scales), b = W [f, l, -1] is one batched matmul, the masks and their derivative
+  w.r.t. b are a dozen elementwise passes on reused buffers, and dcost/dW is a second matmul;
+- dcost/dW is chained by hand to the KM states (pose) and through the closed-form KM (cumulative
+  sums are triangular matmuls) to z, in NumPy on (B, T) arrays;
+- the normaliser Z factors into a speed-dependent part applied per step after the pixel sums and
+  a per-ego part folded into the entry weights.
 
-No autograd runs in the loop.  The `autograd` backend (kinematics.rollout + km_cost + torch.autograd)
-is the slow reference.  Large batches are split into chunks of egos whose padded pixel lists stay
-cache-sized; egos are independent, so chunking does not change the plan.
+Measured on the project's shared 2-core VM, one thread, CPU time of the planning thread (the whole
+`plan` call: extraction, 27 iterations, final terms): 7.8-8.3 ms for one ego in a middle lane
+(~1270 non-zero pixels per frame), 10.0-10.6 ms for one ego beside the off-road area (~1830),
+~9.1 ms per ego at B = 150 (mixed lanes); the autograd backend takes ~105 ms for the same ego.
+One iteration costs ~80 us of fixed overhead plus ~0.1 us per (step x entry).  `bench_mpc` measures
+it.  Large batches are processed `chunk_egos` at a time; egos are independent, so chunking does not
+change the plan.  The sparse backend is CPU code: inputs on a GPU are moved to the CPU and the
+results moved back.
 """
 
 from __future__ import annotations
@@ -90,10 +105,11 @@ class DfmKmMpcConfig:
     """Time step [s]."""
     backend: str = "sparse"
     """'sparse' (hand-written gradient at the non-zero pixels) or 'autograd' (slow reference)."""
-    chunk_egos: int = 4
-    """Egos optimised together by the sparse backend (their pixel lists share one padded length;
-    larger chunks amortise per-call overheads, smaller ones stay in cache).  Results do not depend
-    on it beyond float rounding."""
+    chunk_egos: int = 1
+    """Egos optimised together by the sparse backend.  Their pixel lists share one padded length;
+    on a CPU one ego at a time is fastest (measured: 9.1 / 9.6 / 11.2 ms per ego at B = 150 for
+    1 / 2 / 4), since its lists stay in cache and need no padding to other egos' lengths.  Results
+    do not depend on it beyond float rounding."""
 
     def __post_init__(self):
         if self.horizon < 2 or self.iterations < 0:
@@ -180,10 +196,11 @@ class SparseKmObjective:
     (channel-major, so that the cumulative sums of the closed-form KM are matmuls along the last
     axis).  Equal to kinematics.rollout followed by costs.km_cost (tested in float64).
 
-    Per step s = (ego, t) the pixels are "entries" e of a padded list of length P = Pc + Ps: first
-    the non-zero vehicle pixels (mask M^car, lateral factor capped at 1), then the lane/off-road
-    pixels (M^side).  With the scaled pose matrix W_s (2, 3) = [[kx c, kx s, kx e1],
-    [-ky s, ky c, ky e2]] and [f, l, -1] the entry's offsets [m] from the reference centre,
+    Per step s = (ego, t) the pixels are "entries" e of a padded list of length P: its non-zero
+    vehicle pixels (mask M^car, lateral factor capped at 1) left-aligned, its lane/off-road pixels
+    (M^side) right-aligned, padding (far outside every mask) between.  With the scaled pose matrix
+    W_s (2, 3) = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]] and [f, l, -1] the entry's offsets [m]
+    from the reference centre,
 
         b = W_s [f, l, -1]^T = (kx B_1, ky B_2),   r = (d_x kx - |b_1|, d_y ky - |b_2|)^+,
         m = r_x r_y (r_y capped at 1 for vehicle entries),   cost_s = sum_e v_e m^alpha / I_x(s)
@@ -258,11 +275,19 @@ class SparseKmObjective:
         self.dk_np = np.zeros((B, T, 2, 1), dtype=dtype)
         self.dk_np[:, :, 1, 0] = (dy * ky)[:, None]
         self.h_np = np.zeros((B, T, 2, 3), dtype=dtype)
+        self._w_views = [self.w_np[:, :, i, j] for i in range(2) for j in range(3)]
+        self._h_views = [self.h_np[:, :, i, j] for i in range(2) for j in range(3)]
+        self._dxkx = self.dk_np[:, :, 0, 0]
+        self.dx_offset = (cost.safe_time * lengths_np[:, None] + cost.safe_margin).astype(dtype)
+        self._ub = np.empty((B, T), dtype=self.cdtype)  # heading before each step; the first is u0
+        self._ub[:, 0] = np.exp(1j * theta0)
+        self._vb = np.empty((B, T), dtype=dtype)
+        self._vb[:, 0] = ego[:, 4]
         self.w_t = torch.from_numpy(self.w_np).view(B * T, 2, 3)
         self.dk_t = torch.from_numpy(self.dk_np).view(B * T, 2, 1)
         self.h_t = torch.from_numpy(self.h_np).view(B * T, 2, 3)
         a = self.alpha
-        self.ix_const = (a + 1) / 2
+        self.ix_const = (a + 1) / 2 / self.sign_eps  # 1/I_x = ix_const eps / (d_x (d_x kx)^alpha)
         disc = discount_weights(T, cost.gamma, dtype=torch.float64).numpy()  # (T,)
         if cost.normalise:
             iy_side = 2 * dy ** (a + 1) / ((a + 1) * (dy - widths_np / 2) ** a)
@@ -308,7 +333,12 @@ class SparseKmObjective:
         cols = np.arange(P)
         for occ, counts, chans, scale in (
             (car, n_car, ((0, veh, cfg.proximity_weight),), self.term_scale[:, 0]),
-            (side, n_side, ((1, lanes, cfg.lane_weight), (2, off, cfg.offroad_weight)), self.term_scale[:, 1]),  # noqa: E501
+            (
+                side,
+                n_side,
+                ((1, lanes, cfg.lane_weight), (2, off, cfg.offroad_weight)),
+                self.term_scale[:, 1],
+            ),  # noqa: E501
         ):
             flat = np.flatnonzero(occ)  # s * RC + pixel, sorted
             # Boolean assignment fills in row-major order, which is the order of `flat`.
@@ -364,37 +394,32 @@ class SparseKmObjective:
         np.arctan(a1dt, out=inc[:, 1])  # heading increments atan(a1 dt)
         after = np.add.accumulate(inc, axis=2)
         after += self.base  # (v, theta) after each step
-        before = after - inc
-        ub = np.empty(before.shape[::2], dtype=self.cdtype)  # heading before each step (B, T)
-        np.cos(before[:, 1], out=ub.real)
-        np.sin(before[:, 1], out=ub.imag)
-        pos = (ub * before[:, 0]) @ self.tri_up_dt  # positions after each step, rel. to the start
-        ua = np.empty_like(ub)  # KM heading after each step
-        np.cos(after[:, 1], out=ua.real)
-        np.sin(after[:, 1], out=ua.imag)
+        ua = np.exp(1j * after[:, 1]).astype(self.cdtype, copy=False)  # KM heading after each step
+        ub, vb = self._ub, self._vb  # heading and speed before each step: the previous "after"
+        ub[:, 1:] = ua[:, :-1]
+        vb[:, 1:] = after[:, 0, :-1]
+        pos = (ub * vb) @ self.tri_up_dt  # positions after each step, rel. to the start
         rel = ua * self.ur_conj  # (c, s): the KM heading in the reference frame
         qe = (pos - self.cr) * np.conj(ua)  # (q.u, q.n): rear-centre - reference centre, KM frame
         c, s, qu, e2 = rel.real, rel.imag, qe.real, qe.imag
-        cfg = self.cfg
-        dx = np.maximum(after[:, 0], cfg.min_speed)
-        dx += self.len_b
-        dx *= cfg.safe_time
-        dx += cfg.safe_margin
+        dx = np.maximum(after[:, 0], self.cfg.min_speed)
+        dx *= self.cfg.safe_time
+        dx += self.dx_offset  # d_x = 1.5 (max(10, v) + l) + 1
         kx = 1.0 / (dx - self.half_l)
-        w = self.w_np
-        np.multiply(kx, c, out=w[:, :, 0, 0])
-        np.multiply(kx, s, out=w[:, :, 0, 1])
-        np.multiply(kx, qu + self.half_l, out=w[:, :, 0, 2])  # kx e1
-        np.multiply(self.neg_ky, s, out=w[:, :, 1, 0])
-        np.multiply(self.ky, c, out=w[:, :, 1, 1])
-        np.multiply(self.ky, e2, out=w[:, :, 1, 2])
-        dxkx = self.dk_np[:, :, 0, 0]
+        w00, w01, w02, w10, w11, w12 = self._w_views
+        np.multiply(kx, c, out=w00)
+        np.multiply(kx, s, out=w01)
+        np.multiply(kx, qu + self.half_l, out=w02)  # kx e1
+        np.multiply(self.neg_ky, s, out=w10)
+        np.multiply(self.ky, c, out=w11)
+        np.multiply(self.ky, e2, out=w12)
+        dxkx = self._dxkx
         np.multiply(dx, kx, out=dxkx)
-        if cfg.normalise:
-            inv_ix = self.ix_const / (dx * dxkx**self.alpha)  # 1 / I_x
+        if self.cfg.normalise:
+            inv_ix = self.ix_const / (dx * dxkx**self.alpha)  # 1 / (eps I_x)
         else:
-            inv_ix = np.ones_like(dx)
-        return a1dt, before, ub, pos, ua, qu, e2, c, s, kx, inv_ix
+            inv_ix = np.full_like(dx, 1.0 / self.sign_eps)  # 1 / eps
+        return a1dt, ub, vb, pos, ua, qu, e2, c, s, kx, inv_ix
 
     def _masks(self):
         """b = W [f, l, -1] and r = (d k - |b|)^+ with the vehicle entries' r_y capped at 1."""
@@ -436,25 +461,25 @@ class SparseKmObjective:
 
     def _grad_np(self, z):
         """dJ/dz (B, 2, T) at z (B, 2, T), NumPy."""
-        a1dt, before, ub, pos, ua, qu, e2, c, s, kx, inv_ix = self._forward(z)
+        a1dt, ub, vb, pos, ua, qu, e2, c, s, kx, inv_ix = self._forward(z)
         self._pixels_grad()
-        h = self.h_np  # (B, T, 2, 3) = -I_x eps dcost/dW, W = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]]
-        inv_ix = inv_ix * (1.0 / self.sign_eps)
+        # h = -eps I_x dcost/dW, W = [[kx c, kx s, kx e1], [-ky s, ky c, ky e2]].
+        h00, h01, h02, h10, h11, h12 = self._h_views
         fx, fy = kx * inv_ix, self.ky * inv_ix
-        minus_gc = h[:, :, 0, 0] * fx + h[:, :, 1, 1] * fy
-        gs = h[:, :, 1, 0] * fy - h[:, :, 0, 1] * fx
+        minus_gc = h00 * fx + h11 * fy
+        gs = h10 * fy - h01 * fx
         minus_ge = np.empty_like(ua)  # -(dcost/de1 + i dcost/de2)
-        np.multiply(h[:, :, 0, 2], fx, out=minus_ge.real)
-        np.multiply(h[:, :, 1, 2], fy, out=minus_ge.imag)
+        np.multiply(h02, fx, out=minus_ge.real)
+        np.multiply(h12, fy, out=minus_ge.imag)
         # To the KM state: e1 = q.u + l/2, e2 = q.n, (c, s) = (cos, sin)(theta - theta_r), so
         # dcost/dtheta = c gs - s gc + ge1 e2 - ge2 (q.u) and dcost/dq = (ge1 + i ge2) u.
         gth = c * gs + s * minus_gc + (minus_ge.imag * qu - minus_ge.real * e2)
         # Through the closed-form KM: positions are cumulative sums of v_before u_before dt.
         gcum = self.dest_grad - (minus_ge * ua) @ self.tri_inc  # dcost/d(velocity increments)
         gw = gcum * np.conj(ub)  # (d/dv_before, v_before d/dtheta_before) / dt
-        gh = np.empty_like(before)
+        gh = np.empty_like(z)
         np.multiply(gw.real, self.dt, out=gh[:, 0])
-        np.multiply(gw.imag, before[:, 0] * self.dt, out=gh[:, 1])
+        np.multiply(gw.imag, vb * self.dt, out=gh[:, 1])
         gh[:, 1] += gth
         ginc = gh @ self.tri_strict
         ginc[:, 1] += gth
@@ -492,7 +517,7 @@ class SparseKmObjective:
         B, T = self.B, self.T
         zn = self._np(z)
         *_, pos, _, _, _, _, _, _, inv_ix = self._forward(zn)
-        scale = torch.from_numpy(self.term_scale * inv_ix.reshape(-1, 1))  # (S, 2)
+        scale = torch.from_numpy(self.term_scale * (self.sign_eps * inv_ix).reshape(-1, 1))  # (S, 2)
         _, r = self._masks()
         m_a = (r[:, 0] * r[:, 1]).pow_(self.alpha)[:, :, None]  # (S, P, 1)
         sums = torch.bmm(self.values_t, m_a)[..., 0]  # (S, 3)
@@ -553,9 +578,7 @@ class DfmKmMpc:
             if not bool((t > 0).all()):
                 raise ValueError(f"{name}: must be > 0 [m]")
         if prev_plan is not None and prev_plan.shape != (B, cfg.horizon, 2):
-            raise ValueError(
-                f"prev_plan: expected (B={B}, T={cfg.horizon}, 2), got {tuple(prev_plan.shape)}"
-            )
+            raise ValueError(f"prev_plan: expected (B={B}, T={cfg.horizon}, 2), got {tuple(prev_plan.shape)}")
         if ego_states.dtype not in (torch.float32, torch.float64):
             raise ValueError(f"ego_states: expected float32 or float64, got {ego_states.dtype}")
         if not bool(torch.isfinite(ego_states).all()) or not bool(torch.isfinite(ref_states).all()):
@@ -621,7 +644,14 @@ class DfmKmMpc:
         B, n = ego_states.shape[0], cfg.chunk_egos
         for sl in (slice(i, min(i + n, B)) for i in range(0, B, n)):
             obj = SparseKmObjective(
-                ego_states[sl], ref_states[sl], frames[sl], lengths[sl], widths[sl], cfg.cost, mean, std,
+                ego_states[sl],
+                ref_states[sl],
+                frames[sl],
+                lengths[sl],
+                widths[sl],
+                cfg.cost,
+                mean,
+                std,
                 cfg.dt,
                 workspace=self._workspace,
             )
@@ -714,35 +744,40 @@ def _bench_scene(batch: int, horizon: int = 30, seed: int = 0, dtype=torch.float
 
 
 def bench_mpc(batch: int = 1, repeats: int = 10, threads: int = 1, backend: str = "sparse") -> dict:
-    """Wall time of one DFM-KM planning step (the optimisation, frames given) for `batch` egos.
+    """Time of one DFM-KM planning step (the whole `plan` call, frames given) for `batch` egos.
 
-    Uses the synthetic scene of `_bench_scene` and `threads` intra-op threads (restored after).
-    Returns {"batch", "backend", "threads", "ms_per_step" (median over repeats), "ms_per_ego",
-    "ms_min", "pixels_per_frame"}.
+    Uses the synthetic scene of `_bench_scene` (egos cycling through the lanes from the third:
+    batch 1 is a middle lane) and `threads` intra-op threads (restored after).  Returns
+    {"batch", "backend", "threads", "repeats", "ms_per_step" (median wall time), "ms_min",
+    "cpu_ms_per_step" (median CPU time of this thread: robust to other processes on the machine),
+    "ms_per_ego" (median wall / batch), "pixels_per_frame" (non-zero entries per frame)}.
     """
     ego, ref, frames, lengths, widths = _bench_scene(batch)
     mpc = DfmKmMpc(DfmKmMpcConfig(backend=backend))
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        mpc.plan(ego, ref, frames, lengths, widths)  # warm-up
-        times = []
+        mpc.plan(ego, ref, frames, lengths, widths)  # warm-up (allocates the workspace)
+        wall, cpu = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             mpc.plan(ego, ref, frames, lengths, widths)
-            times.append(time.perf_counter() - t0)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
     finally:
         torch.set_num_threads(old)
     img = frames[:, :, :3]
     occupied = ((img[:, :, CH_LANES] > 0) | (img[:, :, CH_OFFROAD] > 0)).sum()
     occupied = occupied + (img[:, :, CH_VEHICLES] > 0).sum()
-    med = statistics.median(times) * 1e3
+    med = statistics.median(wall) * 1e3
     return {
         "batch": batch,
         "backend": backend,
         "threads": threads,
+        "repeats": repeats,
         "ms_per_step": med,
+        "ms_min": min(wall) * 1e3,
+        "cpu_ms_per_step": statistics.median(cpu) * 1e3,
         "ms_per_ego": med / batch,
-        "ms_min": min(times) * 1e3,
         "pixels_per_frame": float(occupied) / (batch * frames.shape[1]),
     }

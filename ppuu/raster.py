@@ -967,15 +967,22 @@ class Rasteriser:
 
     __call__ = render
 
-    def render_single(self, centre, heading, length: float, width: float, vehicles, exclude=None) -> np.ndarray:
-        """One ego's uint8 observation, in NumPy: the per-step path of a co-simulation.
+    def render_single(
+        self, centre, heading, length: float, width: float, vehicles: np.ndarray, exclude=None
+    ) -> np.ndarray:
+        """One ego's uint8 observation in NumPy: the co-simulation's per-step path.
 
-        centre (2,) [m] geometric centre, heading (2,) unit, length, width [m] of the ego; vehicles
-        (V, 6) float array of BOX_FIELDS (world frame), all vehicles (the cull is built in); exclude:
-        None, or the index (or indices) into `vehicles` of those the ego must not see (itself).
-        -> (4, rows, cols) uint8 np.ndarray, the same raster as `render(...)[0]` of the float32-rounded
-        inputs to within one count (float rounding of 255 v + 0.5 near an integer; the ego channel is
-        exact).  At n = 1 the torch path costs ~0.7 ms of per-op overhead; this one ~0.1 ms.
+        centre (2,) [m] geometric centre, heading (2,) unit (world frame), length, width [m] of the
+        ego; vehicles (V, 6) float array of BOX_FIELDS, all vehicles of the world (the cull is
+        built in); exclude: None, or the index (int, or a sequence; -1 = none) into `vehicles` of
+        what the ego must not see (itself).  -> (4, rows, cols) uint8 np.ndarray.
+
+        Equals `render` of the same (float32-rounded) inputs to within one count, where 255 v + 1/2
+        lies within float rounding of an integer: the static channels are bilinear samples with
+        grid_sample's convention, the vehicles `_splat_boxes`' coverage; the ego channel is exact.
+        At n = 1 the torch path is dominated by per-op overhead (~0.7 ms); this one is ~4x faster
+        (`bench_rasteriser`'s "ms_single_fast").  The map must live on the CPU or be copied there
+        once (the first call builds the NumPy state).
         """
         if self._single is None:
             self._single = _SingleEgo(self.static_map)
@@ -998,7 +1005,7 @@ class _SingleEgo:
         self._byte = byte  # keeps the memory that `flat` views alive
         h, w = byte.shape[1:]
         self.spec = spec
-        self.flat = byte.numpy().reshape(-1)  # (2 H W,) float32: channel, row (y), column (x)
+        self.flat = byte.numpy().reshape(2, -1)  # (2, H W) float32: channel, row (y) x column (x)
         self.shape = (h, w)
         self.origin = static_map.origin
         self.cell = static_map.cell
@@ -1010,12 +1017,11 @@ class _SingleEgo:
             [np.repeat(forward, spec.cols) / self.cell, np.tile(left, spec.rows) / self.cell, np.ones(plane)]
         )
         self.clamp_hi = np.array([[w - 1.0], [h - 1.0]])
-        self.corner_hi = np.array([[w - 2], [h - 2]], dtype=np.intp)
-        # Flat offsets of the 4 bilinear corners in both channels, (2, 4, 1).
-        self.corners = (np.array([0, 1, w, w + 1])[None, :] + np.array([0, h * w])[:, None])[:, :, None]
+        self.corner_hi = np.array([[w - 2.0], [h - 2.0]])
+        # Flat offsets of the 4 bilinear corners, (4, 1).
+        self.corners = np.array([0, 1, w, w + 1])[:, None]
         # Largest extent [fine cells] of the view along its own axes, for the inside test.
-        self.reach = (float(np.abs(forward).max()) / self.cell, float(np.abs(left).max()) / self.cell)
-        self.window = (np.arange(spec.rows)[:, None] * spec.cols + np.arange(spec.cols)[None, :])[:, :, None]
+        self.view_reach = (float(np.abs(forward).max()) / self.cell, float(np.abs(left).max()) / self.cell)
         # Cull bounds [pixels]: half the raster plus one pixel, beyond the box's half diagonal.
         self.cull = (spec.rows / 2 + 1.0, spec.cols / 2 + 1.0)
         self.sign_q = np.array([[-1.0], [1.0]])
@@ -1030,7 +1036,10 @@ class _SingleEgo:
         )[:, None]
         self.pixel_centre = np.array([[spec.rows / 2 - 0.5], [spec.cols / 2 - 0.5]])
         self.pixel_last = np.array([[spec.rows - 1.0], [spec.cols - 1.0]])
-        self._ego_key: tuple[float, float] | None = None
+        # |forward| then |left| pixel offsets [pixels], float32 like `_ego_footprint`'s.
+        self.abs_offsets32 = torch.cat(_pixel_offsets(spec, torch.float32, torch.device("cpu"))).abs().numpy()
+        self.offsets_split = [spec.rows, spec.cols]
+        self._ego_key: tuple[np.float32, np.float32] | None = None
         self._ego: np.ndarray | None = None
 
     def render(self, centre, heading, length, width, vehicles, exclude) -> np.ndarray:
@@ -1057,21 +1066,21 @@ class _SingleEgo:
         # Border padding clamps to the outer cells, and the lower corner stops one short of the last
         # cell (where the fraction then is 1).  Both are no-ops when the whole view lies inside the
         # map, which a scalar bound on the view's extent tells cheaply.
-        fx_reach, fy_reach = self.reach
+        fx_reach, fy_reach = self.view_reach
         ex = abs(ux) * fx_reach + abs(uy) * fy_reach
         ey = abs(uy) * fx_reach + abs(ux) * fy_reach
         inside = ex + 1e-3 <= x <= w - 1 - 1e-3 - ex and ey + 1e-3 <= y <= h - 1 - 1e-3 - ey
         if not inside:
             np.maximum(g, 0.0, out=g)
             np.minimum(g, self.clamp_hi, out=g)
-        i0 = g.astype(np.intp)  # floor, as g >= 0
+        g0 = np.floor(g)
         if not inside:
-            np.minimum(i0, self.corner_hi, out=i0)
-        np.subtract(g, i0, out=g)
-        fx, fy = g.astype(np.float32)
+            np.minimum(g0, self.corner_hi, out=g0)
+        fx, fy = np.subtract(g, g0, dtype=np.float32)
+        i0 = g0.astype(np.intp)
         first = i0[1] * w
         first += i0[0]
-        v = self.flat.take(first + self.corners)  # (2 channels, 4 corners, P) float32
+        v = self.flat.take(first + self.corners, axis=1)  # (2 channels, 4 corners, P) float32
         top = v[:, 1] - v[:, 0]
         top *= fx
         top += v[:, 0]
@@ -1090,14 +1099,17 @@ class _SingleEgo:
         """Vehicle coverage, clamp(sum, 1), of all world boxes (V, 6) as seen by the ego at pose
         (c_x, c_y, u_x, u_y), into out (rows * cols,) uint8.
 
-        `_splat_boxes`' formula, in pixels: for a box at the continuous pixel position (r_c, c_c),
-        (cos, sin) its heading in the ego frame, half sizes h (length, width) and half ramp width
-        rh = (1 + (sqrt(2) - 1) sin^2(2 phi)) / 2, the pixel (r, k) at (di, dj) = (r_c - r, c_c - k)
-        is covered  clamp(o_l - g_l |di cos + dj sin|, 0, t) * clamp(o_w - g_w |dj cos - di sin|, 0, 1)
-        with g = (t / (2 min(h_l, rh)), 1 / (2 min(h_w, rh))), o = g (h + rh) and
-        t = 255 min(h_l, rh) min(h_w, rh) / rh^2 (the uint8 scale; < 255 only for boxes thinner
-        than the ramp).  Every box is evaluated over the same window of rows x columns, the largest
-        that any visible box needs, moved back where it would leave the raster.
+        `_splat_boxes`' coverage, factored: for a box at the continuous pixel position (r_c, c_c),
+        (cos, sin) its heading in the ego frame, half sizes h = (h_l, h_w) and half ramp width
+        rh = (1 + (sqrt(2) - 1) sin^2(2 phi)) / 2 [pixels], pixel (r, k), at (di, dj) = (r_c - r,
+        c_c - k) from the box centre, is covered
+
+            255 s_l s_w clamp((h_l + rh - |di cos + dj sin|) / (2 m_l), 0, 1)
+                        clamp((h_w + rh - |dj cos - di sin|) / (2 m_w), 0, 1),
+
+        m = min(h, rh), s = m / rh (1 unless the box is thinner than the ramp).  Every box is
+        evaluated over one window of rows x columns, the largest that any visible box needs, moved
+        back where it would leave the raster.
         """
         rows, cols = self.spec.rows, self.spec.cols
         cx, cy, ux, uy = pose
@@ -1154,19 +1166,16 @@ class _SingleEgo:
         if n_rows == 0:
             out[:] = 0
             return
-        # Per-axis coverage clamp((h + rh - |d|) / (2 min(h, rh)), 0, 1), d = along or across [pixels],
-        # times 255 (2 min(h_l, rh)) (2 min(h_w, rh)) / (2 rh)^2 (< 255 only for boxes thinner than
-        # the ramp): `_splat_boxes`' coverage, factored.
-        mins = np.minimum(half, rh)  # (2, K)
+        mins = np.minimum(half, rh)  # (2, K): m
         gain = 0.5 / mins
         offset = gain * reach
         start = np.minimum(lo, self.window_limit[:, :, n_rows, n_cols])
         d0 = centre - start  # (2, K): box centre from the window's corner, in rows and columns
-        # Window pixel (q, k) lies at (di, dj) = (d0_r - q, d0_c - k) from the box centre, where
-        # g_l along = g_l (di cos + dj sin) and g_w across = g_w (dj cos - di sin) are affine in
-        # (q, k): v = b + q a_q + k a_k.  One batched product with the window's (1, q, k) evaluates
-        # o - v and o + v (whose minimum is o - |v|) and the flat pixel indices, pairs along the
-        # last axis.
+        # Window pixel (q, k) lies at (di, dj) = (d0_r - q, d0_c - k) from the box centre, so that
+        # v = g (along, across), g = 1 / (2 m), is affine in (q, k): v = b + q a_q + k a_k.  With
+        # o = g (h + rh), one batched product with the window's (1, q, k) evaluates o - v and o + v
+        # (whose minimum is o - |v|) and the flat pixel indices; pairs run along the last axis.  (A
+        # broadcast outer sum over short axes costs several times more in NumPy.)
         coef = np.empty((5, 3, kept.size))
         plus = coef[2:4]
         np.multiply(gain, trig * self.sign_q, out=plus[:, 1])  # a_q: (-g_l cos, g_w sin)
@@ -1183,16 +1192,14 @@ class _SingleEgo:
         coef[4, 0] += start[1]
         coef[4, 1] = cols
         coef[4, 2] = 1.0
-        val = np.matmul(self._window_terms(n_rows, n_cols), coef)  # (5, n_rows * n_cols, K)
+        val = np.matmul(self._window_terms(n_rows, n_cols), coef.astype(np.float32))  # (5, M, K)
         cov = np.minimum(val[0:2], val[2:4])
         np.maximum(cov, 0.0, out=cov)
         np.minimum(cov, 1.0, out=cov)
         cov = np.multiply(cov[0], cov[1], out=cov[0])
         index = val[4].astype(np.intp)
-        # 255 s_l s_w per box, s = min(h, rh) / rh; 1 for every box at least a ramp wide.
-        thin = half < rh
-        if thin.any():
-            s = np.where(thin, half / rh, 1.0)
+        if half.min() < _RAMP_45 / 2:  # maybe thinner than the ramp (rh <= sqrt(2) / 2)
+            s = mins / rh
             cov *= s[0] * s[1]
         cars = np.bincount(index.ravel(), weights=cov.ravel(), minlength=rows * cols)
         cars *= 255.0
@@ -1206,7 +1213,7 @@ class _SingleEgo:
         if terms is None:
             q, k = np.meshgrid(np.arange(n_rows, dtype=np.float64), np.arange(n_cols, dtype=np.float64),
                                indexing="ij")
-            terms = np.stack([np.ones(q.size), q.ravel(), k.ravel()], axis=1)
+            terms = np.stack([np.ones(q.size), q.ravel(), k.ravel()], axis=1).astype(np.float32)
             self._windows[(n_rows, n_cols)] = terms
         return terms
 
@@ -1231,14 +1238,21 @@ class _SingleEgo:
 
     def _footprint(self, length: float, width: float) -> np.ndarray:
         """(rows, cols) uint8 ego footprint, `_ego_footprint`'s float32 arithmetic (exact), cached."""
-        key = (float(np.float32(length)), float(np.float32(width)))
+        key = (np.float32(length), np.float32(width))
         if key != self._ego_key:
-            spec = self.spec
-            forward, left = (t.numpy() for t in _pixel_offsets(spec, torch.float32, torch.device("cpu")))
-            scale = np.float32(0.5 / spec.pixel)
-            along = _footprint_np(forward, np.float32(key[0]) * scale) * np.float32(255.0)
-            across = _footprint_np(left, np.float32(key[1]) * scale)
-            byte = np.float32(0.5) + along[:, None] * across[None, :]
+            rows = self.spec.rows
+            half = np.array(key, dtype=np.float32) * np.float32(0.5 / self.spec.pixel)
+            half = half.repeat(self.offsets_split)  # (rows + cols,): the length's, then the width's
+            # 1-D coverage of the pixels at |offsets| by [-half, half] [pixels], `_footprint`'s.
+            cov = half + np.float32(0.5)
+            cov -= self.abs_offsets32
+            half += half
+            np.minimum(half, np.float32(1.0), out=half)
+            np.minimum(cov, half, out=cov)
+            np.maximum(cov, np.float32(0.0), out=cov)
+            cov[:rows] *= np.float32(255.0)
+            byte = np.multiply.outer(cov[:rows], cov[rows:])
+            byte += np.float32(0.5)
             self._ego = byte.astype(np.uint8)
             self._ego_key = key
         return self._ego
@@ -1261,13 +1275,6 @@ def _check_ego_np(centre, heading, length, width) -> tuple[float, float, float, 
     return cx, cy, ux, uy
 
 
-def _footprint_np(offsets: np.ndarray, half: np.float32) -> np.ndarray:
-    """`_footprint` for one size, float32: 1-D coverage of pixels at offsets (k,) by [-half, half]."""
-    cov = (half + np.float32(0.5)) - np.abs(offsets)
-    np.minimum(cov, min(np.float32(2.0) * half, np.float32(1.0)), out=cov)
-    return np.maximum(cov, np.float32(0.0), out=cov)
-
-
 def _check_boxes_np(vehicles) -> np.ndarray:
     """(V, 6) float64 boxes; `_check_boxes`' checks, its message on failure."""
     boxes = np.asarray(vehicles, dtype=np.float64)
@@ -1276,8 +1283,13 @@ def _check_boxes_np(vehicles) -> np.ndarray:
     if boxes.shape[0] == 0:
         return boxes
     heading = boxes[:, 2:4]
-    norm_err = np.abs(np.einsum("ij,ij->i", heading, heading) - 1.0).max()
-    if math.isfinite(boxes.sum()) and boxes[:, 4:6].min() > 0 and norm_err <= 2 * _HEADING_TOL:
+    sq = np.einsum("ij,ij->i", heading, heading)
+    if (
+        math.isfinite(boxes.sum())
+        and boxes[:, 4:6].min() > 0
+        and sq.min() >= 1.0 - 2 * _HEADING_TOL
+        and sq.max() <= 1.0 + 2 * _HEADING_TOL
+    ):
         return boxes
     _check_boxes(torch.from_numpy(boxes), "vehicles")  # raises, naming the row
     raise ValueError("vehicles failed validation")  # unreachable unless the checks disagree
@@ -1329,9 +1341,11 @@ def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed
     """Time `Rasteriser.render` (uint8, full pipeline incl. neighbour selection) in a dense jam.
 
     `jam_scene()`: 6 lanes, a vehicle every 8 m; egos are vehicles of the jam, each excluding itself.
-    -> {"rasters_per_s", "ms_per_batch", "ms_per_batch_best", "ms_single", "ms_single_best", "batch",
-    "mean_neighbours", "threads"}: median (and best) wall times over `repeats` batches of `batch` egos,
-    and over single-ego renders (cycling through different egos, so no cached footprint is reused).
+    -> {"rasters_per_s", "ms_per_batch", "ms_per_batch_best", "ms_single", "ms_single_best",
+    "ms_single_fast", "ms_single_fast_best", "batch", "mean_neighbours", "threads"}: median (and
+    best) wall times over `repeats` batches of `batch` egos, and over single-ego renders with
+    `render` (n = 1) and with `render_single` (NumPy), both cycling through different egos, so that
+    no cached footprint is reused, and both given the world's full vehicle list.
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -1362,15 +1376,25 @@ def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed
             e = ego[k : k + 1]
             raster.render(e[:, 0:2], e[:, 2:4], e[:, 4], e[:, 5], vehicles, pick[k : k + 1])
 
+        ego_np, vehicles_np, pick_np = ego.numpy(), vehicles.numpy(), pick.numpy()
+
+        def one_fast(r):
+            k = r % batch
+            e = ego_np[k]
+            raster.render_single(e[0:2], e[2:4], float(e[4]), float(e[5]), vehicles_np, int(pick_np[k]))
+
         args = (ego[:, 0:2], ego[:, 2:4], ego[:, 4], ego[:, 5], vehicles, pick)
         t_batch, best_batch = timed(lambda r: raster.render(*args), repeats)
         t_single, best_single = timed(one, max(repeats * 10, 50))
+        t_fast, best_fast = timed(one_fast, max(repeats * 10, 50))
         return {
             "rasters_per_s": batch / t_batch,
             "ms_per_batch": 1e3 * t_batch,
             "ms_per_batch_best": 1e3 * best_batch,
             "ms_single": 1e3 * t_single,
             "ms_single_best": 1e3 * best_single,
+            "ms_single_fast": 1e3 * t_fast,
+            "ms_single_fast_best": 1e3 * best_fast,
             "batch": batch,
             "mean_neighbours": len(ego_idx) / batch,
             "threads": threads,

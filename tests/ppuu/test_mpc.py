@@ -31,7 +31,9 @@ def _road(v, lane_y=-1.5 * LANE, cars=(), dtype=torch.float32, heading=0.0):
             col = (wy - (-LANE * k)).abs().argmin()
             if (wy - (-LANE * k)).abs().min() < DEFAULT_SPEC.pixel:
                 frames[0, t, CH_LANES, :, col] = 1.0
-        frames[0, t, CH_OFFROAD] = ((wy > 0) | (wy < -6 * LANE)).to(torch.float64).expand(DEFAULT_SPEC.rows, -1)
+        frames[0, t, CH_OFFROAD] = (
+            ((wy > 0) | (wy < -6 * LANE)).to(torch.float64).expand(DEFAULT_SPEC.rows, -1)
+        )
         for x_rear, y in cars:
             xr = x_rear(t) if callable(x_rear) else x_rear
             box = ((wx - (xr + L / 2)).abs() <= L / 2) & ((wy - y).abs() <= W / 2)

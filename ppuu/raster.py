@@ -55,11 +55,15 @@ Use: `StaticMap.build(markings, drivable, bounds)` once per road, then `Rasteris
 for full observations from one world list of vehicles, or the parts (`render_static`,
 `render_vehicles`, `render_ego`).  Output: float in [0, 1] or uint8 with u8 = floor(255 v + 0.5)
 (round half up).  On CPU all results are deterministic; on CUDA `scatter_add_` uses atomics, so
-overlapping vehicles' float sums may differ in the last bit between runs.
+overlapping vehicles' float sums may differ in the last bit between runs.  `Rasteriser.render_single`
+renders one ego's uint8 raster in NumPy (the co-simulation's per-step path): the same formulas with
+other float rounding (float64 coordinates), equal to `render` to within one count (on well under 1%
+of the pixels, where 255 v + 0.5 lies within rounding of an integer; the ego channel exactly).
 
 Speed (`bench_rasteriser`, one thread, a 6-lane jam with ~38 vehicles near each ego, full uint8
 observations including neighbour selection): about 6 ms per batch of 150 (~24,000 rasters/s) and
-0.6 ms for a single raster on the 2-core development machine.
+0.6-0.8 ms for a single raster through `render` (per-op overhead), 0.2 ms through `render_single`
+(0.15 ms on the I-80 map with NGSIM traffic), on the 2-core development machine.
 """
 
 from __future__ import annotations
@@ -996,7 +1000,8 @@ class _SingleEgo:
     the ego-frame pixel offsets in fine cells, and the last ego footprint.  Static channels: bilinear
     samples with grid_sample's convention (align_corners=False, border padding: cell k centred at
     origin + (k + 1/2) cell, coordinates clamped to the outer cells).  Vehicles: `_splat_window`'s
-    coverage over one window size for all kept vehicles, summed with `np.bincount`.
+    coverage over one window size for all kept vehicles, summed with `np.bincount`.  Small scratch
+    buffers are reused between calls: one instance serves one thread at a time.
     """
 
     def __init__(self, static_map: StaticMap):

@@ -442,6 +442,181 @@ def test_render_is_deterministic():
     assert torch.equal(rast.render(*args, exclude=pick), rast.render(*args, exclude=pick))
 
 
+# ------------------------------------------------------------------------------- single-ego fast path
+#
+# `Rasteriser.render_single` (NumPy) must give `render`'s uint8 raster.  It is not bit-exact: torch
+# samples in float32 (its sampling grid too), the fast path in float64, so a value whose 255 v + 1/2
+# lies within float rounding of an integer may truncate to the neighbouring count.  That happens on
+# well under 1% of the pixels (almost all in the lane channel, whose grid coordinates are largest);
+# the ego footprint channel is exact.
+
+
+def single_vs_render(rast, centre, angle, length, width, vehicles, exclude=None):
+    """|fast - render| (4, rows, cols) int for one ego; float32 inputs to both paths."""
+    c = np.asarray(centre, dtype=np.float32)
+    h = np.array([math.cos(angle), math.sin(angle)], dtype=np.float32)
+    length, width = float(np.float32(length)), float(np.float32(width))
+    veh = np.asarray(vehicles, dtype=np.float32).reshape(-1, 6)
+    ref = rast.render(torch.from_numpy(c[None]), torch.from_numpy(h[None]), torch.tensor([length]),
+                      torch.tensor([width]), torch.from_numpy(veh),
+                      exclude=None if exclude is None else [[exclude]])[0].numpy()
+    fast = rast.render_single(c, h, length, width, veh, exclude)
+    assert fast.dtype == np.uint8 and fast.shape == (4, ROWS, COLS)
+    return np.abs(fast.astype(np.int64) - ref.astype(np.int64))
+
+
+def random_angle(rng, k):
+    """Cycle through aligned, sub-degree, ~2 degree and arbitrary headings."""
+    return [0.0, rng.normal(0.0, 0.005), rng.choice([-1, 1]) * rng.uniform(0.03, 0.04),
+            rng.uniform(-math.pi, math.pi)][k % 4]
+
+
+def assert_close(diffs, pixels):
+    diffs = np.stack(diffs)
+    assert int(diffs.max()) <= 1
+    assert diffs[:, CH_EGO].max() == 0
+    assert (diffs > 0).sum() <= 0.005 * pixels
+
+
+def test_render_single_matches_render_in_a_jam():
+    static, vehicles = jam_scene(seed=9)
+    rast = Rasteriser(static)
+    veh = vehicles.numpy()
+    rng = np.random.default_rng(10)
+    diffs = []
+    for k in range(80):
+        e = int(rng.integers(0, len(veh)))
+        base = math.atan2(veh[e, 3], veh[e, 2])
+        centre = veh[e, :2] + rng.normal(0.0, 0.3, 2)
+        size = (4.6, 1.8) if k % 3 else (veh[e, 4], veh[e, 5])
+        diffs.append(single_vs_render(rast, centre, base + random_angle(rng, k), *size, veh, exclude=e))
+    assert_close(diffs, 80 * 4 * ROWS * COLS)
+    # The scene is a jam: every channel but the ego's differs from the empty raster somewhere.
+    one = rast.render_single(veh[100, :2], veh[100, 2:4], 4.6, 1.8, veh, 100)
+    assert int(one[CH_VEHICLES].max()) == 255 and int(one[CH_LANES].max()) >= 200
+
+
+@pytest.fixture(scope="module")
+def i80():
+    """The real I-80 road (the bundled net), rasterised as the co-simulation does."""
+    from cosim.network import RoadMap
+    from cosim.render import static_map_of
+
+    roadmap = RoadMap.default()
+    return roadmap, Rasteriser(static_map_of(roadmap))
+
+
+def random_traffic(rng, centre, count):
+    """Cars and trucks (V, 6) scattered around a point, in all orientations near the road's."""
+    x = centre[0] + rng.uniform(-45.0, 45.0, count)
+    y = centre[1] + rng.uniform(-12.0, 12.0, count)
+    angle = np.where(rng.random(count) < 0.8, rng.normal(0.0, 0.05, count),
+                     rng.uniform(-math.pi, math.pi, count))
+    truck = rng.random(count) < 0.15
+    length = np.where(truck, rng.uniform(8.0, 20.0, count), rng.uniform(3.5, 5.5, count))
+    width = np.where(truck, 2.5, rng.uniform(1.6, 2.1, count))
+    return np.column_stack([x, y, np.cos(angle), np.sin(angle), length, width])
+
+
+def test_render_single_matches_render_on_the_i80_map(i80):
+    roadmap, rast = i80
+    x0, y0, x1, y1 = roadmap.bounds
+    rng = np.random.default_rng(11)
+    diffs = []
+    for k in range(60):
+        # On the road mostly; some poses at and beyond the map's edges (border padding).
+        if k % 6 == 5:
+            centre = np.array([rng.choice([x0 - 60.0, x1 + 10.0]), rng.uniform(y0 - 30.0, y1 + 30.0)])
+        else:
+            centre = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+        traffic = random_traffic(rng, centre, 60)
+        diffs.append(single_vs_render(rast, centre, random_angle(rng, k), 4.6, 1.8, traffic))
+    assert_close(diffs, 60 * 4 * ROWS * COLS)
+
+
+def test_render_single_matches_render_for_odd_boxes_and_overlaps(i80):
+    _, rast = i80
+    c = (100.0, -5.0)
+    cases = [
+        # Motorcycles, thinner than the anti-aliasing ramp at 45 degrees.
+        [box(110.0, -5.0, 0.0, 2.0, 0.7), box(90.0, -3.0, 0.8, 2.0, 0.7)],
+        [box(105.0, -5.0, 0.3, 0.3, 0.2)],  # a box smaller than a pixel
+        [box(108.0, -5.0), box(108.5, -4.9, 0.1), box(109.0, -5.1, -0.1)],  # overlapping: clamp at 255
+        [box(100.0, -5.0, 0.0, 60.0, 2.6)],  # longer than the raster
+        [box(136.5, -5.0), box(63.0, -5.0, 0.2), box(100.0, 2.9), box(100.0, -12.6, 0.4)],  # at the rims
+    ]
+    diffs = [single_vs_render(rast, c, angle, 4.6, 1.8, boxes) for boxes in cases for angle in (0.0, 0.035)]
+    assert int(np.stack(diffs).max()) <= 1
+    overlap = rast.render_single(np.array(c), np.array([1.0, 0.0]), 4.6, 1.8, np.array(cases[2]))
+    assert int(overlap[CH_VEHICLES].max()) == 255
+
+
+def test_render_single_culls_and_excludes_like_render():
+    static, vehicles = jam_scene(seed=12)
+    rast = Rasteriser(static)
+    veh = vehicles.numpy().astype(np.float64)
+    e = 150
+    c, h = veh[e, :2], veh[e, 2:4]
+    seen = rast.render_single(c, h, 4.6, 1.8, veh, exclude=e)
+    # The cull is conservative: only the vehicles it keeps, or all of them, render the same.
+    keep = select_neighbours(vehicles[e : e + 1, :2], vehicles[e : e + 1, 2:4], vehicles, [[e]])[1].numpy()
+    assert np.array_equal(rast.render_single(c, h, 4.6, 1.8, veh[keep]), seen)
+    # Exclusion formats agree; -1 means none; without the exclusion the ego sees itself.
+    for ex in (np.int64(e), [e], np.array([e, -1])):
+        assert np.array_equal(rast.render_single(c, h, 4.6, 1.8, veh, exclude=ex), seen)
+    blind = rast.render_single(c, h, 4.6, 1.8, veh, exclude=-1)
+    assert seen[CH_VEHICLES, 56:61, 11:13].max() == 0 and blind[CH_VEHICLES, 56:61, 11:13].min() == 255
+    alone = rast.render_single(c, h, 4.6, 1.8, np.zeros((0, 6)))
+    assert alone[CH_VEHICLES].max() == 0 and np.array_equal(alone[CH_LANES], seen[CH_LANES])
+    with pytest.raises(ValueError, match="only 360 vehicles"):
+        rast.render_single(c, h, 4.6, 1.8, veh, exclude=[3, 400])
+
+
+def test_render_single_footprint_is_exact_and_follows_the_size():
+    static, vehicles = jam_scene(seed=13)
+    rast = Rasteriser(static)
+    veh = vehicles.numpy()
+    rng = np.random.default_rng(14)
+    sizes = [(4.6, 1.8), (12.0, 2.5), (4.6, 1.8), *rng.uniform((0.3, 0.3), (30.0, 3.0), (20, 2))]
+    for length, width in sizes:
+        fast = rast.render_single(veh[60, :2], veh[60, 2:4], length, width, veh, 60)
+        ref = to_uint8(render_ego(torch.tensor([float(length)]), torch.tensor([float(width)])))[0].numpy()
+        # The full render's byte-ready footprint; to_uint8 of the float one agrees to one count.
+        full = rast.render(vehicles[60:61, :2], vehicles[60:61, 2:4], torch.tensor([float(length)]),
+                           torch.tensor([float(width)]), vehicles, exclude=[60])[0, CH_EGO].numpy()
+        assert np.array_equal(fast[CH_EGO], full)
+        assert np.abs(fast[CH_EGO].astype(int) - ref).max() <= 1
+
+
+def test_render_single_rejects_bad_input():
+    static, vehicles = jam_scene(seed=15)
+    rast = Rasteriser(static)
+    veh = vehicles.numpy()
+    c, h = veh[10, :2], veh[10, 2:4]
+    with pytest.raises(ValueError, match="unit vector"):
+        rast.render_single(c, np.array([2.0, 0.0]), 4.6, 1.8, veh)
+    with pytest.raises(ValueError, match="centre and heading must be"):
+        rast.render_single(np.zeros(3), h, 4.6, 1.8, veh)
+    with pytest.raises(ValueError, match="length and width"):
+        rast.render_single(c, h, 0.0, 1.8, veh)
+    with pytest.raises(ValueError, match="vehicles must be"):
+        rast.render_single(c, h, 4.6, 1.8, veh[:, :5])
+    bad = veh.copy()
+    bad[7, 0] = np.nan
+    with pytest.raises(ValueError, match="row 7: NaN"):
+        rast.render_single(c, h, 4.6, 1.8, bad)
+    bad = veh.copy()
+    bad[8, 2:4] = (0.5, 0.5)
+    with pytest.raises(ValueError, match="row 8: headings must be unit"):
+        rast.render_single(c, h, 4.6, 1.8, bad)
+    bad = veh.copy()
+    bad[9, 5] = -1.0
+    with pytest.raises(ValueError, match="row 9: length and width"):
+        rast.render_single(c, h, 4.6, 1.8, bad)
+    with pytest.raises(ValueError, match="integer vehicle indices"):
+        rast.render_single(c, h, 4.6, 1.8, veh, exclude=[1.5])
+
+
 # ------------------------------------------------------------------------------- bad input
 
 

@@ -1,0 +1,23 @@
+"""scripts/bench.py --quick: every figure is measured and the JSON is written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_bench_quick_writes_json(slot_dir, tmp_path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--data", str(slot_dir),
+                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(out.read_text())
+    for k in ("sumo_raw", "replay_floor", "cosim_replay", "cosim_sumo", "render", "dfm_km_mpc"):
+        assert k in res
+    assert res["replay_floor"]["mean_vehicles"] > 20
+    assert res["ratio_cosim_replay_to_floor"] > 1.0
+    assert res["dfm_km_mpc"]["batch_1"]["optimise_ms"] > 0

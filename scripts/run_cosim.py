@@ -65,6 +65,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    import torch
+
+    # SUMO (and any other worker) shares the cores: one intra-op thread avoids OpenMP spin-waits that
+    # turn a 10 ms planning step into hundreds (reference/cpu-cost-model.md).
+    torch.set_num_threads(1)
     if args.scenario == "stress":
         from cosim.scenarios import main_stress
 

@@ -1050,7 +1050,9 @@ class _SingleEgo:
     def render(self, centre, heading, length, width, vehicles, exclude) -> np.ndarray:
         spec = self.spec
         pose = _check_ego_np(centre, heading, length, width)
-        boxes = _check_boxes_np(vehicles)
+        boxes = np.asarray(vehicles, dtype=np.float64)
+        if boxes.ndim != 2 or boxes.shape[1] != len(BOX_FIELDS):
+            raise ValueError(f"vehicles must be (V, {len(BOX_FIELDS)}) as {BOX_FIELDS}, got {boxes.shape}")
         out = np.empty((4, spec.rows, spec.cols), dtype=np.uint8)
         flat_out = out.reshape(4, -1)
         self._static(pose, flat_out)
@@ -1081,23 +1083,22 @@ class _SingleEgo:
         g0 = np.floor(g)
         if not inside:
             np.minimum(g0, self.corner_hi, out=g0)
-        fx, fy = np.subtract(g, g0, dtype=np.float32)
+        fx, fy = np.subtract(g, g0, out=np.empty(g.shape, dtype=np.float32))  # in float64, then cast
         i0 = g0.astype(np.intp)
         first = i0[1] * w
         first += i0[0]
         v = self.flat.take(first + self.corners, axis=1)  # (2 channels, 4 corners, P) float32
-        top = v[:, 1] - v[:, 0]
-        top *= fx
-        top += v[:, 0]
-        bottom = v[:, 3] - v[:, 2]
-        bottom *= fx
-        bottom += v[:, 2]
-        bottom -= top
-        bottom *= fy
-        bottom += top
+        # Bilinear weights of the corners (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1).
+        weight = np.empty((4, fx.size), dtype=np.float32)
+        np.multiply(fx, fy, out=weight[3])
+        np.subtract(fx, weight[3], out=weight[1])
+        np.subtract(fy, weight[3], out=weight[2])
+        np.subtract(1.0 - fx, weight[2], out=weight[0])
+        v *= weight
+        sample = v.sum(1)
         # Samples of 255 v + 1/2 (>= 1/2): truncation (the cast) is round-half-up.
-        out[CH_LANES] = bottom[0]
-        out[CH_OFFROAD] = bottom[1]
+        out[CH_LANES] = sample[0]
+        out[CH_OFFROAD] = sample[1]
 
     def _vehicles(self, pose: tuple[float, float, float, float], boxes: np.ndarray, exclude,
                   out: np.ndarray) -> None:
@@ -1130,6 +1131,7 @@ class _SingleEgo:
         frame[2, 3] = uy
         frame[3, 2] = -uy
         local = frame @ boxes.T  # (6, V)
+        _check_local_boxes(local, boxes)
         shift = self._shift
         shift[0, 0] = -(ux * cx + uy * cy) * q
         shift[1, 0] = (uy * cx - ux * cy) * q
@@ -1225,7 +1227,7 @@ class _SingleEgo:
     @staticmethod
     def _exclude(keep: np.ndarray, exclude) -> None:
         """Clear `keep` (V,) at the excluded indices (int or integer sequence; -1 = none)."""
-        if isinstance(exclude, (int, np.integer)):
+        if isinstance(exclude, (int, np.integer)) and not isinstance(exclude, bool):
             if -1 <= exclude < len(keep):
                 if exclude >= 0:
                     keep[exclude] = False
@@ -1280,24 +1282,23 @@ def _check_ego_np(centre, heading, length, width) -> tuple[float, float, float, 
     return cx, cy, ux, uy
 
 
-def _check_boxes_np(vehicles) -> np.ndarray:
-    """(V, 6) float64 boxes; `_check_boxes`' checks, its message on failure."""
-    boxes = np.asarray(vehicles, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] != len(BOX_FIELDS):
-        raise ValueError(f"vehicles must be (V, {len(BOX_FIELDS)}) as {BOX_FIELDS}, got {boxes.shape}")
-    if boxes.shape[0] == 0:
-        return boxes
-    heading = boxes[:, 2:4]
-    sq = np.einsum("ij,ij->i", heading, heading)
+def _check_local_boxes(local: np.ndarray, boxes: np.ndarray) -> None:
+    """`_check_boxes` of world boxes (V, 6) on their ego-frame image (6, V) from `_SingleEgo`, which
+    holds the same information with contiguous rows: a NaN or inf anywhere in a box spreads to its
+    whole column (0 * inf is NaN too), the half sizes are positive multiples of the sizes and the
+    rotation keeps the headings' norms.  On failure, `_check_boxes`' message names the row."""
+    if local.shape[1] == 0:
+        return
+    sq = np.einsum("ij,ij->j", local[2:4], local[2:4])
     if (
-        math.isfinite(boxes.sum())
-        and boxes[:, 4:6].min() > 0
+        math.isfinite(local.sum())
+        and local[4:6].min() > 0
         and sq.min() >= 1.0 - 2 * _HEADING_TOL
         and sq.max() <= 1.0 + 2 * _HEADING_TOL
     ):
-        return boxes
+        return
     _check_boxes(torch.from_numpy(boxes), "vehicles")  # raises, naming the row
-    raise ValueError("vehicles failed validation")  # unreachable unless the checks disagree
+    raise ValueError("vehicles failed validation")  # unreachable unless the two checks disagree
 
 
 # ----------------------------------------------------------------------------------------------

@@ -445,10 +445,11 @@ def test_render_is_deterministic():
 # ------------------------------------------------------------------------------- single-ego fast path
 #
 # `Rasteriser.render_single` (NumPy) must give `render`'s uint8 raster.  It is not bit-exact: torch
-# samples in float32 (its sampling grid too), the fast path in float64, so a value whose 255 v + 1/2
-# lies within float rounding of an integer may truncate to the neighbouring count.  That happens on
-# well under 1% of the pixels (almost all in the lane channel, whose grid coordinates are largest);
-# the ego footprint channel is exact.
+# computes in float32 (its sampling grid too), the fast path its coordinates in float64, so a value
+# whose 255 v + 1/2 lies within float32 rounding of an integer may truncate to the neighbouring count.
+# That happens on well under 1% of the pixels (almost all in the lane channel, whose sampling
+# coordinates are largest); the ego footprint channel is exact.  Against grid_sample in float64 the
+# fast path's static channels are exact (tested on the I-80 map with a tolerance of 1e-4).
 
 
 def single_vs_render(rast, centre, angle, length, width, vehicles, exclude=None):
@@ -532,6 +533,24 @@ def test_render_single_matches_render_on_the_i80_map(i80):
         traffic = random_traffic(rng, centre, 60)
         diffs.append(single_vs_render(rast, centre, random_angle(rng, k), 4.6, 1.8, traffic))
     assert_close(diffs, 60 * 4 * ROWS * COLS)
+
+
+def test_render_single_static_channels_match_float64_sampling(i80):
+    _, rast = i80
+    smap = rast.static_map
+    exact = StaticMap(smap.channels.double(), smap.origin, smap.cell)
+    rng = np.random.default_rng(16)
+    x0, x1, y0, y1 = smap.bounds
+    differ = 0
+    for k in range(40):
+        c = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+        angle = random_angle(rng, k)
+        h = np.array([math.cos(angle), math.sin(angle)])
+        ref = to_uint8(render_static(exact, torch.tensor(c[None]), torch.tensor(h[None]))[0]).numpy()
+        fast = rast.render_single(c, h, 4.6, 1.8, np.zeros((0, 6)))[[CH_LANES, CH_OFFROAD]]
+        assert np.abs(fast.astype(int) - ref).max() <= 1
+        differ += int((fast != ref).sum())
+    assert differ <= 1e-4 * 40 * 2 * ROWS * COLS
 
 
 def test_render_single_matches_render_for_odd_boxes_and_overlaps(i80):

@@ -163,18 +163,27 @@ def run_all(world, slot: str, quick: bool = False) -> dict:
     f0 = int(world.log(slot).track(vid).frames[0]) + 20
     from ppuu.raster import bench_rasteriser
 
+    # Floor and full step alternate over a few rounds, and the ratio is the median of the per-round
+    # ratios: load from other processes drifts over seconds, and this keeps both sides under the same.
+    rounds = 1 if quick else 3
+    floors, fulls = [], []
+    for _ in range(rounds):
+        floors.append(bench_replay_floor(world, slot, f0, frames, exclude=vid))
+        fulls.append(bench_cosim(world, slot, vid, "replay", frames))
+    ratios = [c["ms_per_step"] / f["ms_per_step"] for f, c in zip(floors, fulls, strict=True)]
+    pick = int(np.argsort(ratios)[len(ratios) // 2])
     results = {
         "slot": slot,
         "frames": frames,
         "torch_threads": torch.get_num_threads(),
         "sumo_raw": bench_sumo_raw(world, slot, frames),
-        "replay_floor": bench_replay_floor(world, slot, f0, frames, exclude=vid),
-        "cosim_replay": bench_cosim(world, slot, vid, "replay", frames),
+        "replay_floor": floors[pick],
+        "cosim_replay": fulls[pick],
+        "ratio_rounds": ratios,
         "cosim_sumo": bench_cosim(world, slot, vid, "sumo", frames),
         "render": bench_rasteriser(batch=150, repeats=3 if quick else 20),
         "dfm_km_mpc": bench_planner(world, slot, vid, (1, 150) if not quick else (1, 8),
                                     repeats=2 if quick else 5),
     }
-    results["ratio_cosim_replay_to_floor"] = (results["cosim_replay"]["ms_per_step"]
-                                              / results["replay_floor"]["ms_per_step"])
+    results["ratio_cosim_replay_to_floor"] = ratios[pick]
     return results

@@ -54,8 +54,7 @@ class EgoVehicle:
 
     def apply(self, action: np.ndarray) -> None:
         """Advance the kinematic state by one action (a0 [m/s^2], a1 [rad/s])."""
-        nxt = kinematics.step(torch.from_numpy(self.state), torch.as_tensor(action, dtype=torch.float64))
-        self.state = nxt.numpy()
+        self.state = kinematics.step(self.state, np.asarray(action, dtype=np.float64))
 
     def place(self) -> None:
         """Put the ego where its state says (before the simulation step)."""

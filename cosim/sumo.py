@@ -18,6 +18,7 @@ import shutil
 import subprocess
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +65,7 @@ class VehicleStates:
         """(n, 2) rear-centre [m], the kinematic reference point."""
         return self.front - self.length[:, None] * self.heading
 
-    @property
+    @cached_property
     def centre(self) -> np.ndarray:
         """(n, 2) geometric centre [m]."""
         return self.front - 0.5 * self.length[:, None] * self.heading

@@ -21,6 +21,7 @@ forward(inverse(log)) == log.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 DT = 0.1
@@ -41,17 +42,22 @@ ACTION_HIGH = (4.5, TURN_BOUND)
 _EPS = 1e-8
 
 
-def step(state: torch.Tensor, action: torch.Tensor, dt: float = DT) -> torch.Tensor:
-    """One Euler step.  state (..., 5), action (..., 2) -> next state (..., 5)."""
-    x, y, ux, uy, v = state.unbind(-1)
-    a0, a1 = action.unbind(-1)
+def step(state, action, dt: float = DT):
+    """One Euler step.  state (..., 5), action (..., 2) -> next state (..., 5).
+
+    Takes torch tensors (differentiable) or NumPy arrays (the co-simulation's single ego, where a
+    dozen tiny torch ops would cost more than the arithmetic); both run the same expressions.
+    """
+    xp = np if isinstance(state, np.ndarray) else torch
+    x, y, ux, uy, v = (state[..., k] for k in range(5))
+    a0, a1 = action[..., 0], action[..., 1]
     x_next = x + v * ux * dt
     y_next = y + v * uy * dt
     v_next = v + a0 * dt
     ux_raw = ux - a1 * dt * uy
     uy_raw = uy + a1 * dt * ux
-    norm = torch.sqrt(ux_raw * ux_raw + uy_raw * uy_raw).clamp_min(_EPS)
-    return torch.stack([x_next, y_next, ux_raw / norm, uy_raw / norm, v_next], dim=-1)
+    norm = xp.maximum(xp.sqrt(ux_raw * ux_raw + uy_raw * uy_raw), xp.asarray(_EPS, dtype=ux_raw.dtype))
+    return xp.stack([x_next, y_next, ux_raw / norm, uy_raw / norm, v_next], -1)
 
 
 def rollout(state: torch.Tensor, actions: torch.Tensor, dt: float = DT) -> torch.Tensor:

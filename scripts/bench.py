@@ -35,8 +35,9 @@ def main(argv=None) -> int:
           f" | replay floor {f['ms_per_step']:.2f} ms ({f['mean_vehicles']:.0f} veh) | full replay step "
           f"{s['ms_per_step']:.2f} ms (x{res['ratio_cosim_replay_to_floor']:.2f}) | full SUMO step "
           f"{res['cosim_sumo']['ms_per_step']:.2f} ms")
-    print(f"render {res['render']['rasters_per_s']:.0f} rasters/s (batch 150), "
-          f"{res['render']['ms_single']:.3f} ms single")
+    r = res["render"]
+    print(f"render {r['rasters_per_s']:.0f} rasters/s (batch 150), {r['ms_single']:.3f} ms single (torch), "
+          f"{r['ms_single_fast']:.3f} ms single (NumPy fast path, used by the co-simulation)")
     for b, m in mpc.items():
         print(f"DFM-KM MPC {b}: predict {m['predict_ms']:.1f} ms + optimise {m['optimise_ms']:.1f} ms")
     if args.json:

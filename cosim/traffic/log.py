@@ -67,11 +67,19 @@ class LogIndex:
         self.first_frame = int(self.frames[0])
         self.last_frame = int(self.frames[-1])
 
-    def at(self, frame: int, vehicle_ids: np.ndarray | None = None) -> FrameSlice:
-        """The log's vehicles at `frame`, optionally restricted to a sorted id array."""
+    def row_mask(self, vehicle_ids) -> np.ndarray:
+        """Boolean mask over all rows of the given vehicles (precompute it once, pass it to `at`)."""
+        return np.isin(self._cols["vehicle_id"], np.asarray(list(vehicle_ids), dtype=np.int64))
+
+    def at(self, frame: int, vehicle_ids: np.ndarray | None = None, mask: np.ndarray | None = None
+           ) -> FrameSlice:
+        """The log's vehicles at `frame`, optionally restricted to an id array or a `row_mask`."""
         lo, hi = np.searchsorted(self.frames, [frame, frame + 1])
         cols = {k: v[lo:hi] for k, v in self._cols.items()}
-        if vehicle_ids is not None:
+        if mask is not None:
+            keep = mask[lo:hi]
+            cols = {k: v[keep] for k, v in cols.items()}
+        elif vehicle_ids is not None:
             keep = np.isin(cols["vehicle_id"], vehicle_ids)
             cols = {k: v[keep] for k, v in cols.items()}
         return FrameSlice(**cols)

@@ -29,13 +29,14 @@ class ReplayProvider:
         self.log = log
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
         self.keep_route = keep_route
+        self._mask = log.row_mask(self.vehicle_ids)
         self.active: set[int] = set()
         self._current = None
         install_routes_and_types(session)
 
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
-        rows = self.log.at(frame, self.vehicle_ids)
+        rows = self.log.at(frame, mask=self._mask)
         ids = rows.vehicle_id.tolist()
         present = set(ids)
         for vid in self.active - present:  # log ended (or a gap): the vehicle leaves

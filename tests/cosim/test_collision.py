@@ -37,7 +37,9 @@ def test_tolerance_ignores_grazing_contact():
     assert not _hit((4.45, 0.0), tolerance=0.1)
 
 
-@pytest.mark.parametrize("centre,kind", [((4.0, 0.3), "ahead"), ((-4.0, -0.3), "behind"), ((1.0, 1.7), "side")])
+@pytest.mark.parametrize(
+    "centre,kind", [((4.0, 0.3), "ahead"), ((-4.0, -0.3), "behind"), ((1.0, 1.7), "side")]
+)
 def test_classification(centre, kind):
     assert collision.classify(EGO["ego_centre"], EGO["ego_heading"], 4.5, np.array(centre)) == kind
 

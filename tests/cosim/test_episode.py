@@ -12,6 +12,7 @@ from cosim.episode import SUCCESS_X, Episode, EpisodeConfig
 from cosim.results import EpisodeKey
 from cosim.sumo import SumoSession
 from cosim.traffic.replay import ReplayProvider
+
 RUNTIME_SLOT = "0500-0515"  # the slot of the `slot_dir` fixture (tests/conftest.py)
 
 TIMING_FIELDS = {"ms_per_step", "ms_controller", "code_version"}
@@ -22,8 +23,8 @@ def _key(world, vid, controller="expert", traffic="replay", seed=0, predictor=""
     return EpisodeKey(RUNTIME_SLOT, int(vid), controller, traffic, seed, start, predictor=predictor)
 
 
-def _run(world, key, config=EpisodeConfig()):
-    return Episode(world, key, build_controller(key, world), config).run()
+def _run(world, key, config=None):
+    return Episode(world, key, build_controller(key, world), config or EpisodeConfig()).run()
 
 
 def test_replayed_vehicles_are_where_the_log_has_them(world):

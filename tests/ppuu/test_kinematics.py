@@ -52,7 +52,8 @@ def test_forward_of_inverse_reproduces_a_logged_track():
 
 
 def test_standstill_keeps_the_previous_heading():
-    positions = torch.tensor([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [2.0, 1.0]], dtype=torch.float64)
+    positions = torch.tensor([[0.0, 0.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [2.0, 1.0]],
+                             dtype=torch.float64)
     states = km.states_from_positions(positions)
     h = 1 / math.sqrt(2)
     assert torch.allclose(states[1, 2:4], torch.tensor([h, h], dtype=torch.float64))

@@ -12,8 +12,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_bench_quick_writes_json(slot_dir, tmp_path):
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--data", str(slot_dir),
-                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    cmd = [sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--data", str(slot_dir),
+           "--json", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     res = json.loads(out.read_text())
     for k in ("sumo_raw", "replay_floor", "cosim_replay", "cosim_sumo", "render", "dfm_km_mpc"):

@@ -192,7 +192,7 @@ class Episode:
         k0 = self.start_frame - first
         if k0 < 0 or k0 + CONTEXT + 1 >= len(track.frames):
             raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}")
-        ego_log = log_states(track.rear)  # (T-1, 5): state at track.frames[i]
+        ego_log = log_states(track.rear, track.heading)  # (T-1, 5): state at track.frames[i]
         ego_actions = log_actions(ego_log)  # (T-2, 2): action at track.frames[i]
         if self.assignment is not None:
             assign = {v: p for v, p in self.assignment.items() if v != key.vehicle_id}
@@ -319,6 +319,7 @@ class Episode:
             slot=self.key.slot, vehicle_id=int(self.key.vehicle_id), controller=self.key.controller,
             traffic=self.key.traffic, seed=int(self.key.seed), start_frame=self.start_frame,
             checkpoint=self.key.checkpoint, predictor=self.key.predictor, code_version=code_version(),
+            options=self.key.options,
             outcome=outcome, success=outcome == "success", collision=kind, collision_with=str(other),
             off_road=outcome == "off_road", steps=steps, time_s=round(steps * 0.1, 1),
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,

@@ -46,7 +46,8 @@ def summary_lines(results: Sequence[EpisodeResult]) -> list[str]:
     ]
 
 
-def markdown_table(results: Sequence[EpisodeResult], by=("controller", "predictor", "traffic")) -> str:
+def markdown_table(results: Sequence[EpisodeResult],
+                   by=("controller", "predictor", "options", "traffic")) -> str:
     """A crash-rate table grouped by the given result fields."""
     groups = defaultdict(list)
     for r in results:

@@ -91,7 +91,7 @@ def stress_log(cfg: StressConfig) -> LogIndex:
 
 
 def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str = "", seed: int = 0,
-               controller_options: dict | None = None, record_frames: bool = False):
+               options: str = "", controller_options: dict | None = None, record_frames: bool = False):
     """Run one stress setting -> (passed, EpisodeResult, Episode)."""
     from cosim.controller_factory import build_controller
 
@@ -99,7 +99,8 @@ def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str
     world.add_log(cfg.name, log)
     if controller_name in ("dfm-km-mpc",) and predictor == "oracle" and cfg.follower != "replay":
         raise ValueError("the oracle predictor needs replayed traffic (use follower='replay')")
-    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor)
+    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor,
+                     options=options)
     controller = build_controller(key, world, controller_options or {})
     steps = int(round(cfg.duration / 0.1)) - CONTEXT
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
@@ -139,7 +140,7 @@ def main_stress(args) -> int:
     n_pass = 0
     for i, cfg in enumerate(settings):
         passed, r, ep = run_stress(world, args.controller, cfg, predictor=predictor, seed=args.seed,
-                                   record_frames=bool(args.video) and i == 0)
+                                   options=args.options, record_frames=bool(args.video) and i == 0)
         n_pass += passed
         what = "PASS" if passed else "FAIL"
         detail = f"{r.outcome}" + (f" ({r.collision} with {r.collision_with})" if r.collision else "")

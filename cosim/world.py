@@ -74,7 +74,7 @@ class World:
 
         log = self.log(slot)
         ids = [vid for vid, t in log.tracks.items()
-               if len(t) >= MIN_EPISODE_FRAMES and t.front[0, 0] < ENTRY_X and t.front[-1, 0] >= SUCCESS_X]
+               if len(t) >= MIN_EPISODE_FRAMES and t.front[0, 0] < ENTRY_X and t.front[-5, 0] >= SUCCESS_X]
         if not ids:
             raise ValueError(f"slot {slot}: no vehicle enters the study area with enough frames")
         return np.array(sorted(ids), dtype=np.int64)

@@ -21,6 +21,8 @@ forward(inverse(log)) == log.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -114,21 +116,52 @@ def inverse(states: torch.Tensor, dt: float = DT) -> torch.Tensor:
     return torch.stack([a0, a1], dim=-1)
 
 
-def states_from_positions(positions: torch.Tensor, dt: float = DT, min_speed: float = 1e-3) -> torch.Tensor:
+def states_from_positions(
+    positions: torch.Tensor, dt: float = DT, min_speed: float = 1e-3, max_turn: float | None = None,
+    headings: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Kinematic states consistent with a track of rear-centre positions.
 
-    positions (..., T, 2) [m] -> states (..., T-1, 5).  State t has speed |p[t+1]-p[t]|/dt and the heading
-    of that displacement, so stepping state t with the inverse action lands on p[t+1] exactly.  Where the
-    car stands still (speed below `min_speed` m/s) the previous heading is kept (or the next one, at the
-    start); a track that never moves faces +x.
+    positions (..., T, 2) [m] -> states (..., T-1, 5).  Where the car moves faster than `min_speed`
+    [m/s], state t has the heading of the displacement p[t+1]-p[t] and speed |p[t+1]-p[t]|/dt, so its
+    step lands on p[t+1] exactly.  Slower, a displacement's direction is noise (a creeping car that
+    slides sideways by centimetres): the previous heading is kept (or the next one, at the start; +x for
+    a track that never moves) and the speed is the displacement's component along it.  With `max_turn`
+    [rad/s], the heading turns by at most atan(max_turn dt) per step (the action bound of a1).  Given
+    `headings` (..., T, 2) (e.g. a log's own, from its front bumper), those are used instead of the
+    displacements' and speeds are the displacements' components along them.
+
+    The bicycle model cannot move sideways, so the state positions are the integrated ones:
+    states[t+1] = step(states[t], inverse action) holds exactly, and they depart from the log only by the
+    residues of the slow or clipped steps.  Without slow or clipped steps they are the logged positions.
     """
     disp = positions[..., 1:, :] - positions[..., :-1, :]
     dist = torch.linalg.vector_norm(disp, dim=-1)
-    speed = dist / dt
-    moving = speed > min_speed
-    heading = disp / dist.clamp_min(_EPS).unsqueeze(-1)
-    heading = _fill_headings(heading, moving)
-    return torch.cat([positions[..., :-1, :], heading, speed.unsqueeze(-1)], dim=-1)
+    moving = dist / dt > min_speed
+    if headings is None:
+        heading = _fill_headings(disp / dist.clamp_min(_EPS).unsqueeze(-1), moving)
+    else:
+        heading = headings[..., :-1, :] / torch.linalg.vector_norm(headings[..., :-1, :], dim=-1,
+                                                                   keepdim=True).clamp_min(_EPS)
+    if max_turn is not None:
+        heading = _limit_turns(heading, math.atan(max_turn * dt))
+    along = (disp * heading).sum(-1).clamp_min(0.0)
+    exact = moving & ((disp - heading * dist.unsqueeze(-1)).abs().amax(-1) < 1e-9)
+    speed = torch.where(exact, dist, along) / dt
+    step_disp = heading * (speed * dt).unsqueeze(-1)
+    start = positions[..., :1, :]
+    pos = torch.cat([start, start + torch.cumsum(step_disp[..., :-1, :], dim=-2)], dim=-2)
+    return torch.cat([pos, heading, speed.unsqueeze(-1)], dim=-1)
+
+
+def _limit_turns(heading: torch.Tensor, max_step: float) -> torch.Tensor:
+    """Headings (..., T, 2) whose angle changes by at most max_step [rad] per step (sequential)."""
+    theta = torch.atan2(heading[..., 1], heading[..., 0])
+    out = theta.clone()
+    for t in range(1, theta.shape[-1]):
+        d = torch.remainder(theta[..., t] - out[..., t - 1] + math.pi, 2 * math.pi) - math.pi
+        out[..., t] = out[..., t - 1] + d.clamp(-max_step, max_step)
+    return torch.stack([torch.cos(out), torch.sin(out)], dim=-1)
 
 
 def _fill_headings(heading: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:

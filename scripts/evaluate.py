@@ -5,7 +5,8 @@
       --methods expert,keep-lane,idm,dfm-km-mpc:constant-velocity,dfm-km-mpc:oracle \\
       --traffic replay,sumo --workers 2 --out runs/table.jsonl --table docs/crash-rates.md
 
-Each method is a controller name, optionally with ':predictor' for the planners; the oracle and the
+Each method is a controller name, optionally with ':predictor' and then ':options' (name=value pairs
+joined by '+', e.g. dfm-km-mpc:constant-velocity:offroad_weight=28.8); the oracle and the
 expert only run in replay traffic (they need the log).  Records are appended to --out as they finish;
 a rerun resumes.  The table (Markdown) groups by controller, predictor and traffic.
 """
@@ -22,8 +23,6 @@ from cosim.episode import EpisodeConfig  # noqa: E402
 from cosim.evaluate import Task, run_batch  # noqa: E402
 from cosim.reporting import markdown_table, summary_lines  # noqa: E402
 from cosim.results import EpisodeKey, read_results  # noqa: E402
-
-NEEDS_LOG = {"expert", "dfm-km-mpc:oracle"}
 
 
 def main(argv=None) -> int:
@@ -51,11 +50,14 @@ def main(argv=None) -> int:
         for vid in world.pick_vehicles(slot, args.episodes):
             start = int(log.track(vid).frames[0])
             for method in args.methods.split(","):
-                controller, _, predictor = method.partition(":")
+                controller, _, rest = method.partition(":")
+                predictor, _, options = rest.partition(":")
+                options = options.replace("+", ",")
                 for traffic in args.traffic.split(","):
-                    if method in NEEDS_LOG and traffic != "replay":
+                    if (controller == "expert" or predictor == "oracle") and traffic != "replay":
                         continue
-                    key = EpisodeKey(slot, vid, controller, traffic, args.seed, start, predictor=predictor)
+                    key = EpisodeKey(slot, vid, controller, traffic, args.seed, start, predictor=predictor,
+                                     options=options)
                     tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), args.data))
     print(f"{len(tasks)} episodes")
     backend = args.backend or ("process" if args.workers > 1 else "sequential")

@@ -33,6 +33,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="controller name (dfm-km-mpc, expert, keep-lane, idm, ...); default %(default)s")
     p.add_argument("--predictor", default="constant-velocity", choices=["constant-velocity", "oracle"],
                    help="environment predictor of the DFM-KM planner (oracle: the log's future, replay only)")
+    p.add_argument("--options", default="", help="controller overrides, e.g. "
+                   "offroad_weight=28.8,warm_start=true (DFM-KM: any KmCostConfig or DfmKmMpcConfig field)")
     p.add_argument("--traffic", default="replay",
                    help="replay, sumo, or a per-vehicle mix such as replay:0.5,sumo:0.5")
     p.add_argument("--slot", default="0500-0515", help="NGSIM slot name (default %(default)s)")
@@ -85,10 +87,11 @@ def main(argv=None) -> int:
     for vid in vehicles:
         start = int(world.log(args.slot).track(vid).frames[0])
         key = EpisodeKey(args.slot, int(vid), args.controller, args.traffic, args.seed, start,
-                         predictor=predictor)
+                         predictor=predictor, options=args.options)
         tasks.append(Task(key, config, args.data))
     print(f"{len(tasks)} episode(s): controller {args.controller}"
-          f"{' (' + predictor + ' predictor)' if predictor else ''}, traffic {args.traffic}, "
+          f"{' (' + predictor + ' predictor)' if predictor else ''}"
+          f"{' [' + args.options + ']' if args.options else ''}, traffic {args.traffic}, "
           f"slot {args.slot}, seed {args.seed}")
 
     def line(r) -> None:

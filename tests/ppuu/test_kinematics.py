@@ -72,3 +72,31 @@ def test_sumo_angle():
     assert km.heading_to_sumo_angle(1.0, 0.0) == 90.0
     assert km.heading_to_sumo_angle(0.0, 1.0) == 0.0
     assert abs(km.heading_to_sumo_angle(0.0, -1.0) - 180.0) < 1e-9
+
+
+def test_sideways_creep_keeps_the_heading_and_stays_consistent():
+    # Forward at 10 m/s, then a creep: 1 cm forward and 3 cm sideways per frame, then forward again.
+    pts = [[0.0, 0.0]]
+    for k in range(12):
+        dx, dy = (1.0, 0.0) if k < 4 or k >= 8 else (0.01, 0.03)
+        pts.append([pts[-1][0] + dx, pts[-1][1] + dy])
+    positions = torch.tensor(pts, dtype=torch.float64)
+    states = km.states_from_positions(positions, min_speed=0.5)
+    assert torch.allclose(states[:, 2:4], torch.tensor([1.0, 0.0], dtype=torch.float64).expand(12, 2))
+    replayed = km.rollout(states[0], km.inverse(states))
+    assert torch.allclose(replayed, states[1:], atol=1e-9)
+    # Only the sideways residue (4 x 3 cm) is lost.
+    assert torch.allclose(states[-1, :2], positions[-2] - torch.tensor([0.0, 0.12], dtype=torch.float64))
+
+
+def test_given_headings_and_turn_limit_keep_states_consistent():
+    # A rear point that swings sideways as the logged heading flips by 30 deg in one frame.
+    positions = torch.tensor([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.9, 0.5], [3.8, 1.0], [4.7, 1.5]],
+                             dtype=torch.float64)
+    theta = torch.tensor([0.0, 0.0, 0.0, 0.5, 0.5, 0.5], dtype=torch.float64)
+    headings = torch.stack([torch.cos(theta), torch.sin(theta)], -1)
+    states = km.states_from_positions(positions, headings=headings, max_turn=1.0)
+    turn = torch.diff(torch.atan2(states[:, 3], states[:, 2]))
+    assert float(turn.abs().max()) <= math.atan(0.1) + 1e-12
+    replayed = km.rollout(states[0], km.inverse(states))
+    assert torch.allclose(replayed, states[1:], atol=1e-9)

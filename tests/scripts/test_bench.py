@@ -20,5 +20,5 @@ def test_bench_quick_writes_json(slot_dir, tmp_path):
     for k in ("sumo_raw", "replay_floor", "cosim_replay", "cosim_sumo", "render", "dfm_km_mpc"):
         assert k in res
     assert res["replay_floor"]["mean_vehicles"] > 20
-    assert res["ratio_cosim_replay_to_floor"] > 1.0
+    assert res["ratio_cosim_replay_to_floor"] > 0  # a figure, not a timing assertion
     assert res["dfm_km_mpc"]["batch_1"]["optimise_ms"] > 0

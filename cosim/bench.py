@@ -5,8 +5,8 @@ are what these noisy machines can compare).
 * `replay_floor`: the least a replay step can cost: simulationStep plus one moveToXY (and
   setPreviousSpeed) per replayed vehicle, from precomputed per-frame arrays, nothing else;
 * `cosim_replay` / `cosim_sumo`: the full co-simulation step of an episode (providers, ego, step, our
-  collision and off-road tests, the ego raster, its PPUU costs, the observation) with a trivial
-  controller, over the same frames;
+  collision and off-road tests, the ego raster, its PPUU costs, the observation) with the IDM as the
+  (near-free) controller, over the same frames;
 * `render`: rasters/s in batches of 150 and ms for one (ppuu.raster.bench_rasteriser);
 * `dfm_km_mpc`: the planner per step, split into environment prediction and optimisation, for one ego
   and for 150 at once, on observations recorded from a real episode.
@@ -25,7 +25,7 @@ from cosim.results import EpisodeKey
 from cosim.sumo import SumoSession
 from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
 from cosim.traffic.sumo_driven import SumoProvider
-from ppuu.controllers import KeepLaneController
+from ppuu.controllers import IdmController
 from ppuu.observation import Neighbours, Observation
 
 
@@ -92,8 +92,10 @@ def bench_replay_floor(world, slot: str, f0: int, frames: int, exclude: int) -> 
 
 def bench_cosim(world, slot: str, vid: int, traffic: str, frames: int) -> dict:
     start = int(world.log(slot).track(vid).frames[0])
-    key = EpisodeKey(slot, vid, "keep-lane", traffic, 0, start)
-    r = Episode(world, key, KeepLaneController(), EpisodeConfig(max_steps=frames)).run()
+    # The IDM drives the whole way in a jam (a constant-speed car would crash within seconds) and costs
+    # ~0.03 ms, so the figure is the co-simulation's own.
+    key = EpisodeKey(slot, vid, "idm", traffic, 0, start)
+    r = Episode(world, key, IdmController(), EpisodeConfig(max_steps=frames)).run()
     return {"ms_per_step": r.ms_per_step, "steps_per_s": 1e3 / r.ms_per_step, "steps": r.steps,
             "outcome": r.outcome, "ms_controller": r.ms_controller}
 

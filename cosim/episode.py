@@ -285,10 +285,15 @@ class Episode:
         if any("ego" in pair for pair in session.collisions()):
             self._sumo_collisions += 1
         if len(others):
-            # Bounding circles first: the exact box test runs only on vehicles that could touch.
-            reach = 0.5 * (np.hypot(others.length, others.width) + np.hypot(ego.length, ego.width))
+            # A cheap window first (no vehicle is longer than 30 m), then bounding circles: the exact
+            # box test runs only on the few vehicles that could touch.
             d = others.centre - ego.centre
-            near = np.flatnonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] < reach * reach)
+            near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * ego.length + 15.0) & (np.abs(d[:, 1]) < 5.0))
+            if len(near):
+                reach = 0.5 * (np.hypot(others.length[near], others.width[near])
+                               + np.hypot(ego.length, ego.width))
+                dn = d[near]
+                near = near[dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1] < reach * reach]
             if len(near):
                 hit = collision.overlaps(ego.centre, ego.heading, ego.length, ego.width, others.centre[near],
                                          others.heading[near], others.length[near], others.width[near],

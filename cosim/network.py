@@ -463,6 +463,22 @@ class RoadMap:
             offset[s : s + _CHUNK][hit] = lat[hit]
         return lane, offset, lane > 0
 
+    def lane_frame(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lateral offset from the lane centre and the lane's direction at world-frame points.
+
+        points (n, 2) [m] -> (offset (n,) [m, + left], 0 off-road; direction (n, 2) unit, the direction
+        of travel of the lane piece the point is on, (1, 0) off-road).  One lookup for both.
+        """
+        pts = self._check_points(points)
+        offset = np.zeros(len(pts))
+        direction = np.tile([1.0, 0.0], (len(pts), 1))
+        for s in range(0, len(pts), _CHUNK):
+            piece, lat = self._pieces_at(pts[s : s + _CHUNK])
+            hit = piece >= 0
+            offset[s : s + _CHUNK][hit] = lat[hit]
+            direction[s : s + _CHUNK][hit] = self._u[piece[hit]]
+        return offset, direction
+
     def locate_lanes(self, points: np.ndarray) -> list[str]:
         """SUMO lane id covering each point ("" off-road).  points (n, 2) [m]."""
         pts = self._check_points(points)

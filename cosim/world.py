@@ -99,29 +99,7 @@ class World:
 
     def lane_frame(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lateral offset (n,) [m, + left] from the lane centre and the lane's unit direction (n, 2)."""
-        _, offset, on_road = self.roadmap.locate(points)
-        return np.where(on_road, offset, 0.0), self.lane_direction(points)
-
-    def lane_direction(self, points: np.ndarray) -> np.ndarray:
-        """Unit direction (n, 2) of the lane centre line nearest each point ((1, 0) off-road)."""
-        pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        out = np.tile([1.0, 0.0], (len(pts), 1))
-        for k, lane_id in enumerate(self.roadmap.locate_lanes(pts)):
-            if not lane_id:
-                continue
-            c = self.roadmap.lane(lane_id).centre
-            if len(c) < 2:
-                continue
-            if len(c) == 2:  # a straight lane: one direction
-                seg = c[1] - c[0]
-                out[k] = seg / max(np.linalg.norm(seg), 1e-9)
-                continue
-            seg = np.diff(c, axis=0)
-            # The segment whose midpoint is nearest the point: lanes here are straight or gently bent.
-            mid = c[:-1] + 0.5 * seg
-            j = int(np.argmin(np.linalg.norm(mid - pts[k], axis=1)))
-            out[k] = seg[j] / max(np.linalg.norm(seg[j]), 1e-9)
-        return out
+        return self.roadmap.lane_frame(points)
 
 
 @lru_cache(maxsize=4)

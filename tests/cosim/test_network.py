@@ -286,3 +286,12 @@ def test_default_is_cached_and_errors_are_clear(tmp_path):
         RoadMap.load(bad)
     with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
         RoadMap.default().locate(np.zeros((3, 3)))
+
+
+def test_lane_frame_gives_offset_and_lane_direction():
+    rm = RoadMap.default()
+    offset, direction = rm.lane_frame(np.array([[100.0, -12.95 + 0.4], [50.0, -27.4], [100.0, 5.0]]))
+    assert offset[0] == pytest.approx(0.4) and np.allclose(direction[0], [1.0, 0.0])
+    # On the ramp the lane climbs towards the mainline (+y) at its slope (about 0.034).
+    assert 0.02 < direction[1, 1] < 0.05 and abs(np.linalg.norm(direction[1]) - 1) < 1e-9
+    assert offset[2] == 0.0 and np.allclose(direction[2], [1.0, 0.0])  # off-road

@@ -24,9 +24,12 @@ away from it.
 *Action normalisation.*  The optimisation runs on z-scored actions z = (a - mean) / std, as the
 reference implementation does, so that one learning rate and one clip serve an acceleration of
 ~1 m/s^2 and a turning strength of ~0.05 rad/s alike; the jerk term is measured in z too.  The
-defaults (mean 0, std 1.0 m/s^2 and 0.05 rad/s) are placeholders until dataset statistics replace
-them.  The returned plan is clamped to +-3 std (PPUU's policies and bprop planner clamp the same way),
-which bounds it to +-3 m/s^2 and +-0.15 rad/s with the defaults; the inner optimisation is unbounded.
+defaults (mean 0, std 1.0 m/s^2 and 0.05 rad/s) are chosen, not fitted: the recorded SUMO slots give
+0.46 m/s^2 and 0.012 rad/s (SUMO drives far more smoothly than NGSIM's drivers), and with those the
++-3 std clamp would forbid the swerve the stress test needs.  Statistics of a real dataset belong
+here once a model is trained on one.  The returned plan is clamped to +-3 std (PPUU's policies and
+bprop planner clamp the same way), which bounds it to +-3 m/s^2 and +-0.15 rad/s with the
+defaults; the inner optimisation is unbounded.
 Gradient descent is the paper's plain step (the reference fork defaults to Adam); the clip is the
 reference's inf-norm clip at 1.
 
@@ -96,9 +99,9 @@ class DfmKmMpcConfig:
     warm_start: bool = False
     """Start from the previous plan shifted by one step (zero action appended) instead of zeros."""
     action_mean: tuple[float, float] = (0.0, 0.0)
-    """Mean of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (placeholder for dataset statistics)."""
+    """Mean of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (see the module docstring)."""
     action_std: tuple[float, float] = (1.0, 0.05)
-    """Std of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (placeholder for dataset statistics)."""
+    """Std of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (chosen, not fitted: module docstring)."""
     action_clip: float = 3.0
     """The returned plan is clamped to mean +- action_clip * std."""
     dt: float = kinematics.DT

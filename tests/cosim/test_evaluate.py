@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict
 
+import pytest
+
 from cosim.evaluate import Task, run_batch
 from cosim.results import EpisodeKey, read_results
 
@@ -52,3 +54,13 @@ def test_failed_episode_is_recorded(world, slot_dir, tmp_path):
     bad = Task(EpisodeKey(SLOT, 10**6, "idm", "replay", 0, 1), data_dir=str(slot_dir))
     res = run_batch([bad], out=tmp_path / "r.jsonl", progress=False)
     assert res[0].outcome == "error" and "not in the log" in res[0].error
+
+
+@pytest.mark.slow
+def test_ray_backend_equals_sequential(world, slot_dir):
+    """Same keys, same records on a local Ray instance (pip install '.[ray]'; run with -m slow)."""
+    pytest.importorskip("ray")
+    tasks = _tasks(world, slot_dir)
+    seq = run_batch(tasks, backend="sequential", progress=False)
+    ray_res = run_batch(tasks, backend="ray", workers=2, progress=False)
+    assert [_strip(r) for r in seq] == [_strip(r) for r in ray_res]

@@ -23,7 +23,7 @@ import torch
 from cosim.episode import Episode, EpisodeConfig
 from cosim.results import EpisodeKey
 from cosim.sumo import SumoSession
-from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
+from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.sumo_driven import SumoProvider
 from ppuu.controllers import IdmController
 from ppuu.observation import Neighbours, Observation
@@ -61,7 +61,7 @@ def bench_replay_floor(world, slot: str, f0: int, frames: int, exclude: int) -> 
     for f in range(f0 - 20, f0 + frames):
         rows = log.at(f, ids)
         plan.append((f, [str(v) for v in rows.vehicle_id], rows.front.tolist(),
-                     [angle_of(h) for h in rows.heading], rows.speed.tolist()))
+                     rows.angle.tolist(), rows.speed.tolist()))
     times, counts = [], []
     with SumoSession(world.net_file) as session:
         install_routes_and_types(session)

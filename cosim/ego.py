@@ -8,13 +8,11 @@ SUMO-driven traffic sees it at its true position and speed and reacts to it.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
 from cosim.ngsim import FRAME_DT, MIN_DISPLACEMENT
-from cosim.sumo import SumoSession
+from cosim.sumo import SumoSession, sumo_angle
 from ppuu import kinematics
 
 EGO_ID = "ego"
@@ -82,6 +80,6 @@ class EgoVehicle:
             veh.setLaneChangeMode(EGO_ID, 0)
             self._added = True
         x, y = self.front
-        angle = (90.0 - math.degrees(math.atan2(self.state[3], self.state[2]))) % 360.0
-        veh.moveToXY(EGO_ID, "", -1, float(x), float(y), angle=angle, keepRoute=self.keep_route)
+        veh.moveToXY(EGO_ID, "", -1, float(x), float(y), angle=sumo_angle(self.state[2:4]),
+                     keepRoute=self.keep_route)
         veh.setPreviousSpeed(EGO_ID, max(float(self.state[4]), 0.0))

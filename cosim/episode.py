@@ -21,7 +21,6 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -335,6 +334,3 @@ class Episode:
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
         )
 
-
-def default_net_file() -> Path:
-    return Path(__file__).resolve().parents[1] / "sumo_nets" / "i80" / "i80.net.xml"

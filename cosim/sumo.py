@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import math
 import os
 import shutil
 import subprocess
@@ -292,9 +291,7 @@ class SumoSession:
             length[i] = veh.getLength(vid)
             width[i] = veh.getWidth(vid)
             lanes.append(veh.getLaneID(vid))
-        theta = np.deg2rad(90.0 - angle)  # SUMO: degrees clockwise from north
-        heading = np.stack([np.cos(theta), np.sin(theta)], axis=1)
-        return VehicleStates(ids, front, heading, speed, accel, length, width, tuple(lanes))
+        return VehicleStates(ids, front, heading_from_angle(angle), speed, accel, length, width, tuple(lanes))
 
     def collisions(self) -> list[tuple[str, str]]:
         """SUMO's (collider, victim) pairs of the last step (a cross-check of our own test)."""
@@ -302,13 +299,14 @@ class SumoSession:
 
 
 def sumo_angle(heading: np.ndarray) -> np.ndarray | float:
-    """SUMO angle [deg clockwise from north] of unit heading(s) (..., 2)."""
+    """SUMO angle [deg clockwise from north] of unit heading(s) (..., 2): 90 - atan2(u_y, u_x)."""
     h = np.asarray(heading, dtype=float)
     out = (90.0 - np.degrees(np.arctan2(h[..., 1], h[..., 0]))) % 360.0
     return float(out) if out.ndim == 0 else out
 
 
-def heading_from_angle(angle_deg: float) -> tuple[float, float]:
-    theta = math.radians(90.0 - angle_deg)
-    return math.cos(theta), math.sin(theta)
+def heading_from_angle(angle_deg: np.ndarray) -> np.ndarray:
+    """Unit heading(s) (..., 2) of SUMO angle(s) [deg clockwise from north]."""
+    theta = np.deg2rad(90.0 - np.asarray(angle_deg, dtype=float))
+    return np.stack([np.cos(theta), np.sin(theta)], axis=-1)
 

@@ -179,12 +179,3 @@ def _fill_headings(heading: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:
         src = idx[last.clamp_min(0)]
         flat_h[b] = flat_h[b, src]
     return flat_h.reshape(heading.shape)
-
-
-def heading_to_sumo_angle(ux: torch.Tensor | float, uy: torch.Tensor | float):
-    """SUMO angle [deg, clockwise from north] of a heading vector (DESIGN.md §4)."""
-    import math
-
-    if isinstance(ux, torch.Tensor):
-        return (90.0 - torch.rad2deg(torch.atan2(uy, ux))) % 360.0
-    return (90.0 - math.degrees(math.atan2(uy, ux))) % 360.0

@@ -13,7 +13,6 @@ road.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -64,11 +63,6 @@ def install_routes_and_types(session: SumoSession) -> None:
 def route_for(x: float, lane: int) -> str:
     """Route of a vehicle first seen at x [m] in NGSIM lane `lane`."""
     return "ramp" if lane == 7 and x < RAMP_GORE_X else "main"
-
-
-def angle_of(heading: np.ndarray) -> float:
-    """SUMO angle [deg] of one unit heading."""
-    return (90.0 - math.degrees(math.atan2(heading[1], heading[0]))) % 360.0
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cosim.sumo import sumo_angle
+
 
 @dataclass(frozen=True)
 class FrameSlice:
@@ -58,7 +60,7 @@ class LogIndex:
         self.frames = frames[order]
         heading = heading[order]
         # SUMO's angle per row, computed once here rather than per vehicle and step in the providers.
-        angle = (90.0 - np.degrees(np.arctan2(heading[:, 1], heading[:, 0]))) % 360.0
+        angle = sumo_angle(heading)
         self._cols = dict(
             vehicle_id=vid[order], front=front[order], heading=heading, speed=speed[order],
             length=length[order], width=width[order], first=first[order], angle=angle,

@@ -12,7 +12,7 @@ import numpy as np
 
 from cosim.record import LateralSpeedLimiter, VehicleMix
 from cosim.sumo import SumoSession, VehicleStates
-from cosim.traffic.base import VCLASS_TYPES, angle_of, install_routes_and_types, route_for
+from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.log import LogIndex
 from cosim.traffic.replay import sumo_id
 
@@ -65,7 +65,7 @@ class SumoProvider:
             veh.setWidth(sid, float(rows.width[i]))
             veh.setSpeedMode(sid, 0)
             veh.setLaneChangeMode(sid, 0)
-            veh.moveToXY(sid, "", -1, float(x), float(y), angle=angle_of(rows.heading[i]), keepRoute=1)
+            veh.moveToXY(sid, "", -1, float(x), float(y), angle=float(rows.angle[i]), keepRoute=1)
             self._pending_release.append((sid, float(rows.speed[i])))
 
     @property

@@ -66,3 +66,12 @@ def test_clear_errors_for_missing_or_broken_nets(tmp_path):
         SumoSession(bad).start()
     with pytest.raises(SumoError, match="not running"):
         SumoSession(DEFAULT_NET).step()
+
+
+def test_sumo_angle_convention():
+    from cosim.sumo import heading_from_angle, sumo_angle
+
+    assert sumo_angle(np.array([1.0, 0.0])) == 90.0 and sumo_angle(np.array([0.0, 1.0])) == 0.0
+    assert abs(sumo_angle(np.array([0.0, -1.0])) - 180.0) < 1e-9
+    h = np.array([[0.8, 0.6], [-0.6, 0.8]])
+    assert np.allclose(heading_from_angle(sumo_angle(h)), h)

@@ -68,12 +68,6 @@ def test_rollout_is_differentiable():
     assert torch.autograd.gradcheck(lambda a: km.rollout(s0, a), (actions,))
 
 
-def test_sumo_angle():
-    assert km.heading_to_sumo_angle(1.0, 0.0) == 90.0
-    assert km.heading_to_sumo_angle(0.0, 1.0) == 0.0
-    assert abs(km.heading_to_sumo_angle(0.0, -1.0) - 180.0) < 1e-9
-
-
 def test_sideways_creep_keeps_the_heading_and_stays_consistent():
     # Forward at 10 m/s, then a creep: 1 cm forward and 3 cm sideways per frame, then forward again.
     pts = [[0.0, 0.0]]

@@ -7,7 +7,7 @@ are what these noisy machines can compare).
 * `cosim_replay` / `cosim_sumo`: the full co-simulation step of an episode (providers, ego, step, our
   collision and off-road tests, the ego raster, its PPUU costs, the observation) with the IDM as the
   (near-free) controller, over the same frames;
-* `render`: rasters/s in batches of 150 and ms for one (ppuu.raster.bench_rasteriser);
+* `render`: rasters/s in batches of 150 and ms for one (ppuu.raster_bench.bench_rasteriser);
 * `dfm_km_mpc`: the planner per step, split into environment prediction and optimisation, for one ego
   and for 150 at once, on observations recorded from a real episode.
 """
@@ -163,7 +163,7 @@ def run_all(world, slot: str, quick: bool = False) -> dict:
     frames = 60 if quick else 400
     vid = _busy_vehicle(world, slot)
     f0 = int(world.log(slot).track(vid).frames[0]) + 20
-    from ppuu.raster import bench_rasteriser
+    from ppuu.raster_bench import bench_rasteriser
 
     # Floor and full step alternate over a few rounds, and the ratio is the median of the per-round
     # ratios: load from other processes drifts over seconds, and this keeps both sides under the same.

@@ -2,7 +2,8 @@
 
 Pure torch (no SUMO), batched over any number of egos at once, so that the co-simulation, the dataset
 and the planners' environment predictors (which render predicted futures, n = egos x T) share one
-renderer.  Outputs carry no gradient (rendering runs under `torch.no_grad`).
+renderer.  Outputs carry no gradient (rendering runs under `torch.no_grad`).  The road map itself
+(`StaticMap`, `LaneMarking`, `MapConfig`) is built by ppuu.static_map and re-exported here.
 
 Geometry (ppuu/raster_spec.py, DESIGN.md §4).  The world frame has x along the road, y to the left.
 An ego is given by its geometric centre c (x, y) [m] and unit heading u (u_x, u_y); its left normal is
@@ -18,23 +19,9 @@ Anti-aliasing.  A pixel's value is the fraction of its area the feature covers (
 p), so that lines a quarter of a pixel wide stay visible and nothing flickers when the ego moves by a
 fraction of a pixel: the summed intensity of a feature is invariant to sub-pixel shifts.
 
-* Static map (`StaticMap`): lane markings and the drivable area are rasterised once onto a fine world
-  grid (cell p/4 = 0.154 m) with exact area coverage per cell (markings: lateral strip overlap times
-  the painted fraction along the line; the drivable area: scan-line fill with exact horizontal
-  coverage on 4 sub-scan-lines per cell), then filtered with a box of width p in x and y.  The
-  filtered map holds at every point the coverage of a p x p pixel centred there (axis-aligned in the
-  world, which for highway headings of a few degrees is the ego's pixel), and `render_static` samples
-  it bilinearly at the pixel centres (`grid_sample`, `align_corners=False`, fine cell k centred at
-  origin + (k + 0.5) cell, so sampling reproduces the cell values at cell centres).
-* Lane markings are painted `MapConfig.line_width` = 0.15 m wide; coverage is multiplied by
-  `line_gain` = p / line_width (4.11, close to PPUU's x4) and clamped to 1, so the lane channel reads
-  "how much of one line crosses this pixel": a line centred on a pixel column reads 1.0, a line on a
-  column boundary 0.5 + 0.5, and a line's intensity summed across it is 1 per row at any sub-pixel
-  offset.  (A larger gain would make the straddling case brighter, but then the centred case
-  saturates and the sum starts to depend on the offset, which is the flicker this design removes.)
-  Dashed lines: 3 m painted, 9 m gap (US standard), painted where s mod 12 m < 3 m, s being the arc
-  length along the polyline counted from the world x of its first vertex (for lines along +x: where
-  x mod 12 < 3).
+* Static channels (`render_static`): the pre-filtered map of ppuu.static_map, which holds at every
+  point the coverage of a p x p pixel centred there, sampled bilinearly at the pixel centres
+  (`grid_sample`, `align_corners=False`, border padding).
 * Vehicles (`render_vehicles`): oriented rectangles with a separable box-filter coverage in the
   vehicle's own frame (dx along its heading, dy across, in metres; phi its angle to the ego):
 
@@ -60,392 +47,44 @@ renders one ego's uint8 raster in NumPy (the co-simulation's per-step path): the
 other float rounding (float64 coordinates), equal to `render` to within one count (on well under 1%
 of the pixels, where 255 v + 0.5 lies within rounding of an integer; the ego channel exactly).
 
-Speed (`bench_rasteriser`, one thread, a 6-lane jam with ~38 vehicles near each ego, full uint8
-observations including neighbour selection): about 6 ms per batch of 150 (~24,000 rasters/s) and
-0.6-0.8 ms for a single raster through `render` (per-op overhead), 0.2 ms through `render_single`
-(0.15 ms on the I-80 map with NGSIM traffic), on the 2-core development machine.
+Speed: ppuu.raster_bench (`bench_rasteriser`, with the `jam_scene` it renders).
 """
 
 from __future__ import annotations
 
 import functools
 import math
-import time
-from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ppuu.raster_spec import CH_EGO, CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC, RasterSpec
+from ppuu.static_map import LaneMarking, MapConfig, StaticMap
+
+__all__ = [
+    "BOX_FIELDS",
+    "LaneMarking",
+    "MapConfig",
+    "Rasteriser",
+    "StaticMap",
+    "gather_neighbours",
+    "render_ego",
+    "render_static",
+    "render_vehicles",
+    "select_neighbours",
+    "to_uint8",
+]
 
 BOX_FIELDS = ("x", "y", "ux", "uy", "length", "width")
 """Columns of a vehicle box tensor (..., 6): geometric centre x, y [m], unit heading u_x, u_y (world
 frame), length and width [m]."""
-
-LINE_KINDS = ("solid", "dashed")
 
 _HEADING_TOL = 1e-3
 """How far |u| may be from 1 before a heading is rejected (float32 round trips stay far below)."""
 
 _RAMP_45 = math.sqrt(2.0)
 """Width [pixels] of the vehicles' anti-aliasing ramp for a box at 45 degrees to the ego."""
-
-_MAX_FINE_CELLS = 64_000_000
-"""Refuse fine map grids above this many cells (about 0.5 GB at float32 for two channels)."""
-
-
-@dataclass(frozen=True)
-class LaneMarking:
-    """One painted lane marking in the world frame."""
-
-    points: np.ndarray
-    """Polyline vertices (N, 2) [m], N >= 2, world frame."""
-    kind: str = "solid"
-    """"solid" or "dashed" (3 m painted, 9 m gap)."""
-
-
-@dataclass(frozen=True)
-class MapConfig:
-    """How a `StaticMap` is rasterised."""
-
-    fine_factor: int = 4
-    """Fine world-grid cells per raster pixel edge (cell = pixel / fine_factor; 4 -> 0.154 m)."""
-    line_width: float = 0.15
-    """Painted width of a lane marking [m]."""
-    line_gain: float | None = None
-    """Multiplier on the lane markings' area coverage before clamping to 1; None = pixel / line_width,
-    so that one line crossing a pixel fully reads 1."""
-    dash_length: float = 3.0
-    """Painted length of a dash [m]."""
-    dash_gap: float = 9.0
-    """Gap between dashes [m]."""
-    sub_scanlines: int = 4
-    """Scan lines per fine cell row for the drivable-area fill (vertical anti-aliasing)."""
-    chunk_length: float = 8.0
-    """Marking segments are painted in pieces of at most this length [m] (keeps bounding boxes tight)."""
-
-
-class StaticMap:
-    """The road, pre-filtered on a fine world grid: lane markings and off-road.
-
-    `channels` (2, H, W) float32 holds, at fine cell (r, k) centred on the world point
-    (x0 + (k + 0.5) cell, y0 + (r + 0.5) cell), (x0, y0) = `origin`: channel 0 the lane-marking
-    intensity, channel 1 the off-road coverage of a raster pixel centred there.  The outermost ring of
-    cells lies just outside `bounds` and holds "no marking, off-road"; sampling clamps to it
-    (`padding_mode="border"`), so everything beyond the bounds reads off-road: the bounds must cover
-    all that any ego can see (its position +- 37 m).  Build it with `StaticMap.build`.
-    """
-
-    def __init__(
-        self,
-        channels: torch.Tensor,
-        origin: tuple[float, float],
-        cell: float,
-        spec: RasterSpec = DEFAULT_SPEC,
-        config: MapConfig | None = None,
-    ):
-        if channels.ndim != 3 or channels.shape[0] != 2 or min(channels.shape[1:]) < 3:
-            raise ValueError(f"StaticMap channels must be (2, H >= 3, W >= 3), got {channels.shape}")
-        self.channels = channels
-        self.origin = (float(origin[0]), float(origin[1]))
-        self.cell = float(cell)
-        self.spec = spec
-        self.config = config or MapConfig()
-        # The ego-frame pixel grid never changes, only the pose, and the sampling grid is affine in the
-        # pixel offsets: grid[e, p, d] = sum_k [f_p, l_p, 1]_k A[e, k, d].  Written as one matrix
-        # product (n, 6) @ (6, rows * cols * 2), it comes out in grid_sample's layout directly.
-        forward, left = spec.pixel_offsets(dtype=channels.dtype, device=channels.device)
-        ones = torch.ones(spec.rows * spec.cols, dtype=channels.dtype, device=channels.device)
-        terms = torch.stack(
-            [forward.repeat_interleave(spec.cols), left.repeat(spec.rows), ones]
-        )  # (3, rows * cols)
-        basis = torch.zeros((3, 2, spec.rows * spec.cols, 2), dtype=channels.dtype)
-        basis = basis.to(channels.device)
-        basis[:, 0, :, 0] = terms
-        basis[:, 1, :, 1] = terms
-        self._grid_basis = basis.view(6, -1)
-        self._byte_ready: torch.Tensor | None = None
-
-    @property
-    def bounds(self) -> tuple[float, float, float, float]:
-        """(x_min, x_max, y_min, y_max) [m] covered by the fine grid inside its outer ring."""
-        h, w = self.channels.shape[1:]
-        x0, y0 = self.origin
-        c = self.cell
-        return (x0 + c, x0 + (w - 1) * c, y0 + c, y0 + (h - 1) * c)
-
-    @property
-    def device(self) -> torch.device:
-        return self.channels.device
-
-    def to(self, device: torch.device | str) -> StaticMap:
-        """A copy of the map on another device."""
-        return StaticMap(self.channels.to(device), self.origin, self.cell, self.spec, self.config)
-
-    def byte_ready(self) -> torch.Tensor:
-        """255 * channels + 0.5 (cached): bilinear sampling commutes with this affine map, so samples
-        of it only need truncating to become the uint8 raster (round half up)."""
-        if self._byte_ready is None:
-            self._byte_ready = self.channels * 255.0 + 0.5
-        return self._byte_ready
-
-    @classmethod
-    def build(
-        cls,
-        markings: Sequence[LaneMarking | tuple[np.ndarray, str]],
-        drivable: Sequence[np.ndarray],
-        bounds: tuple[float, float, float, float],
-        spec: RasterSpec = DEFAULT_SPEC,
-        config: MapConfig | None = None,
-    ) -> StaticMap:
-        """Rasterise and pre-filter world-frame road geometry.
-
-        markings: lane markings, `LaneMarking` or (points (N, 2) [m], kind) pairs.
-        drivable: drivable-area polygons, each (N, 2) [m] (either orientation, closed or not); the
-            drivable area is their union, off-road is everything else.
-        bounds: (x_min, x_max, y_min, y_max) [m] of the world area to cover.
-        """
-        config = config or MapConfig()
-        _check_config(config)
-        x_min, x_max, y_min, y_max = _check_bounds(bounds)
-        cell = spec.pixel / config.fine_factor
-        # One ring cell on each side, outside the bounds.
-        w = int(math.ceil((x_max - x_min) / cell - 1e-9)) + 2
-        h = int(math.ceil((y_max - y_min) / cell - 1e-9)) + 2
-        if w * h > _MAX_FINE_CELLS:
-            raise ValueError(
-                f"bounds {bounds} need a {h} x {w} fine grid (> {_MAX_FINE_CELLS} cells); "
-                "cover a smaller area or lower MapConfig.fine_factor"
-            )
-        lines = [_check_marking(m, k) for k, m in enumerate(markings)]
-        polys = [_check_polygon(p, k) for k, p in enumerate(drivable)]
-        x0, y0 = x_min - cell, y_min - cell
-
-        lanes = np.zeros((h, w), dtype=np.float64)
-        for points, kind in lines:
-            _paint_polyline(lanes, points, kind == "dashed", x0, y0, cell, config)
-        np.clip(lanes, 0.0, 1.0, out=lanes)
-        road = _fill_polygons(polys, x0, y0, cell, h, w, config.sub_scanlines)
-
-        fine = torch.from_numpy(np.stack([lanes, road]))[None]  # (1, 2, H, W) float64
-        taps = torch.from_numpy(_box_taps(config.fine_factor))
-        k = taps.numel()
-        fine = F.conv2d(fine, taps.view(1, 1, 1, k).expand(2, 1, 1, k), padding=(0, k // 2), groups=2)
-        fine = F.conv2d(fine, taps.view(1, 1, k, 1).expand(2, 1, k, 1), padding=(k // 2, 0), groups=2)
-        gain = config.line_gain if config.line_gain is not None else spec.pixel / config.line_width
-        fine = fine[0]
-        fine[0].mul_(gain)
-        fine.clamp_(0.0, 1.0)
-        fine[1] = 1.0 - fine[1]  # drivable -> off-road
-        for ring in (fine[:, 0], fine[:, -1], fine[:, :, 0], fine[:, :, -1]):
-            ring[0] = 0.0
-            ring[1] = 1.0
-        return cls(fine.to(torch.float32).contiguous(), (x0, y0), cell, spec, config)
-
-
-# ----------------------------------------------------------------------------------------------
-# Building the static map (NumPy, float64, once)
-# ----------------------------------------------------------------------------------------------
-
-
-def _check_config(config: MapConfig) -> None:
-    if not isinstance(config.fine_factor, int) or config.fine_factor < 1:
-        raise ValueError(f"MapConfig.fine_factor must be an integer >= 1, got {config.fine_factor}")
-    if not config.line_width > 0:
-        raise ValueError(f"MapConfig.line_width must be > 0 m, got {config.line_width}")
-    if config.line_gain is not None and not config.line_gain > 0:
-        raise ValueError(f"MapConfig.line_gain must be > 0 or None, got {config.line_gain}")
-    if not (config.dash_length > 0 and config.dash_gap >= 0):
-        raise ValueError(
-            f"MapConfig.dash_length must be > 0 and dash_gap >= 0 m, got "
-            f"{config.dash_length}, {config.dash_gap}"
-        )
-    if config.sub_scanlines < 1:
-        raise ValueError(f"MapConfig.sub_scanlines must be >= 1, got {config.sub_scanlines}")
-    if not config.chunk_length > 0:
-        raise ValueError(f"MapConfig.chunk_length must be > 0 m, got {config.chunk_length}")
-
-
-def _check_bounds(bounds) -> tuple[float, float, float, float]:
-    try:
-        x_min, x_max, y_min, y_max = (float(b) for b in bounds)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"bounds must be (x_min, x_max, y_min, y_max) in m, got {bounds!r}") from err
-    if not all(math.isfinite(b) for b in (x_min, x_max, y_min, y_max)):
-        raise ValueError(f"bounds must be finite, got {bounds!r}")
-    if not (x_max > x_min and y_max > y_min):
-        raise ValueError(f"bounds need x_max > x_min and y_max > y_min, got {bounds!r}")
-    return x_min, x_max, y_min, y_max
-
-
-def _check_marking(marking, index: int) -> tuple[np.ndarray, str]:
-    if isinstance(marking, LaneMarking):
-        points, kind = marking.points, marking.kind
-    else:
-        try:
-            points, kind = marking
-        except (TypeError, ValueError) as err:
-            raise ValueError(
-                f"markings[{index}]: expected a LaneMarking or (points, kind), got {type(marking)}"
-            ) from err
-    if kind not in LINE_KINDS:
-        raise ValueError(f"markings[{index}]: kind must be one of {LINE_KINDS}, got {kind!r}")
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
-        raise ValueError(f"markings[{index}]: points must be (N >= 2, 2) in m, got {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise ValueError(f"markings[{index}]: points contain NaN or inf")
-    # Paint in the direction of increasing x so the dash phase counts from x = 0 along the road.
-    if pts[-1, 0] < pts[0, 0]:
-        pts = pts[::-1].copy()
-    return pts, kind
-
-
-def _check_polygon(polygon, index: int) -> np.ndarray:
-    pts = np.asarray(polygon, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ValueError(f"drivable[{index}]: polygon must be (N, 2) in m, got {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise ValueError(f"drivable[{index}]: polygon contains NaN or inf")
-    if pts.shape[0] > 1 and np.array_equal(pts[0], pts[-1]):
-        pts = pts[:-1]
-    if pts.shape[0] < 3:
-        raise ValueError(f"drivable[{index}]: polygon needs >= 3 distinct vertices, got {pts.shape[0]}")
-    x, y = pts[:, 0], pts[:, 1]
-    area2 = float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-    if area2 == 0.0:
-        raise ValueError(f"drivable[{index}]: polygon has zero area")
-    # Counter-clockwise for all, so that the union is where the winding number is positive.
-    return pts if area2 > 0 else pts[::-1].copy()
-
-
-def _box_taps(factor: int) -> np.ndarray:
-    """Weights of a box of width `factor` cells centred on a cell centre, on piecewise-constant cells.
-
-    Even factors give half weights at both ends (4 -> [.5, 1, 1, 1, .5] / 4); the weights sum to 1.
-    """
-    half = factor / 2.0
-    m = np.arange(-factor, factor + 1, dtype=np.float64)
-    w = np.clip(np.minimum(m + 0.5, half) - np.maximum(m - 0.5, -half), 0.0, None) / factor
-    return w[w > 0]
-
-
-def _dash_cumulative(s: np.ndarray, dash: float, gap: float) -> np.ndarray:
-    """Painted length of a dashed line between arc length 0 and s (painted where s mod period < dash)."""
-    period = dash + gap
-    return np.floor(s / period) * dash + np.minimum(np.mod(s, period), dash)
-
-
-def _paint_polyline(
-    acc: np.ndarray,
-    points: np.ndarray,
-    dashed: bool,
-    x_min: float,
-    y_min: float,
-    cell: float,
-    config: MapConfig,
-) -> None:
-    """Add a marking's exact per-cell area fraction to `acc` (H, W).
-
-    Coverage of a cell = (lateral overlap of the cell's extent with the painted strip) x (painted length
-    along the line within the cell's extent), both in units of the cell edge: exact for axis-aligned
-    lines.  Consecutive pieces split the line into disjoint intervals, so their sum has no seams.
-    """
-    h, w = acc.shape
-    half_w = config.line_width / 2.0
-    s_start = points[0, 0]
-    seg = np.diff(points, axis=0)
-    lengths = np.hypot(seg[:, 0], seg[:, 1])
-    s_vertex = s_start + np.concatenate([[0.0], np.cumsum(lengths)])
-    margin = half_w + cell
-    for a, d, length, s_a in zip(points[:-1], seg, lengths, s_vertex[:-1], strict=True):
-        if length <= 0.0:
-            continue
-        t = d / length
-        nrm = np.array([-t[1], t[0]])
-        pieces = max(1, int(math.ceil(length / config.chunk_length)))
-        edges = np.linspace(0.0, length, pieces + 1)
-        for t0, t1 in zip(edges[:-1], edges[1:], strict=True):
-            p0, p1 = a + t * t0, a + t * t1
-            k0 = max(int(math.floor((min(p0[0], p1[0]) - margin - x_min) / cell)), 0)
-            k1 = min(int(math.ceil((max(p0[0], p1[0]) + margin - x_min) / cell)), w)
-            r0 = max(int(math.floor((min(p0[1], p1[1]) - margin - y_min) / cell)), 0)
-            r1 = min(int(math.ceil((max(p0[1], p1[1]) + margin - y_min) / cell)), h)
-            if k1 <= k0 or r1 <= r0:
-                continue
-            xc = x_min + (np.arange(k0, k1) + 0.5) * cell - a[0]
-            yc = y_min + (np.arange(r0, r1) + 0.5) * cell - a[1]
-            along = yc[:, None] * t[1] + xc[None, :] * t[0]
-            across = yc[:, None] * nrm[1] + xc[None, :] * nrm[0]
-            lat = np.minimum(across + cell / 2, half_w) - np.maximum(across - cell / 2, -half_w)
-            lo = np.maximum(along - cell / 2, t0)
-            hi = np.minimum(along + cell / 2, t1)
-            if dashed:
-                hi = np.maximum(hi, lo)
-                lon = _dash_cumulative(s_a + hi, config.dash_length, config.dash_gap)
-                lon -= _dash_cumulative(s_a + lo, config.dash_length, config.dash_gap)
-            else:
-                lon = hi - lo
-            acc[r0:r1, k0:k1] += np.clip(lat, 0.0, None) * np.clip(lon, 0.0, None) / (cell * cell)
-
-
-def _fill_polygons(
-    polys: list[np.ndarray], x_min: float, y_min: float, cell: float, h: int, w: int, sub: int
-) -> np.ndarray:
-    """Area coverage (H, W) of the union of counter-clockwise polygons on the fine grid.
-
-    `sub` horizontal scan lines per cell row; on each, the inside intervals (winding number > 0, so
-    shared edges of adjacent polygons leave no seam) cover cells with their exact horizontal overlap.
-    """
-    n_lines = h * sub
-    lines, xs, dirs = [], [], []
-    for pts in polys:
-        q = np.roll(pts, -1, axis=0)
-        ya, yb = pts[:, 1], q[:, 1]
-        # Scan line k lies at y_min + (k + 0.5) cell / sub; an edge crosses those with y in
-        # [min(ya, yb), max(ya, yb)) (half-open, so a vertex is counted once).
-        lo = np.clip(np.ceil((np.minimum(ya, yb) - y_min) / cell * sub - 0.5), 0, n_lines)
-        hi = np.clip(np.ceil((np.maximum(ya, yb) - y_min) / cell * sub - 0.5), 0, n_lines)
-        counts = (hi - lo).astype(np.int64)
-        if counts.sum() == 0:
-            continue
-        edge = np.repeat(np.arange(len(pts)), counts)
-        first = np.repeat(np.cumsum(counts) - counts, counts)
-        k = lo[edge].astype(np.int64) + np.arange(counts.sum()) - first
-        y = y_min + (k + 0.5) * cell / sub
-        xa, xb = pts[edge, 0], q[edge, 0]
-        y0, y1 = ya[edge], yb[edge]
-        xs.append(xa + (y - y0) * (xb - xa) / (y1 - y0))
-        # Sweeping +x on a counter-clockwise polygon, a downward edge enters it.
-        dirs.append(np.where(y1 < y0, 1, -1))
-        lines.append(k)
-    cov = np.zeros((h, w), dtype=np.float64)
-    if not lines:
-        return cov
-    line = np.concatenate(lines)
-    x = np.concatenate(xs)
-    direction = np.concatenate(dirs)
-    order = np.lexsort((x, line))
-    line, x, direction = line[order], x[order], direction[order]
-    # Every scan line's directions sum to zero, so one running sum restarts at each line by itself.
-    inside = np.cumsum(direction)[:-1] > 0
-    a, b, row = x[:-1][inside], x[1:][inside], line[:-1][inside] // sub
-    # Coverage of cell k by [a, b] is R_k(b) - R_k(a) with R_k(u) = clamp(u - k, 0, 1) (u in cells):
-    # a step of height 1 below floor(u) (suffix sums) plus the fraction at floor(u).
-    u = np.clip((np.concatenate([a, b]) - x_min) / cell, 0.0, w)
-    weight = np.concatenate([-np.ones_like(a), np.ones_like(b)])
-    rows = np.concatenate([row, row])
-    i = np.minimum(np.floor(u).astype(np.int64), w)
-    frac = u - i
-    step = np.zeros((h, w + 1))
-    part = np.zeros((h, w + 1))
-    np.add.at(step, (rows, i), weight)
-    np.add.at(part, (rows, i), weight * frac)
-    below = np.cumsum(step[:, ::-1], axis=1)[:, ::-1]  # below[:, k] = sum of steps at i >= k
-    cov = (below[:, 1:] + part[:, :w]) / sub
-    return np.clip(cov, 0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -993,6 +632,11 @@ class Rasteriser:
         return self._single.render(centre, heading, length, width, vehicles, exclude)
 
 
+# ----------------------------------------------------------------------------------------------
+# Rendering one ego (NumPy, the co-simulation's per-step path)
+# ----------------------------------------------------------------------------------------------
+
+
 class _SingleEgo:
     """`Rasteriser.render_single`: the same raster as `Rasteriser.render`, in NumPy for one ego.
 
@@ -1300,110 +944,3 @@ def _check_local_boxes(local: np.ndarray, boxes: np.ndarray) -> None:
     _check_boxes(torch.from_numpy(boxes), "vehicles")  # raises, naming the row
     raise ValueError("vehicles failed validation")  # unreachable unless the two checks disagree
 
-
-# ----------------------------------------------------------------------------------------------
-# Benchmark
-# ----------------------------------------------------------------------------------------------
-
-
-def jam_scene(
-    lanes: int = 6,
-    spacing: float = 8.0,
-    x_range: tuple[float, float] = (0.0, 480.0),
-    lane_width: float = 3.7,
-    seed: int = 0,
-) -> tuple[StaticMap, torch.Tensor]:
-    """A dense jam on a straight highway, for benchmarks and tests.
-
-    Lanes k = 0..lanes-1 span y in [-(k+1) w, -k w] (y = 0 the left edge, DESIGN.md §4), solid edges,
-    dashed lines between lanes; one vehicle every `spacing` m in each lane (random sub-metre jitter,
-    small heading noise, one in ten a 12 m truck).  -> (static map, vehicles (V, 6) as BOX_FIELDS).
-    """
-    gen = torch.Generator().manual_seed(seed)
-    x0, x1 = x_range
-    road_y = -lanes * lane_width
-    markings = [LaneMarking(np.array([[x0 - 200, 0.0], [x1 + 200, 0.0]]), "solid")]
-    for k in range(1, lanes):
-        y = -k * lane_width
-        markings.append(LaneMarking(np.array([[x0 - 200, y], [x1 + 200, y]]), "dashed"))
-    markings.append(LaneMarking(np.array([[x0 - 200, road_y], [x1 + 200, road_y]]), "solid"))
-    road = np.array([[x0 - 200, road_y], [x1 + 200, road_y], [x1 + 200, 0.0], [x0 - 200, 0.0]])
-    static = StaticMap.build(markings, [road], (x0 - 60, x1 + 60, road_y - 20, 20))
-    per_lane = int((x1 - x0) // spacing)
-    xs = x0 + spacing * torch.arange(per_lane, dtype=torch.float32)
-    rows = []
-    for k in range(lanes):
-        x = xs + torch.rand(per_lane, generator=gen) - 0.5
-        y = -(k + 0.5) * lane_width + 0.4 * (torch.rand(per_lane, generator=gen) - 0.5)
-        angle = 0.04 * (torch.rand(per_lane, generator=gen) - 0.5)
-        truck = torch.rand(per_lane, generator=gen) < 0.1
-        length = torch.where(truck, torch.tensor(12.0), 4.0 + torch.rand(per_lane, generator=gen))
-        width = torch.where(truck, torch.tensor(2.5), 1.7 + 0.3 * torch.rand(per_lane, generator=gen))
-        rows.append(torch.stack([x, y, angle.cos(), angle.sin(), length, width], dim=1))
-    return static, torch.cat(rows)
-
-
-def bench_rasteriser(batch: int = 150, repeats: int = 20, threads: int = 1, seed: int = 0) -> dict:
-    """Time `Rasteriser.render` (uint8, full pipeline incl. neighbour selection) in a dense jam.
-
-    `jam_scene()`: 6 lanes, a vehicle every 8 m; egos are vehicles of the jam, each excluding itself.
-    -> {"rasters_per_s", "ms_per_batch", "ms_per_batch_best", "ms_single", "ms_single_best",
-    "ms_single_fast", "ms_single_fast_best", "batch", "mean_neighbours", "threads"}: median (and
-    best) wall times over `repeats` batches of `batch` egos, and over single-ego renders with
-    `render` (n = 1) and with `render_single` (NumPy), both cycling through different egos, so that
-    no cached footprint is reused, and both given the world's full vehicle list.
-    """
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        static, vehicles = jam_scene(seed=seed)
-        raster = Rasteriser(static)
-        gen = torch.Generator().manual_seed(seed + 1)
-        # Egos drawn from the vehicles away from the ends of the jam.
-        inner = torch.nonzero((vehicles[:, 0] > 60) & (vehicles[:, 0] < 420)).flatten()
-        pick = inner[torch.randperm(len(inner), generator=gen)[:batch]]
-        if len(pick) < batch:
-            pick = pick.repeat(batch // len(pick) + 1)[:batch]
-        ego = vehicles[pick]
-        ego_idx, _ = select_neighbours(ego[:, 0:2], ego[:, 2:4], vehicles, pick)
-
-        def timed(fn, reps):
-            fn(0)
-            fn(1)
-            times = []
-            for r in range(reps):
-                t0 = time.perf_counter()
-                fn(r)
-                times.append(time.perf_counter() - t0)
-            return float(np.median(times)), float(np.min(times))
-
-        def one(r):
-            k = r % batch
-            e = ego[k : k + 1]
-            raster.render(e[:, 0:2], e[:, 2:4], e[:, 4], e[:, 5], vehicles, pick[k : k + 1])
-
-        ego_np, vehicles_np, pick_np = ego.numpy(), vehicles.numpy(), pick.numpy()
-
-        def one_fast(r):
-            k = r % batch
-            e = ego_np[k]
-            raster.render_single(e[0:2], e[2:4], float(e[4]), float(e[5]), vehicles_np, int(pick_np[k]))
-
-        args = (ego[:, 0:2], ego[:, 2:4], ego[:, 4], ego[:, 5], vehicles, pick)
-        t_batch, best_batch = timed(lambda r: raster.render(*args), repeats)
-        t_single, best_single = timed(one, max(repeats * 10, 50))
-        t_fast, best_fast = timed(one_fast, max(repeats * 10, 50))
-        return {
-            "rasters_per_s": batch / t_batch,
-            "ms_per_batch": 1e3 * t_batch,
-            "ms_per_batch_best": 1e3 * best_batch,
-            "ms_single": 1e3 * t_single,
-            "ms_single_best": 1e3 * best_single,
-            "ms_single_fast": 1e3 * t_fast,
-            "ms_single_fast_best": 1e3 * best_fast,
-            "batch": batch,
-            "mean_neighbours": len(ego_idx) / batch,
-            "threads": threads,
-        }
-    finally:
-        torch.set_num_threads(previous)

@@ -15,18 +15,14 @@ from ppuu.planning import (
     OraclePredictor,
     reference_trajectory,
 )
-from ppuu.raster import StaticMap
 from ppuu.raster_spec import CH_VEHICLES
+from ppuu.static_map import straight_road
 
 
 @pytest.fixture(scope="module")
 def road():
     """Three 3.7 m lanes along x in [-50, 400] m, y in [-11.1, 0]."""
-    ys = [0.0, -3.7, -7.4, -11.1]
-    marks = [(np.array([[-50.0, y], [400.0, y]]), "solid" if k in (0, 3) else "dashed")
-             for k, y in enumerate(ys)]
-    drivable = [np.array([[-50.0, 0.0], [400.0, 0.0], [400.0, -11.1], [-50.0, -11.1]])]
-    return StaticMap.build(marks, drivable, bounds=(-100.0, 450.0, -30.0, 20.0))
+    return straight_road(lanes=3, x_range=(-50.0, 400.0))
 
 
 def _obs(speed=20.0, lead_gap=None, lead_speed=0.0):

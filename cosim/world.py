@@ -6,6 +6,7 @@ data directory (`get_world`).
 
 from __future__ import annotations
 
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -55,7 +56,13 @@ class World:
 
     def log(self, slot: str) -> LogIndex:
         if slot not in self._logs:
-            table = ngsim.read_ngsim(self.slot_path(slot))
+            # Real NGSIM files carry the odd bad row; an episode runner should not refuse a whole slot
+            # for one, but the user must hear about it (`make_dataset.py check` gives every line).
+            table = ngsim.read_ngsim(self.slot_path(slot), on_error="skip")
+            if table.skipped_reasons:
+                examples = "; ".join(table.skipped_examples.values())
+                warnings.warn(f"{table.path}: skipped {table.skipped} bad rows {table.skipped_reasons} "
+                              f"(first of each: {examples})", stacklevel=2)
             tracks = ngsim.to_tracks(table, smoothing_window=15)
             # A vehicle with frame gaps gives several segments; the episode keys vehicles by id, so keep
             # each vehicle's longest segment.

@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from cosim import collision
 from cosim.ego import EgoVehicle, log_actions, log_states
 from cosim.results import EpisodeKey, EpisodeResult, code_version
-from cosim.sumo import SumoConfig, SumoSession, VehicleStates
+from cosim.sumo import SumoConfig, SumoSession, VehicleStates, parse_sumo_overrides
 from cosim.traffic.base import TrafficMix
 from cosim.traffic.log import LogIndex
 from cosim.traffic.replay import ReplayProvider
@@ -52,7 +52,7 @@ class EpisodeConfig:
     collision_tolerance: float = 0.0
     """Boxes must overlap by more than this [m] on every axis to count as a crash."""
     sumo: SumoConfig = field(default_factory=SumoConfig)
-    """SUMO options (the seed is overwritten by the episode key's)."""
+    """SUMO options; the key's seed and its `sumo` overrides take precedence (so records say what ran)."""
     keep_route: int = 2
     """moveToXY keepRoute for externally driven vehicles (6 on nets with an HOV restriction)."""
     gui: bool = False
@@ -198,7 +198,7 @@ class Episode:
         else:
             mix = TrafficMix.parse(key.traffic, seed=key.seed)
             assign = mix.assign([v for v in log.tracks if v != key.vehicle_id])
-        sumo_cfg = SumoConfig(**{**cfg.sumo.__dict__, "seed": key.seed})
+        sumo_cfg = replace(parse_sumo_overrides(key.sumo, cfg.sumo), seed=key.seed)
         with SumoSession(self.world.net_file, config=sumo_cfg, gui=cfg.gui) as session:
             providers = []
             for name, cls in (("replay", ReplayProvider), ("sumo", SumoProvider)):
@@ -323,7 +323,7 @@ class Episode:
             slot=self.key.slot, vehicle_id=int(self.key.vehicle_id), controller=self.key.controller,
             traffic=self.key.traffic, seed=int(self.key.seed), start_frame=self.start_frame,
             checkpoint=self.key.checkpoint, predictor=self.key.predictor, code_version=code_version(),
-            options=self.key.options,
+            options=self.key.options, sumo=self.key.sumo,
             outcome=outcome, success=outcome == "success", collision=kind, collision_with=str(other),
             off_road=outcome == "off_road", steps=steps, time_s=round(steps * 0.1, 1),
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,

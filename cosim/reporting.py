@@ -47,7 +47,7 @@ def summary_lines(results: Sequence[EpisodeResult]) -> list[str]:
 
 
 def markdown_table(results: Sequence[EpisodeResult],
-                   by=("controller", "predictor", "options", "traffic")) -> str:
+                   by=("controller", "predictor", "options", "traffic", "sumo")) -> str:
     """A crash-rate table grouped by the given result fields."""
     groups = defaultdict(list)
     for r in results:

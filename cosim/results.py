@@ -58,10 +58,12 @@ class EpisodeKey:
     """Environment predictor of a planner ('constant-velocity', 'oracle', ...)."""
     options: str = ""
     """Controller overrides as 'name=value,...' (e.g. 'offroad_weight=28.8,warm_start=true'), '' for none."""
+    sumo: str = ""
+    """SUMO overrides as 'name=value,...' over `SumoConfig` fields (e.g. 'sublane_resolution=0.8')."""
 
     def id(self) -> str:
         return (f"{self.slot}/{self.vehicle_id}/{self.controller}/{self.traffic}/{self.seed}/"
-                f"{self.start_frame}/{self.checkpoint}/{self.predictor}/{self.options}")
+                f"{self.start_frame}/{self.checkpoint}/{self.predictor}/{self.options}/{self.sumo}")
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,8 @@ class EpisodeResult:
     code_version: str
     options: str
     """Controller overrides of the key ('' for the defaults)."""
+    sumo: str
+    """SUMO overrides of the key ('' for the defaults)."""
     outcome: str
     """One of OUTCOMES."""
     success: bool
@@ -115,7 +119,7 @@ class EpisodeResult:
     @staticmethod
     def from_dict(d: dict) -> EpisodeResult:
         names = {f.name for f in fields(EpisodeResult)}
-        d = {"options": "", **d}  # records written before `options` existed
+        d = {"options": "", "sumo": "", **d}  # records written before these fields existed
         return EpisodeResult(**{k: v for k, v in d.items() if k in names})
 
     @staticmethod
@@ -124,7 +128,8 @@ class EpisodeResult:
         return EpisodeResult(
             slot=key.slot, vehicle_id=int(key.vehicle_id), controller=key.controller, traffic=key.traffic,
             seed=int(key.seed), start_frame=int(key.start_frame or 0), checkpoint=key.checkpoint,
-            predictor=key.predictor, code_version=code_version(), options=key.options, outcome="error",
+            predictor=key.predictor, code_version=code_version(), options=key.options, sumo=key.sumo,
+            outcome="error",
             success=False,
             collision="", collision_with="", off_road=False, steps=0, time_s=0.0, distance_m=0.0,
             mean_speed=0.0, cost_proximity=0.0, cost_lane=0.0, cost_offroad=0.0, ms_per_step=0.0,
@@ -133,7 +138,7 @@ class EpisodeResult:
 
     def key_id(self) -> str:
         return EpisodeKey(self.slot, self.vehicle_id, self.controller, self.traffic, self.seed,
-                          self.start_frame, self.checkpoint, self.predictor, self.options).id()
+                          self.start_frame, self.checkpoint, self.predictor, self.options, self.sumo).id()
 
 
 def append_result(path: str | Path, result: EpisodeResult) -> None:

@@ -95,6 +95,24 @@ class SumoConfig:
     """Further command-line options, appended last."""
 
 
+def parse_sumo_overrides(text: str, base: SumoConfig) -> SumoConfig:
+    """`base` with 'name=value,...' overrides of its fields (not the seed, which the episode key owns)."""
+    import dataclasses
+
+    kw = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, value = (p.strip() for p in item.partition("="))
+        fields = {f.name: f for f in dataclasses.fields(SumoConfig)}
+        if not sep or name not in fields or name in ("seed", "extra_args"):
+            allowed = ", ".join(n for n in fields if n not in ("seed", "extra_args"))
+            raise ValueError(f"SUMO option {item!r}: expected name=value with name one of {allowed}")
+        if name == "car_follow_model":
+            kw[name] = value
+        else:
+            kw[name] = None if value.lower() in ("", "none", "off") else float(value)
+    return dataclasses.replace(base, **kw)
+
+
 def pinned_options(config: SumoConfig) -> list[str]:
     """The options every session uses (DESIGN.md §6)."""
     args = [

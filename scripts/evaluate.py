@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default="expert,keep-lane,idm,dfm-km-mpc:constant-velocity")
     p.add_argument("--traffic", default="replay,sumo", help="comma-separated traffic modes")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sumo", default="", help="SUMO overrides for every episode, e.g. sublane_resolution=0.8")
     p.add_argument("--max-steps", type=int, default=1500)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
                     if (controller == "expert" or predictor == "oracle") and traffic != "replay":
                         continue
                     key = EpisodeKey(slot, vid, controller, traffic, args.seed, start, predictor=predictor,
-                                     options=options)
+                                     options=options, sumo=args.sumo)
                     tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), args.data))
     print(f"{len(tasks)} episodes")
     backend = args.backend or ("process" if args.workers > 1 else "sequential")

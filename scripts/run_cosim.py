@@ -22,7 +22,6 @@ from cosim.episode import Episode, EpisodeConfig  # noqa: E402
 from cosim.evaluate import Task, run_batch  # noqa: E402
 from cosim.reporting import summary_lines  # noqa: E402
 from cosim.results import EpisodeKey, append_result  # noqa: E402
-from cosim.sumo import SumoConfig  # noqa: E402
 
 DEFAULT_CONTROLLER = "dfm-km-mpc"
 
@@ -47,6 +46,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--sublane", type=float, default=None, metavar="RES",
                    help="SUMO sublane model with this lateral resolution [m] (slower; SUMO drivers then "
                         "see a straddling ego)")
+    p.add_argument("--sumo", default="", help="SUMO overrides, e.g. car_follow_model=IDM,"
+                   "lanechange_duration=2 (any SumoConfig field but the seed); recorded in the episode key")
     p.add_argument("--out", default=None, help="append one JSON record per episode to this JSONL file")
     p.add_argument("--no-resume", action="store_true", help="rerun episodes already in --out")
     p.add_argument("--workers", type=int, default=1, help="worker processes (one libsumo each)")
@@ -81,13 +82,13 @@ def main(argv=None) -> int:
     world = get_world(args.data)
     predictor = args.predictor if args.controller in ("dfm-km-mpc",) else ""
     vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
-    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui,
-                           sumo=SumoConfig(sublane_resolution=args.sublane))
+    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui)
+    sumo = ",".join(filter(None, [args.sumo, f"sublane_resolution={args.sublane:g}" if args.sublane else ""]))
     tasks = []
     for vid in vehicles:
         start = int(world.log(args.slot).track(vid).frames[0])
         key = EpisodeKey(args.slot, int(vid), args.controller, args.traffic, args.seed, start,
-                         predictor=predictor, options=args.options)
+                         predictor=predictor, options=args.options, sumo=sumo)
         tasks.append(Task(key, config, args.data))
     print(f"{len(tasks)} episode(s): controller {args.controller}"
           f"{' (' + predictor + ' predictor)' if predictor else ''}"

@@ -131,3 +131,13 @@ def test_dfm_km_mpc_drives_an_episode(world, predictor):
     r = _run(world, _key(world, vid, "dfm-km-mpc", predictor=predictor), EpisodeConfig(max_steps=120))
     assert r.outcome in ("success", "timeout"), asdict(r)
     assert r.distance_m > 30 and r.predictor == predictor
+
+
+def test_sumo_overrides_run_and_are_recorded(world):
+    from dataclasses import replace
+
+    vid = world.pick_vehicles(RUNTIME_SLOT, 2)[1]
+    key = replace(_key(world, vid, "idm", "sumo"), sumo="sublane_resolution=0.8,car_follow_model=IDM")
+    r = Episode(world, key, build_controller(key, world), EpisodeConfig(max_steps=40)).run()
+    assert r.outcome in ("timeout", "success"), asdict(r)
+    assert r.sumo == key.sumo and r.key_id() == key.id()

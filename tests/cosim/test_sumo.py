@@ -75,3 +75,15 @@ def test_sumo_angle_convention():
     assert abs(sumo_angle(np.array([0.0, -1.0])) - 180.0) < 1e-9
     h = np.array([[0.8, 0.6], [-0.6, 0.8]])
     assert np.allclose(heading_from_angle(sumo_angle(h)), h)
+
+
+def test_sumo_overrides_from_the_episode_key():
+    from cosim.sumo import parse_sumo_overrides
+
+    cfg = parse_sumo_overrides("sublane_resolution=0.8, car_follow_model=IDM", SumoConfig(seed=5))
+    assert cfg.sublane_resolution == 0.8 and cfg.car_follow_model == "IDM" and cfg.seed == 5
+    assert parse_sumo_overrides("lanechange_duration=none", SumoConfig()).lanechange_duration is None
+    with pytest.raises(ValueError, match="seed"):
+        parse_sumo_overrides("seed=3", SumoConfig())
+    with pytest.raises(ValueError, match="name=value"):
+        parse_sumo_overrides("bogus", SumoConfig())

@@ -62,3 +62,12 @@ def test_async_vector_env_runs_one_libsumo_per_process(slot_dir):
         obs, rewards, term, trunc, _ = envs.step(np.zeros((2, 2), dtype=np.float32))
     assert rewards.shape == (2,)
     envs.close()
+
+
+def test_rgb_render(slot_dir):
+    env = _env(slot_dir, render_mode="rgb_array")
+    env.reset(seed=2)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.shape == (117 * 3, 24 * 3, 3)
+    assert (img == 255).all(axis=-1).any()  # the ego footprint in white
+    env.close()

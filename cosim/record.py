@@ -34,7 +34,6 @@ import hashlib
 import json
 import math
 import os
-import subprocess
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,8 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.network import DEFAULT_NET, RAMP_LANE, REPO_ROOT, RoadMap
+from cosim.network import DEFAULT_NET, RAMP_LANE, RoadMap
 from cosim.ngsim import NGSIM_DTYPE, write_ngsim
+from cosim.results import code_version
 from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
 
 FT = 0.3048
@@ -320,25 +320,6 @@ def _sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def code_version() -> str:
-    """`git describe --always --dirty` of the repository, or the package version outside git."""
-    try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty"], cwd=REPO_ROOT, capture_output=True,
-            text=True, timeout=10,
-        )
-        if out.returncode == 0 and out.stdout.strip():
-            return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    try:
-        from importlib.metadata import version
-
-        return "i80-cosim " + version("i80-cosim")
-    except Exception:  # noqa: BLE001 - provenance is best effort outside an install
-        return "unknown"
 
 
 class _Columns:

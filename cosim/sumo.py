@@ -69,10 +69,6 @@ class VehicleStates:
         """(n, 2) geometric centre [m]."""
         return self.front - 0.5 * self.length[:, None] * self.heading
 
-    def index(self) -> dict[str, int]:
-        """Vehicle id -> row."""
-        return {vid: i for i, vid in enumerate(self.ids)}
-
     @staticmethod
     def empty() -> VehicleStates:
         z = np.zeros((0,))
@@ -269,10 +265,6 @@ class SumoSession:
         self.close()
 
     # -- stepping and state -----------------------------------------------------------------------
-
-    @property
-    def running(self) -> bool:
-        return self.sim is not None
 
     def _require(self):
         if self.sim is None:

@@ -104,9 +104,3 @@ class TrafficMix:
             k = int(np.searchsorted(edges, u, side="right"))
             out[int(vid)] = self.fractions[min(k, len(self.fractions) - 1)][0]
         return out
-
-    @property
-    def label(self) -> str:
-        if len(self.fractions) == 1:
-            return self.fractions[0][0]
-        return ",".join(f"{n}:{s:.2f}" for n, s in self.fractions)

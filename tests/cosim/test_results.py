@@ -1,0 +1,127 @@
+"""Episode keys and records (cosim/results.py): one definition of the key, data identity, robust reading."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from cosim.results import (
+    KEY_FIELDS,
+    EpisodeKey,
+    EpisodeResult,
+    append_result,
+    completed_ids,
+    read_results,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+KEY = EpisodeKey("0500-0515", 31, "idm", "replay", 0, 120, data_hash="a" * 16, net_hash="b" * 16)
+OUTCOME = dict(outcome="success", success=True, collision="", collision_with="", off_road=False, steps=100,
+               time_s=10.0, distance_m=150.0, mean_speed=15.0, cost_proximity=0.1, cost_lane=0.2,
+               cost_offroad=0.0, ms_per_step=3.0, ms_controller=0.5, sumo_collisions=0, final_x=200.0)
+
+
+def _other_value(f: dataclasses.Field, value):
+    if f.name == "vehicle_id":
+        return value + 1
+    if f.name in ("seed", "start_frame"):
+        return (value or 0) + 7
+    return str(value) + "x"
+
+
+@pytest.mark.parametrize("name", KEY_FIELDS)
+def test_every_key_field_is_in_the_id_and_in_the_record(name):
+    f = next(f for f in dataclasses.fields(EpisodeKey) if f.name == name)
+    other = dataclasses.replace(KEY, **{name: _other_value(f, getattr(KEY, name))})
+    assert other.id() != KEY.id()
+    record = EpisodeResult.from_key(other, **OUTCOME)
+    assert getattr(record, name) == getattr(other, name)
+    assert name in json.loads(record.to_json())
+    assert record.key() == other and record.key_id() == other.id()
+
+
+def test_the_record_derives_its_key_fields_from_the_key():
+    names = [f.name for f in dataclasses.fields(EpisodeResult)]
+    assert tuple(names[: len(KEY_FIELDS)]) == KEY_FIELDS
+    assert isinstance(EpisodeResult.from_key(KEY, **OUTCOME), EpisodeKey)
+
+
+def test_keys_of_different_data_or_nets_never_match():
+    # Issue 11 item 2: resume used to reuse a result of other trajectories (the key had no data field).
+    a = KEY
+    b = dataclasses.replace(KEY, data_hash="c" * 16)
+    n = dataclasses.replace(KEY, net_hash="d" * 16)
+    assert len({a.id(), b.id(), n.id()}) == 3
+
+
+def test_from_key_resolves_the_start_frame_and_refuses_key_fields():
+    key = dataclasses.replace(KEY, start_frame=None)
+    r = EpisodeResult.from_key(key, start_frame=42, **OUTCOME)
+    assert r.start_frame == 42 and r.code_version and r.data_hash == KEY.data_hash
+    assert EpisodeResult.from_key(KEY, start_frame=120, **OUTCOME).start_frame == 120
+    with pytest.raises(ValueError, match="contradicts"):
+        EpisodeResult.from_key(KEY, start_frame=5, **OUTCOME)
+    with pytest.raises(TypeError, match="slot"):
+        EpisodeResult.from_key(KEY, slot="0400-0415", **OUTCOME)
+    with pytest.raises(TypeError):
+        EpisodeResult.from_key(KEY, outcome="success")  # measurements missing
+    with pytest.raises(ValueError, match="outcome must be one of"):
+        EpisodeResult.from_key(KEY, **{**OUTCOME, "outcome": "crashed"})
+
+
+def test_failed_record_has_zeros_and_the_error():
+    r = EpisodeResult.failed(dataclasses.replace(KEY, start_frame=None), "ValueError: no such vehicle")
+    assert r.outcome == "error" and r.error.startswith("ValueError") and r.start_frame == 0
+    assert r.steps == 0 and r.distance_m == 0.0 and r.success is False and r.data_hash == KEY.data_hash
+
+
+def test_json_round_trip(tmp_path):
+    r = EpisodeResult.from_key(KEY, **OUTCOME)
+    assert EpisodeResult.from_dict(json.loads(r.to_json())) == r
+    out = tmp_path / "r.jsonl"
+    append_result(out, r)
+    assert read_results(out) == [r] and completed_ids(out) == {KEY.id()}
+
+
+def test_old_records_load_and_never_match_a_key_with_data_identity():
+    old = read_results(REPO / "docs" / "data" / "crash-table.jsonl")
+    assert len(old) > 500
+    first = old[0]
+    assert first.data_hash == "" and first.net_hash == ""
+    new = dataclasses.replace(first.key(), data_hash="a" * 16, net_hash="b" * 16)
+    assert new.id() not in {r.key_id() for r in old}
+
+
+def test_a_record_written_before_options_and_sumo_existed_loads():
+    d = json.loads(EpisodeResult.from_key(KEY, **OUTCOME).to_json())
+    for name in ("options", "sumo", "data_hash", "net_hash"):
+        del d[name]
+    r = EpisodeResult.from_dict({**d, "some_future_field": 1})
+    assert r.options == r.sumo == r.data_hash == ""
+
+
+def test_invalid_utf8_in_the_last_line_is_a_torn_line(tmp_path):
+    # Issue 11 item 8: one bad byte in the last line made the whole file unusable (UnicodeDecodeError).
+    out = tmp_path / "r.jsonl"
+    r = EpisodeResult.from_key(KEY, **OUTCOME)
+    append_result(out, r)
+    with open(out, "ab") as fh:
+        fh.write(b'{"slot": "0500-\xff\xfe')
+    assert read_results(out) == [r]
+    # Appending after it starts a new line, and both good records read back.
+    r2 = EpisodeResult.from_key(dataclasses.replace(KEY, vehicle_id=32), **OUTCOME)
+    append_result(out, r2)
+    with pytest.warns(UserWarning, match=r"r.jsonl:2: not a result record"):
+        assert read_results(out) == [r, r2]
+
+
+@pytest.mark.parametrize("garbage", [b"\x00\x01\x02", b"[1, 2]", b'{"slot": 3}', b"\xc3(", b'"text"'])
+def test_garbage_lines_are_skipped(tmp_path, garbage):
+    out = tmp_path / "r.jsonl"
+    r = EpisodeResult.from_key(KEY, **OUTCOME)
+    out.write_bytes(garbage + b"\n" + r.to_json().encode() + b"\n" + garbage)
+    with pytest.warns(UserWarning, match=r":1: not a result record"):
+        assert read_results(out) == [r]

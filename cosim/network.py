@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim.errors import InputError
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 I80_DIR = REPO_ROOT / "sumo_nets" / "i80"
 """Plain-XML sources and built nets of the I-80 study area."""
@@ -61,6 +63,14 @@ _CHUNK = 4096  # points per vectorised block in locate/contains: bounds the (n, 
 
 class NetworkError(RuntimeError):
     """netconvert failed, or a net file / lane id / query is invalid."""
+
+
+class NetFileError(NetworkError, InputError):
+    """A net file that is missing, truncated or not a SUMO net: bad input (one line, exit 2), found before
+    SUMO sees the file."""
+
+
+BUILD_NET_HINT = "rebuild the bundled nets with `python scripts/make_dataset.py build-net`"
 
 
 # -- building -------------------------------------------------------------------------------------
@@ -250,7 +260,7 @@ class RoadMap:
         """Read a .net.xml (internal lanes included).  Cached per file path and modification time."""
         path = Path(net_file).resolve()
         if not path.is_file():
-            raise NetworkError(f"{net_file}: no such net file")
+            raise NetFileError(f"{net_file}: no such net file ({BUILD_NET_HINT})")
         st = path.stat()
         return _load_cached(str(path), st.st_mtime_ns, st.st_size)
 
@@ -265,8 +275,9 @@ class RoadMap:
 
         try:
             net = sumolib.net.readNet(str(path), withInternal=True)
-        except Exception as exc:  # sumolib raises plain xml / attribute errors
-            raise NetworkError(f"{path}: not a readable SUMO net: {exc}") from exc
+        except Exception as exc:  # sumolib raises plain xml / attribute errors; a cut file is a parse error
+            raise NetFileError(f"{path}: not a readable SUMO net (truncated?): {_one_line(exc)}; "
+                               f"{BUILD_NET_HINT}") from exc
         lanes = []
         for edge in net.getEdges(withInternal=True):
             internal = edge.getFunction() == "internal"
@@ -288,7 +299,7 @@ class RoadMap:
                     )
                 )
         if not lanes:
-            raise NetworkError(f"{path}: the net has no lanes")
+            raise NetFileError(f"{path}: the net has no lanes; {BUILD_NET_HINT}")
         nodes = {n.getID(): n for n in net.getNodes()}
         if _ENTRY_NODE in nodes and _EXIT_NODE in nodes:
             x_range = (float(nodes[_ENTRY_NODE].getCoord()[0]), float(nodes[_EXIT_NODE].getCoord()[0]))
@@ -520,6 +531,10 @@ class RoadMap:
             f"RoadMap({self.net_file.name}: {len(self.lanes)} lanes, {len(self.markings)} markings, "
             f"x_range={self.x_range})"
         )
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 @functools.lru_cache(maxsize=8)

@@ -47,11 +47,16 @@ Conventions
 - Validation (each failure is a `NgsimFormatError` naming file, line and field): column count,
   numbers, finiteness, integers where integers are required, v_Length and v_Width > 0, Lane_ID in
   1..8, v_Class in 1..3, no duplicate (Vehicle_ID, Frame_ID) (the second occurrence is reported) and
-  consecutive frames per vehicle (the first row after a gap is reported).  With
+  consecutive frames per vehicle (the first row after a gap is reported).  Plausibility
+  (`Plausibility`, the I-80 study area by default; None turns it off): Local_X / Local_Y inside the
+  study area with a margin, v_Vel and v_Acc in range, and between consecutive frames of a vehicle
+  no jump faster than the speed limit and no v_Vel change beyond the acceleration limit (the later
+  row of such a pair is reported).  A binary, non-text or corrupt gzip file is one error naming it.  With
   ``on_error="raise"`` the first offending line of the file is reported.  With ``on_error="skip"``
   bad rows are dropped and counted by reason (`SKIP_REASONS`); of duplicates the first occurrence is
   kept.  A frame gap is not a bad row: the rows are kept, each gap is counted under "frame_gap",
   and `to_tracks` splits the vehicle into separate segments there.
+- `NgsimFormatError` is a `cosim.errors.InputError`: front ends print its one line and exit 2.
 - The reader is vectorised (numpy's C `loadtxt` on ~4 MB blocks).  Only a block that fails to parse
   is re-read line by line in Python, to name the offending line.  A 1e6-row slot reads in ~2 s.
 - The writer writes the whitespace format atomically (a temp file beside the target, then
@@ -70,6 +75,7 @@ import re
 import stat
 import tempfile
 import warnings
+import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -77,6 +83,8 @@ from pathlib import Path
 from typing import IO, Literal
 
 import numpy as np
+
+from cosim.errors import InputError
 
 FOOT = 0.3048
 """Metres per foot."""
@@ -123,10 +131,40 @@ VEHICLE_CLASSES = {1: "motorcycle", 2: "auto", 3: "truck"}
 
 SKIP_REASONS: tuple[str, ...] = (
     "column_count", "non_numeric", "non_finite", "non_integer", "non_positive_size", "lane_id",
-    "v_class", "duplicate", "frame_gap",
+    "v_class", "out_of_area", "speed", "acceleration", "implied_speed", "implied_accel", "duplicate",
+    "frame_gap",
 )  # fmt: skip
 """Keys of `NgsimTable.skipped_reasons`.  All but "frame_gap" count dropped rows; "frame_gap" counts
 gaps in a vehicle's frames, whose rows are kept (see `to_tracks`)."""
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """Ranges outside which a row cannot be a vehicle of the study area (a tracking glitch, a unit or
+    column mix-up, a corrupt number such as Local_Y = 1e30).  Such rows are bad rows like any other:
+    reported with file:line and field, dropped and counted with on_error="skip".
+
+    The defaults are the I-80 study area (1650 ft long, 6 lanes and the ramp, ~85 ft wide) with a
+    margin of about 100 m along and 10 m across, and limits no road vehicle reaches (61 m/s, 3 g);
+    they are wide because real NGSIM positions are noisy.  Another site needs its own ranges.
+    """
+
+    local_x_ft: tuple[float, float] = (-30.0, 115.0)
+    """Inclusive range of Local_X [ft] (lateral, from the left edge of the road)."""
+    local_y_ft: tuple[float, float] = (-330.0, 1980.0)
+    """Inclusive range of Local_Y [ft] (along the road, 0 at the study-area entry)."""
+    max_speed_ft_s: float = 200.0
+    """Largest v_Vel [ft/s] (61 m/s); v_Vel must also be >= 0."""
+    max_accel_ft_s2: float = 100.0
+    """Largest |v_Acc| [ft/s^2] (30 m/s^2; NGSIM's own values stay within 11.2)."""
+    max_implied_speed_ft_s: float = 200.0
+    """Largest front displacement between consecutive frames of a vehicle, per second [ft/s]."""
+    max_implied_accel_ft_s2: float = 100.0
+    """Largest |v_Vel change| between consecutive frames of a vehicle, per second [ft/s^2]."""
+
+
+I80_PLAUSIBILITY = Plausibility()
+"""The default of `read_ngsim` and the writers: the I-80 study area."""
 
 MIN_DISPLACEMENT = 0.05
 """[m per frame] Below this the front moved too little to define a heading: the previous one is kept."""
@@ -140,14 +178,22 @@ _SIZE_COLS = np.array([_FIELDS.index("v_length"), _FIELDS.index("v_width")])
 _CLASS_COL = _FIELDS.index("v_class")
 _LANE_COL = _FIELDS.index("lane_id")
 _TIME_COL = _FIELDS.index("global_time")
+_X_COL, _Y_COL = _FIELDS.index("local_x"), _FIELDS.index("local_y")
+_VEL_COL, _ACC_COL = _FIELDS.index("v_vel"), _FIELDS.index("v_acc")
 _N_COLS = len(_FIELDS)
 _MAX_EXACT_INT = 2.0**53  # integers beyond this do not survive a float64 parse
 _BLOCK_BYTES = 4 << 20  # ~40k lines: big enough for loadtxt's speed, small for a slow re-read
 # Row-check codes (index into this tuple); 0 means the row is fine.
-_VALUE_REASONS = ("", "non_finite", "non_integer", "non_positive_size", "lane_id", "v_class")
+_VALUE_REASONS = ("", "non_finite", "non_integer", "non_positive_size", "lane_id", "v_class", "out_of_area",
+                  "speed", "acceleration", "implied_speed", "implied_accel")
+_IMPLIED_SPEED, _IMPLIED_ACCEL = _VALUE_REASONS.index("implied_speed"), _VALUE_REASONS.index("implied_accel")
+# Bytes that never occur in a text file (control characters other than tab, newlines, form feed).
+_BINARY = re.compile(rb"[\x00-\x08\x0e-\x1a\x1c-\x1f\x7f]")
+_ARCHIVES = {b"PK\x03\x04": "zip", b"BZh": "bzip2", b"\xfd7zXZ\x00": "xz", b"\x28\xb5\x2f\xfd": "zstd",
+             b"7z\xbc\xaf": "7z"}
 
 
-class NgsimFormatError(ValueError):
+class NgsimFormatError(InputError):
     """A malformed NGSIM file, pointing at the first offending place.
 
     ``str(err)`` reads like a compiler message:
@@ -360,6 +406,7 @@ def read_ngsim(
     on_error: Literal["raise", "skip"] = "raise",
     location: str | None = "i-80",
     time_range: tuple[int, int] | None = None,
+    plausibility: Plausibility | None = I80_PLAUSIBILITY,
 ) -> NgsimTable:
     """Read and validate an NGSIM trajectory file (whitespace or CSV variant, optionally gzipped).
 
@@ -368,7 +415,8 @@ def read_ngsim(
     but their rows kept).  location: where the file has a Location column, keep only its rows
     (case and punctuation ignored); None keeps all.  time_range: keep only rows with
     lo <= Global_Time < hi [ms], e.g. one 15-minute period of the portal CSV; None keeps all.
-    Rows left out by location or time_range are not errors and are not counted.
+    Rows left out by location or time_range are not errors and are not counted.  plausibility:
+    the ranges rows must lie in (`Plausibility`; None: no range checks).
 
     Returns the rows sorted by (vehicle_id, frame_id), in file units.  Raises `NgsimFormatError`
     also for an empty file, a header that lacks a column, or when no row is left.
@@ -376,7 +424,7 @@ def read_ngsim(
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     shown = os.fspath(path)
-    data = _read_bytes(path)
+    data = _read_bytes(path, shown)
     layout = _detect_layout(data, shown, location)
     parsed = _Parsed()
     want = None if location is None else _norm_location(location)
@@ -397,16 +445,28 @@ def read_ngsim(
             # A non-finite time cannot be placed: keep the row so that it is reported.
             inside = ~np.isfinite(gt) | ((gt >= lo) & (gt < hi))
         values, lines = values[inside], lines[inside]
-    return _assemble(shown, values, lines, parsed, layout, on_error, location, time_range)
+    return _assemble(shown, values, lines, parsed, layout, on_error, location, time_range, plausibility)
 
 
-def _read_bytes(path: str | os.PathLike) -> bytes:
+def _read_bytes(path: str | os.PathLike, shown: str) -> bytes:
     with open(path, "rb") as f:
         data = f.read()
     if data[:2] == b"\x1f\x8b":
-        data = gzip.decompress(data)
+        try:
+            data = gzip.decompress(data)
+        except (EOFError, OSError, zlib.error) as exc:  # cut short, or not really gzip
+            raise NgsimFormatError(shown, None, None, f"corrupt or truncated gzip file ({exc})") from None
     if data[:3] == b"\xef\xbb\xbf":  # a UTF-8 byte-order mark from spreadsheet exports
         data = data[3:]
+    for magic, kind in _ARCHIVES.items():
+        if data.startswith(magic):
+            raise NgsimFormatError(shown, None, None, f"a {kind} archive: unpack it (only gzip is read)")
+    # Random bytes or another binary format: one clear line instead of a parser error deep inside.
+    binary = _BINARY.search(data, 0, 1 << 16)
+    if binary is not None:
+        line = data.count(b"\n", 0, binary.start()) + 1
+        raise NgsimFormatError(shown, line, None, f"binary data (byte 0x{data[binary.start()]:02x} at offset "
+                                                  f"{binary.start()}), not an NGSIM text file")
     return data
 
 
@@ -442,7 +502,11 @@ def _detect_layout(data: bytes, shown: str, location: str | None) -> _Layout:
         raise NgsimFormatError(shown, None, None, "file is empty")
 
     delimiter = "," if "," in first else None
-    tokens = _split_line(first, delimiter)
+    try:
+        tokens = _split_line(first, delimiter)
+    except csv.Error as exc:
+        msg = f"unreadable first line ({exc}): {_clip(first)!r}"
+        raise NgsimFormatError(shown, line_no, None, msg) from None
     header = not all(_is_number(t) for t in tokens)
     if not header:
         return _Layout(delimiter, _N_COLS, tuple(range(_N_COLS)), None, False, pos, line_no)
@@ -586,7 +650,12 @@ def _parse_block_slow(
             continue
         parsed.n_data_lines += 1
         line = first_line + offset
-        tokens = _split_line(text, layout.delimiter)
+        try:
+            tokens = _split_line(text, layout.delimiter)
+        except csv.Error as exc:  # e.g. a stray carriage return or NUL inside a CSV line
+            msg = f"unreadable line ({exc}): {_clip(text)!r}"
+            parsed.errors.append(NgsimFormatError(shown, line, None, msg, "non_numeric"))
+            continue
         if len(tokens) != layout.n_columns:
             parsed.errors.append(
                 NgsimFormatError(
@@ -624,8 +693,10 @@ def _clip(text: str, n: int = 60) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
-def _check_values(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Row checks on (N, 18) float64 values in dtype order.
+def _check_values(
+    values: np.ndarray, plausibility: Plausibility | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Row checks on (N, 18) float64 values in dtype order (ranges of `plausibility` if given).
 
     Returns (code (N,) int8: index into `_VALUE_REASONS`, 0 = fine; column (N,) int16 at fault).
     Each row gets the first failing check, in the order of `_VALUE_REASONS`.
@@ -649,7 +720,50 @@ def _check_values(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mark((lane < LANE_IDS[0]) | (lane > LANE_IDS[1]), np.array([_LANE_COL]), 4)
         cls = values[:, [_CLASS_COL]]
         mark((cls < 1) | (cls > 3), np.array([_CLASS_COL]), 5)
+        if plausibility is not None:
+            p = plausibility
+            pos = values[:, [_X_COL, _Y_COL]]
+            lo = np.array([p.local_x_ft[0], p.local_y_ft[0]])
+            hi = np.array([p.local_x_ft[1], p.local_y_ft[1]])
+            mark((pos < lo) | (pos > hi), np.array([_X_COL, _Y_COL]), 6)
+            vel = values[:, [_VEL_COL]]
+            mark((vel < 0) | (vel > p.max_speed_ft_s), np.array([_VEL_COL]), 7)
+            mark(np.abs(values[:, [_ACC_COL]]) > p.max_accel_ft_s2, np.array([_ACC_COL]), 8)
     return code, column
+
+
+def _implied_faults(
+    values: np.ndarray, order: np.ndarray, p: Plausibility
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Implausible steps between consecutive frames of a vehicle.
+
+    order: indices of rows (valid, no duplicates) sorted by (vehicle_id, frame_id).  Returns
+    (at, prev, code, column): for each step too fast (`_IMPLIED_SPEED`) or with too large a v_Vel
+    change (`_IMPLIED_ACCEL`), the index of the later row, of the row before it, the code and the
+    column at fault (Local_X / Local_Y, whichever moved more; v_Vel).
+    """
+    v = values[order]
+    step = (v[1:, 0] == v[:-1, 0]) & (v[1:, 1] == v[:-1, 1] + 1)
+    dx = v[1:, _X_COL] - v[:-1, _X_COL]
+    dy = v[1:, _Y_COL] - v[:-1, _Y_COL]
+    fast = step & (np.hypot(dx, dy) > p.max_implied_speed_ft_s * FRAME_DT)
+    jerk = step & ~fast & (np.abs(v[1:, _VEL_COL] - v[:-1, _VEL_COL]) > p.max_implied_accel_ft_s2 * FRAME_DT)
+    k = np.flatnonzero(fast | jerk)
+    code = np.where(fast[k], _IMPLIED_SPEED, _IMPLIED_ACCEL).astype(np.int8)
+    column = np.where(fast[k], np.where(np.abs(dx[k]) > np.abs(dy[k]), _X_COL, _Y_COL), _VEL_COL)
+    return order[k + 1], order[k], code, column.astype(np.int16)
+
+
+def _implied_message(code: int, values: np.ndarray, i: int, j: int, prev_line: int, p: Plausibility) -> str:
+    """The message of an implausible step from row j (on prev_line) to row i."""
+    vid = int(values[i, 0])
+    if code == _IMPLIED_SPEED:
+        d = float(np.hypot(values[i, _X_COL] - values[j, _X_COL], values[i, _Y_COL] - values[j, _Y_COL]))
+        return (f"vehicle {vid} moves {d:.1f} ft in one frame from line {prev_line} "
+                f"({d / FRAME_DT:.0f} ft/s, more than {p.max_implied_speed_ft_s:g})")
+    v0, v1 = float(values[j, _VEL_COL]), float(values[i, _VEL_COL])
+    return (f"vehicle {vid}: v_Vel goes from {v0:g} to {v1:g} ft/s in one frame after line {prev_line} "
+            f"({abs(v1 - v0) / FRAME_DT:.0f} ft/s^2, more than {p.max_implied_accel_ft_s2:g})")
 
 
 def _show(value: float, col: int) -> str:
@@ -658,7 +772,7 @@ def _show(value: float, col: int) -> str:
     return repr(float(value))
 
 
-def _value_message(code: int, col: int, value: float) -> str:
+def _value_message(code: int, col: int, value: float, p: Plausibility | None = None) -> str:
     got = _show(value, col)
     if code == 1:
         return f"must be a finite number, got {got}"
@@ -668,6 +782,13 @@ def _value_message(code: int, col: int, value: float) -> str:
         return f"must be positive, got {got}"
     if code == 4:
         return f"must be a lane id in {LANE_IDS[0]}..{LANE_IDS[1]}, got {got}"
+    if code == 6:
+        lo, hi = p.local_x_ft if col == _X_COL else p.local_y_ft
+        return f"outside the study area: must be in [{lo:g}, {hi:g}] ft, got {got}"
+    if code == 7:
+        return f"implausible speed: must be in [0, {p.max_speed_ft_s:g}] ft/s, got {got}"
+    if code == 8:
+        return f"implausible acceleration: must be within +-{p.max_accel_ft_s2:g} ft/s^2, got {got}"
     codes = ", ".join(f"{k} ({name})" for k, name in VEHICLE_CLASSES.items())
     return f"must be a vehicle class, one of {codes}, got {got}"
 
@@ -706,19 +827,36 @@ def _assemble(
     on_error: str,
     location: str | None,
     time_range: tuple[int, int] | None,
+    plausibility: Plausibility | None,
 ) -> NgsimTable:
     """Validate the parsed values, then raise the first error or build the table."""
-    code, column = _check_values(values)
-    all_ok = not code.any()
-    ok = np.arange(len(values)) if all_ok else np.flatnonzero(code == 0)
-    vid = (values[:, 0] if all_ok else values[ok, 0]).astype(np.int64)
-    fr = (values[:, 1] if all_ok else values[ok, 1]).astype(np.int64)
-    cont = _continuity(vid, fr)
+    code, column = _check_values(values, plausibility)
+
+    def valid() -> tuple[bool, np.ndarray, _Continuity]:
+        all_ok = not code.any()
+        ok = np.arange(len(values)) if all_ok else np.flatnonzero(code == 0)
+        vid = (values[:, 0] if all_ok else values[ok, 0]).astype(np.int64)
+        fr = (values[:, 1] if all_ok else values[ok, 1]).astype(np.int64)
+        return all_ok, ok, _continuity(vid, fr)
+
+    all_ok, ok, cont = valid()
+    prev_row = None
+    if plausibility is not None and len(ok):
+        at, prev, c_at, col_at = _implied_faults(values, ok[cont.order], plausibility)
+        if len(at):
+            # The later row of each implausible step becomes a bad row; gaps are then counted anew.
+            code[at], column[at] = c_at, col_at
+            prev_row = dict(zip(at.tolist(), prev.tolist(), strict=True))
+            all_ok, ok, cont = valid()
 
     # Every fault as a lazily built error, keyed by its line, so that only the ones shown are built.
     def value_error(i: int) -> NgsimFormatError:
         c, col = int(code[i]), int(column[i])
-        msg = _value_message(c, col, values[i, col])
+        if c in (_IMPLIED_SPEED, _IMPLIED_ACCEL):
+            j = prev_row[i]
+            msg = _implied_message(c, values, i, j, int(lines[j]), plausibility)
+        else:
+            msg = _value_message(c, col, values[i, col], plausibility)
         return NgsimFormatError(shown, int(lines[i]), NGSIM_COLUMNS[col], msg, _VALUE_REASONS[c])
 
     def dup_error(j: int) -> NgsimFormatError:
@@ -833,7 +971,11 @@ _WRITE_ROWS_PER_CHUNK = 100_000
 
 
 def write_ngsim(
-    path: str | os.PathLike, rows_or_table: NgsimTable | np.ndarray, *, allow_gaps: bool = False
+    path: str | os.PathLike,
+    rows_or_table: NgsimTable | np.ndarray,
+    *,
+    allow_gaps: bool = False,
+    plausibility: Plausibility | None = I80_PLAUSIBILITY,
 ) -> Path:
     """Write rows in the whitespace NGSIM format, atomically; returns the path.
 
@@ -841,9 +983,10 @@ def write_ngsim(
     order and numeric types; written in the given row order).  Floats get 3 decimals, integers are
     written as integers; a ".gz" path is gzipped (deterministically).  Rows the reader would reject
     raise `NgsimFormatError` (line = the line the row would have had) and nothing is written;
-    frame gaps only with allow_gaps=True (such a file then reads with on_error="skip").
+    frame gaps only with allow_gaps=True (such a file then reads with on_error="skip").  plausibility:
+    as in `read_ngsim` (write with the ranges the file will be read with).
     """
-    rows = _rows_for_writing(path, rows_or_table, allow_gaps, first_line=1)
+    rows = _rows_for_writing(path, rows_or_table, allow_gaps, 1, plausibility)
     return _atomic_write(path, lambda f: _write_rows(f, rows, _WS_FORMAT))
 
 
@@ -853,12 +996,13 @@ def write_ngsim_csv(
     *,
     location: str | None = None,
     allow_gaps: bool = False,
+    plausibility: Plausibility | None = I80_PLAUSIBILITY,
 ) -> Path:
     """Write rows as CSV with a header of `NGSIM_COLUMNS` (plus a Location column if given).
 
     Same validation, rounding and atomicity as `write_ngsim`; `read_ngsim` reads it back.
     """
-    rows = _rows_for_writing(path, rows_or_table, allow_gaps, first_line=2)
+    rows = _rows_for_writing(path, rows_or_table, allow_gaps, 2, plausibility)
     columns = list(NGSIM_COLUMNS) + ([] if location is None else ["Location"])
     if location is not None and ("," in location or '"' in location or "\n" in location):
         raise ValueError(f"location must not contain commas, quotes or newlines: {location!r}")
@@ -874,7 +1018,11 @@ def write_ngsim_csv(
 
 
 def _rows_for_writing(
-    path: str | os.PathLike, rows_or_table: NgsimTable | np.ndarray, allow_gaps: bool, first_line: int
+    path: str | os.PathLike,
+    rows_or_table: NgsimTable | np.ndarray,
+    allow_gaps: bool,
+    first_line: int,
+    plausibility: Plausibility | None,
 ) -> np.ndarray:
     rows = rows_or_table.rows if isinstance(rows_or_table, NgsimTable) else _coerce_rows(rows_or_table)
     shown = os.fspath(path)
@@ -882,16 +1030,24 @@ def _rows_for_writing(
         # The reader rejects an empty file; writing one would only move the error.
         raise NgsimFormatError(shown, None, None, "refusing to write: no rows")
     values = np.column_stack([rows[n].astype(np.float64) for n in _FIELDS])
-    code, column = _check_values(values)
+    code, column = _check_values(values, plausibility)
     bad = np.flatnonzero(code)
     if len(bad):
         i, col = int(bad[0]), int(column[bad[0]])
-        msg = _value_message(int(code[i]), col, values[i, col])
+        msg = _value_message(int(code[i]), col, values[i, col], plausibility)
         raise NgsimFormatError(
             shown, i + first_line, NGSIM_COLUMNS[col], f"refusing to write: {msg}",
             _VALUE_REASONS[code[i]],
         )  # fmt: skip
     cont = _continuity(rows["vehicle_id"], rows["frame_id"])
+    if plausibility is not None:
+        at, prev, c_at, col_at = _implied_faults(values, cont.order, plausibility)
+        if len(at):
+            j = int(np.argmin(at))
+            i, c = int(at[j]), int(c_at[j])
+            msg = _implied_message(c, values, i, int(prev[j]), int(prev[j]) + first_line, plausibility)
+            raise NgsimFormatError(shown, i + first_line, NGSIM_COLUMNS[int(col_at[j])],
+                                   f"refusing to write: {msg}", _VALUE_REASONS[c])
     for at, prev, reason, what in (
         (cont.dup_at, cont.dup_first, "duplicate", "duplicate (vehicle_id, frame_id) of row"),
         (cont.gap_at, cont.gap_prev, "frame_gap", "frame gap (pass allow_gaps=True) after row"),

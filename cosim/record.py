@@ -30,17 +30,20 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import fcntl
+import functools
 import hashlib
 import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from cosim.errors import InputError
 from cosim.network import DEFAULT_NET, RAMP_LANE, RoadMap
 from cosim.ngsim import NGSIM_DTYPE, write_ngsim
 from cosim.results import code_version
@@ -320,6 +323,51 @@ def _sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=64)
+def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
+    del size, mtime_ns  # part of the cache key only: a changed file is hashed again
+    return _sha256_file(Path(path))
+
+
+def file_sha256(path: str | Path) -> str:
+    """sha256 (hex) of a file's bytes, computed once per process per (path, size, mtime)."""
+    p = Path(path).resolve()
+    st = p.stat()
+    return _sha256_cached(str(p), st.st_size, st.st_mtime_ns)
+
+
+def sidecar_of(txt: str | Path) -> Path:
+    """The provenance sidecar written beside a recording: <stem>.json for <stem>.txt."""
+    txt = Path(txt)
+    stem = txt.name[: -len(".txt")] if txt.name.endswith(".txt") else txt.name
+    return txt.with_name(stem + ".json")
+
+
+def verified_sha256(txt: str | Path) -> str:
+    """sha256 of a trajectories file, checked against the `trajectories_sha256` of its sidecar where it
+    has one (a recording; real NGSIM files have none).  Raises `SidecarMismatch` (an InputError) when the
+    file is not the one its sidecar describes: truncated, cut short by a full disk, or edited."""
+    txt = Path(txt)
+    digest = file_sha256(txt)
+    sidecar = sidecar_of(txt)
+    if not sidecar.is_file():
+        return digest
+    try:
+        expected = json.loads(sidecar.read_text(encoding="utf-8")).get("trajectories_sha256")
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError) as exc:
+        raise SidecarMismatch(f"{sidecar}: unreadable sidecar of {txt.name} ({type(exc).__name__}); "
+                              "re-record the slot or delete the sidecar") from None
+    if expected is not None and expected != digest:
+        raise SidecarMismatch(
+            f"{txt}: does not match the sha256 in its sidecar {sidecar.name} (truncated or edited?): "
+            f"re-record it (make_dataset.py record) or, for a deliberate edit, delete the sidecar")
+    return digest
+
+
+class SidecarMismatch(InputError):
+    """A recording whose bytes are not those its sidecar's sha256 describes."""
 
 
 class _Columns:
@@ -690,24 +738,69 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
     """Path of a recorded slot file that exists, recording it into `cache_dir()` on first use.
 
     The file name carries a hash of what determines its content, so a change of the code, the net or
-    SUMO records a fresh file instead of reusing a stale one.  Concurrent callers (a process pool)
-    wait on a lock instead of recording twice.  The default 2-minute slot takes about 20-40 s once.
+    SUMO records a fresh file instead of reusing a stale one.  A cached file that does not match its
+    sidecar's sha256 (cut short, edited) is recorded again.  Concurrent callers (a process pool) wait on
+    a lock instead of recording twice.  The default 2-minute slot takes about 20-40 s once.  A cache
+    directory that cannot be written raises `InputError` (one line naming it and $I80_COSIM_CACHE).
     """
     spec = slot_spec(slot)
     net_file = Path(net_file)
     key = _recording_key(spec, minutes, seed, net_file)
     out_dir = cache_dir()
-    out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"trajectories-{slot}-{minutes:g}min-seed{seed}-{key}"
     path = out_dir / f"{stem}.txt"
-    if path.is_file() and (out_dir / f"{stem}.json").is_file():
+    if _cached_recording_ok(path):
         return path
-    with open(out_dir / f"{stem}.lock", "w") as lock:
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        lock = open(out_dir / f"{stem}.lock", "w")  # held across the recording below
+    except OSError as exc:
+        raise InputError(f"{out_dir}: cache directory not writable ({exc.strerror or exc}); set "
+                         f"{CACHE_ENV} to a writable directory") from None
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            if not (path.is_file() and (out_dir / f"{stem}.json").is_file()):
+            if not _cached_recording_ok(path):
                 rec = record(spec, minutes=minutes, seed=seed, net_file=net_file)
-                write_recording(rec, out_dir, stem=stem)
+                try:
+                    write_recording(rec, out_dir, stem=stem)
+                except OSError as exc:
+                    raise InputError(f"{out_dir}: cannot write the recording ({exc.strerror or exc}); set "
+                                     f"{CACHE_ENV} to a writable directory") from None
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+    verified_sha256(path)
     return path
+
+
+def _cached_recording_ok(path: Path) -> bool:
+    """Whether a cached recording and its sidecar exist and agree (warns when they do not)."""
+    if not (path.is_file() and sidecar_of(path).is_file()):
+        return False
+    try:
+        verified_sha256(path)
+    except SidecarMismatch as exc:
+        warnings.warn(f"{exc}; recording it again", stacklevel=3)
+        return False
+    return True
+
+
+def check_output_dir(out_dir: str | Path, names: Sequence[str], overwrite: bool = False) -> Path:
+    """Check, before any simulation, that `names` can be written into `out_dir`: it is (or can be made) a
+    directory, a file can be created in it, and none of `names` exists unless `overwrite`.  Raises
+    `InputError` with one line naming the path otherwise; returns the directory (created if missing)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: --out must be a directory, this is a file")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write here ({exc.strerror or exc})") from None
+    if not overwrite:
+        for name in names:
+            if (out / name).exists():
+                raise InputError(f"{out / name}: exists; pass --force to overwrite it, or another --out")
+    return out

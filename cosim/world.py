@@ -6,6 +6,7 @@ data directory (`get_world`).
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from functools import lru_cache
 from pathlib import Path
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 
 from cosim import ngsim
+from cosim.errors import InputError
 from cosim.network import DEFAULT_NET, RoadMap
 from cosim.render import EgoRenderer
 from cosim.traffic.log import LogIndex
@@ -24,6 +26,12 @@ MIN_EPISODE_FRAMES = CONTEXT + 50
 """An ego needs its context plus 5 s of log to be worth an episode."""
 ENTRY_X = 30.0
 """Episode vehicles enter the study area: their first logged front x is below this [m]."""
+SMOOTHING_WINDOW = 15
+"""Rolling-mean window of the logged positions [frames] (PPUU's)."""
+
+
+class SlotFileMissing(InputError, FileNotFoundError):
+    """A data directory without the trajectories file of a slot."""
 
 
 class World:
@@ -36,6 +44,8 @@ class World:
         self.renderer = EgoRenderer(self.roadmap)
         self.static_map = self.renderer.static_map
         self._logs: dict[str, LogIndex] = {}
+        self._hashes: dict[str, str] = {}  # slot -> sha256 of its trajectories (or of an added log)
+        self._read: set[str] = set()  # slots whose log was read from a file
 
     # -- logs -------------------------------------------------------------------------------------
 
@@ -44,33 +54,86 @@ class World:
         if self.data_dir is not None:
             path = self.data_dir / f"trajectories-{slot}.txt"
             if not path.is_file():
-                raise FileNotFoundError(f"{path}: no trajectories file for slot {slot} in {self.data_dir}")
+                raise SlotFileMissing(f"{path}: no trajectories file for slot {slot} in {self.data_dir}")
             return path
         from cosim.record import default_slot_path
 
         return default_slot_path(slot)
 
-    def add_log(self, name: str, log: LogIndex) -> None:
-        """Register a log under a slot name (scenarios build theirs in code)."""
+    # -- data identity (what an EpisodeKey's data_hash / net_hash hold) -----------------------------
+
+    def slot_sha256(self, slot: str) -> str:
+        """sha256 (64 hex digits) of the slot's trajectories file, computed once per process and checked
+        against the sha256 in the recording's sidecar where there is one (`InputError` if they differ:
+        a truncated or edited recording).  For a log added with `add_log`, the hash given there or one
+        of its tracks' contents."""
+        if slot not in self._hashes:
+            from cosim.record import verified_sha256
+
+            self._hashes[slot] = verified_sha256(self.slot_path(slot))
+        return self._hashes[slot]
+
+    def net_sha256(self) -> str:
+        """sha256 (64 hex digits) of the SUMO net file the world (and every episode in it) runs on."""
+        from cosim.record import file_sha256
+
+        return file_sha256(self.net_file)
+
+    def identity(self, slot: str) -> dict[str, str]:
+        """The data-identity fields of an `EpisodeKey` for an episode in `slot` of this world:
+        {"data_hash": ..., "net_hash": ...} (HASH_DIGITS hex digits of `slot_sha256` and `net_sha256`).
+        Use as `EpisodeKey(..., **world.identity(slot))` or
+        `dataclasses.replace(key, **world.identity(key.slot))`."""
+        from cosim.results import HASH_DIGITS
+
+        return {"data_hash": self.slot_sha256(slot)[:HASH_DIGITS],
+                "net_hash": self.net_sha256()[:HASH_DIGITS]}
+
+    def check_key(self, key) -> None:
+        """Raise `InputError` unless the key's data_hash and net_hash are this world's for its slot (an
+        empty hash is a mismatch: the key does not say what data it ran on)."""
+        want = self.identity(key.slot)
+        for name, value in want.items():
+            have = getattr(key, name)
+            if have != value:
+                raise InputError(f"episode key {key.id()}: {name} {have!r} is not the world's {value!r} "
+                                 f"(slot {key.slot}: {self._slot_source(key.slot)}, net {self.net_file})")
+
+    def _slot_source(self, slot: str) -> str:
+        return "added log" if slot in self._logs and slot not in self._read else str(self.slot_path(slot))
+
+    # -- logs -------------------------------------------------------------------------------------
+
+    def add_log(self, name: str, log: LogIndex, sha256: str | None = None) -> None:
+        """Register a log under a slot name (scenarios build theirs in code).  sha256: its identity in
+        episode keys (default: a hash of the tracks' contents, so different logs never share keys)."""
         self._logs[name] = log
+        self._read.discard(name)
+        self._hashes[name] = sha256 if sha256 is not None else _log_sha256(log)
 
     def log(self, slot: str) -> LogIndex:
         if slot not in self._logs:
+            path = self.slot_path(slot)
+            self.slot_sha256(slot)  # a recording cut short fails here, before a warning about its last row
             # Real NGSIM files carry the odd bad row; an episode runner should not refuse a whole slot
             # for one, but the user must hear about it (`make_dataset.py check` gives every line).
-            table = ngsim.read_ngsim(self.slot_path(slot), on_error="skip")
+            table = ngsim.read_ngsim(path, on_error="skip")
             if table.skipped_reasons:
                 examples = "; ".join(table.skipped_examples.values())
                 warnings.warn(f"{table.path}: skipped {table.skipped} bad rows {table.skipped_reasons} "
                               f"(first of each: {examples})", stacklevel=2)
-            tracks = ngsim.to_tracks(table, smoothing_window=15)
+            tracks = ngsim.to_tracks(table, smoothing_window=SMOOTHING_WINDOW)
             # A vehicle with frame gaps gives several segments; the episode keys vehicles by id, so keep
             # each vehicle's longest segment.
             best: dict[int, ngsim.VehicleTrack] = {}
             for t in tracks:
                 if t.vehicle_id not in best or len(t) > len(best[t.vehicle_id]):
                     best[t.vehicle_id] = t
+            if not best:
+                raise InputError(f"{path}: no vehicle has {SMOOTHING_WINDOW + 1} consecutive frames "
+                                 f"({table.n_rows} rows of {table.n_vehicles} vehicles)")
             self._logs[slot] = LogIndex(list(best.values()))
+            self._read.add(slot)
         return self._logs[slot]
 
     def episode_vehicles(self, slot: str) -> np.ndarray:
@@ -83,7 +146,9 @@ class World:
         ids = [vid for vid, t in log.tracks.items()
                if len(t) >= MIN_EPISODE_FRAMES and t.front[0, 0] < ENTRY_X and t.front[-5, 0] >= SUCCESS_X]
         if not ids:
-            raise ValueError(f"slot {slot}: no vehicle enters the study area with enough frames")
+            raise InputError(f"{self._slot_source(slot)}: no vehicle of slot {slot} enters the study area "
+                             f"(front x < {ENTRY_X} m) with {MIN_EPISODE_FRAMES} frames and reaches "
+                             f"x = {SUCCESS_X} m")
         return np.array(sorted(ids), dtype=np.int64)
 
     def pick_vehicles(self, slot: str, n: int) -> list[int]:
@@ -107,6 +172,17 @@ class World:
     def lane_frame(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lateral offset (n,) [m, + left] from the lane centre and the lane's unit direction (n, 2)."""
         return self.roadmap.lane_frame(points)
+
+
+def _log_sha256(log: LogIndex) -> str:
+    """sha256 of what a log holds: ids, frames, positions, headings, speeds and sizes of every track."""
+    h = hashlib.sha256()
+    for vid in sorted(log.tracks):
+        t = log.tracks[vid]
+        h.update(np.array([vid, len(t), t.length, t.width], dtype=np.float64).tobytes())
+        for a in (t.frames, t.front, t.heading, t.speed):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 @lru_cache(maxsize=4)

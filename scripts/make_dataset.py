@@ -18,11 +18,19 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, build_network  # noqa: E402
-from cosim.ngsim import FOOT, NgsimFormatError, read_ngsim  # noqa: E402
-from cosim.record import SLOTS, TrackingNoise, record, write_recording  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
+from cosim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, RoadMap, build_network  # noqa: E402
+from cosim.ngsim import FOOT, read_ngsim  # noqa: E402
+from cosim.record import (  # noqa: E402
+    SLOTS,
+    TrackingNoise,
+    check_output_dir,
+    record,
+    slot_file_names,
+    write_recording,
+)
 
-EXIT_BAD_FILE = 2
+EXIT_BAD_FILE = EXIT_BAD_INPUT
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -32,9 +40,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     r = sub.add_parser("record", help="simulate a slot in SUMO and write it in the NGSIM format")
     r.add_argument("--slot", default="0500-0515", choices=[*SLOTS, "all"],
                    help="slot to record, or all three (default %(default)s)")
-    r.add_argument("--minutes", type=float, default=15.0, help="recorded minutes (default %(default)s)")
+    r.add_argument("--minutes", type=_positive_minutes, default=15.0,
+                   help="recorded minutes (default %(default)s)")
     r.add_argument("--seed", type=int, default=1, help="SUMO and demand seed (default %(default)s)")
     r.add_argument("--out", default="data", help="output directory (default %(default)s)")
+    r.add_argument("--force", action="store_true", help="overwrite existing slot files in --out")
     r.add_argument("--net", default=str(DEFAULT_NET), help="SUMO net (default: the bundled I-80 net)")
     r.add_argument("--noise", action="store_true",
                    help="add video-tracking-like position noise (0.3 ft lateral, 1 ft longitudinal)")
@@ -49,8 +59,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _positive_minutes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of minutes, got {text!r}")
+    return value
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     slots = list(SLOTS) if args.slot == "all" else [args.slot]
+    # Everything that can go wrong with the output or the net is checked before minutes of simulation.
+    names = [name for slot in slots for name in slot_file_names(slot)]
+    check_output_dir(args.out, names, overwrite=args.force)
+    RoadMap.load(args.net)
     for slot in slots:
         t0 = time.perf_counter()
         rec = record(slot, minutes=args.minutes, seed=args.seed, net_file=args.net,
@@ -83,9 +107,6 @@ def summary(path: str) -> dict:
 def cmd_check(args: argparse.Namespace) -> int:
     try:
         info = summary(args.file)
-    except NgsimFormatError as exc:
-        print(str(exc), file=sys.stderr)
-        return EXIT_BAD_FILE
     except OSError as exc:
         print(f"{args.file}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_FILE
@@ -105,7 +126,17 @@ def cmd_build_net(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
+    """Run a subcommand; bad input (`InputError`, NGSIM format errors included) is one line on stderr and
+    exit status 2."""
     args = parse_args(argv)
+    try:
+        return _dispatch(args)
+    except InputError as exc:
+        print(str(exc), file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     return {"record": cmd_record, "check": cmd_check, "build-net": cmd_build_net}[args.command](args)
 
 

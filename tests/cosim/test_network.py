@@ -284,6 +284,16 @@ def test_default_is_cached_and_errors_are_clear(tmp_path):
     bad.write_text("<net><edge id='a'")
     with pytest.raises(NetworkError, match="not a readable SUMO net"):
         RoadMap.load(bad)
+    # A missing or truncated net is bad input: one line naming the file and how to rebuild the nets.
+    from cosim.errors import InputError
+
+    data = DEFAULT_NET.read_bytes()
+    bad.write_bytes(data[: len(data) // 3])
+    for path in (bad, tmp_path / "missing.net.xml"):
+        with pytest.raises(InputError) as info:
+            RoadMap.load(path)
+        assert "\n" not in str(info.value) and str(path.name) in str(info.value)
+        assert "python scripts/make_dataset.py build-net" in str(info.value)
     with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
         RoadMap.default().locate(np.zeros((3, 3)))
 

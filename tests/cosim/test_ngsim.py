@@ -79,8 +79,13 @@ def _rows(n_vehicles: int = 4, n_frames: int = 30) -> np.ndarray:
     rng = np.random.default_rng(0)
     rows["vehicle_id"], rows["frame_id"], rows["total_frames"] = vid, fr, n_frames
     rows["global_time"] = T0 + 100 * fr
-    for name in ("local_x", "local_y", "global_x", "global_y", "v_vel", "v_acc", "space_headway"):
+    for name in ("global_x", "global_y", "space_headway"):
         rows[name] = np.round(rng.uniform(-50, 2000, n), 3)
+    # Positions, speeds and accelerations vary but stay plausible (ngsim.Plausibility).
+    rows["local_x"] = np.round(6.0 + 12 * (vid % 3) + rng.uniform(-0.5, 0.5, n), 3)
+    rows["local_y"] = np.round(100.0 + 40 * vid + 3.0 * fr + rng.uniform(0, 0.9, n), 3)
+    rows["v_vel"] = np.round(30.0 + rng.uniform(-2, 2, n), 3)
+    rows["v_acc"] = np.round(rng.uniform(-11, 11, n), 3)
     rows["v_length"], rows["v_width"] = 14.5, 6.123
     rows["v_class"] = (vid % 3) + 1
     rows["lane_id"] = (fr % 8) + 1
@@ -234,6 +239,17 @@ BAD_ROWS = {
     # Vehicle 2 loses frames 24-25 (lines 15-16): the first row after the gap is reported, the
     # rows are kept.
     "frame_gap": (lambda ls: ls.__delitem__(slice(14, 16)), 15, "Frame_ID", "frame_gap", 28, False),
+    # Plausibility (issue 11 item 3): positions in the study area, speeds, accelerations.
+    "local_y_1e30": (lambda ls: _set(ls, 12, "Local_Y", "1e30"), 13, "Local_Y", "out_of_area", 29, True),
+    "local_x_far": (lambda ls: _set(ls, 4, "Local_X", "500.0"), 5, "Local_X", "out_of_area", 29, True),
+    "negative_speed": (lambda ls: _set(ls, 16, "v_Vel", "-5.00"), 17, "v_Vel", "speed", 29, True),
+    "speed_high": (lambda ls: _set(ls, 17, "v_Vel", "900.00"), 18, "v_Vel", "speed", 29, True),
+    "acceleration": (lambda ls: _set(ls, 23, "v_Acc", "-400.0"), 24, "v_Acc", "acceleration", 29, True),
+    # The last row of vehicle 1 (line 10) jumps 50 ft ahead: a 530 ft/s step.
+    "jump": (lambda ls: _set(ls, 9, "Local_Y", f"{float(ls[9][5]) + 50:.3f}"), 10, "Local_Y",
+             "implied_speed", 29, False),
+    # The last row of vehicle 3 (line 30): v_Vel 30 -> 45 ft/s in 0.1 s, 150 ft/s^2.
+    "speed_step": (lambda ls: _set(ls, 29, "v_Vel", "45.00"), 30, "v_Vel", "implied_accel", 29, False),
 }
 
 
@@ -263,6 +279,75 @@ def test_bad_row_is_reported_with_line_and_field_and_counted_when_skipping(
     assert table.skipped_examples[reason] == str(err)
     # The rows kept are exactly the good ones.
     assert not np.any(table.rows["lane_id"] > 8) and np.all(table.rows["v_length"] > 0)
+
+
+def test_a_spike_reports_its_own_line_and_plausibility_can_be_turned_off(tmp_path):
+    lines = _lines()
+    _set(lines, 4, "Local_Y", "600.000")  # vehicle 1, frame 24: 390 ft ahead of its neighbours
+    path = _write_text(tmp_path / "t.txt", lines)
+    with pytest.raises(NgsimFormatError) as info:
+        read_ngsim(path)
+    assert (info.value.line, info.value.field, info.value.reason) == (5, "Local_Y", "implied_speed")
+    assert "from line 4" in str(info.value) and "ft/s, more than 200" in str(info.value)
+    # Skipping drops the spike and the row after it (the step back is as implausible).
+    table = read_ngsim(path, on_error="skip")
+    assert table.skipped_reasons == {"implied_speed": 2, "frame_gap": 1} and table.n_rows == 28
+    assert read_ngsim(path, plausibility=None).n_rows == 30
+    wide = ngsim.Plausibility(max_implied_speed_ft_s=5000.0)
+    assert read_ngsim(path, plausibility=wide).n_rows == 30
+
+
+def test_writer_refuses_implausible_rows_unless_told_otherwise(tmp_path):
+    rows = _rows(2, 4)
+    rows["local_y"][5] = 1e30
+    with pytest.raises(NgsimFormatError, match=r":6: field Local_Y: refusing to write: outside the study"):
+        write_ngsim(tmp_path / "t.txt", rows)
+    rows["local_y"][5] = rows["local_y"][4] + 100.0
+    with pytest.raises(NgsimFormatError, match=r":6: field Local_Y: refusing to write: vehicle 2 moves"):
+        write_ngsim(tmp_path / "t.txt", rows)
+    write_ngsim(tmp_path / "t.txt", rows, plausibility=None)
+    assert read_ngsim(tmp_path / "t.txt", plausibility=None).n_rows == 8
+
+
+def test_format_errors_are_input_errors():
+    from cosim.errors import InputError
+
+    assert issubclass(NgsimFormatError, InputError)
+
+
+BINARY_FILES = {
+    # name: (file name, bytes, part of the one-line message)
+    "random_bytes": ("t.txt", np.random.default_rng(3).bytes(5000), "binary data"),
+    "short_random": ("t.txt", bytes(range(0, 256, 7)), "binary data"),
+    "truncated_gz": ("t.txt.gz", (lambda z: z[: len(z) // 2])(gzip.compress(
+        "".join("  ".join(t) + "\n" for t in _lines(20, 50)).encode())), "corrupt or truncated gzip"),
+    "not_gzip_after_magic": ("t.txt.gz", b"\x1f\x8b" + b"garbage" * 10, "corrupt or truncated gzip"),
+    "zip": ("t.zip", b"PK\x03\x04" + b"\x14" * 40, "a zip archive"),
+    "bzip2": ("t.txt.bz2", b"BZh91AY&SY" + bytes(40), "a bzip2 archive"),
+}
+
+
+@pytest.mark.parametrize("kind", list(BINARY_FILES))
+def test_binary_or_compressed_input_is_one_error_naming_the_file(tmp_path, kind):
+    # Issue 11 item 4: random bytes gave `_csv.Error`, a truncated .gz an `EOFError`.
+    name, data, message = BINARY_FILES[kind]
+    path = tmp_path / name
+    path.write_bytes(data)
+    for mode in ("raise", "skip"):
+        with pytest.raises(NgsimFormatError, match=message) as info:
+            read_ngsim(path, on_error=mode)
+        assert str(info.value).startswith(str(path)) and "\n" not in str(info.value)
+
+
+def test_a_stray_carriage_return_in_a_csv_line_is_a_bad_row(tmp_path):
+    lines = _lines(2, 3)
+    body = [",".join(NGSIM_COLUMNS)] + [",".join(t) for t in lines]
+    body[3] = body[3].replace(",", ",\r", 1)  # inside line 4
+    (tmp_path / "t.csv").write_bytes(("\n".join(body) + "\n").encode())
+    with pytest.raises(NgsimFormatError, match="unreadable line") as info:
+        read_ngsim(tmp_path / "t.csv")
+    assert info.value.line == 4
+    assert read_ngsim(tmp_path / "t.csv", on_error="skip").n_rows == 5
 
 
 def test_message_reads_like_a_compiler_error(tmp_path):
@@ -553,12 +638,17 @@ def _slot_rows(n_vehicles: int, n_frames: int) -> np.ndarray:
     rows["frame_id"] = start + np.tile(np.arange(n_frames), n_vehicles)
     rows["total_frames"] = n_frames
     rows["global_time"] = T0 + 100 * rows["frame_id"]
-    rows["local_x"] = np.round(rng.uniform(0, 80, n), 3)
-    rows["local_y"] = np.round(rng.uniform(0, 1700, n), 3)
+    # Plausible motion (ngsim.Plausibility): each vehicle drives along its lane at its own speed
+    # (2-3.2 ft per frame) with small lateral wobble and speed noise.
+    step = np.repeat(rng.uniform(2.0, 3.0, n_vehicles), n_frames) + rng.uniform(0, 0.2, n)
+    local_y = np.cumsum(step).reshape(n_vehicles, n_frames)
+    local_y -= local_y[:, :1] - rng.uniform(0, 100, (n_vehicles, 1))
+    rows["local_x"] = np.round(np.repeat(rng.uniform(0, 80, n_vehicles), n_frames) + rng.uniform(0, 1, n), 3)
+    rows["local_y"] = np.round(local_y.ravel(), 3)
     rows["global_x"] = np.round(6042000 + rng.uniform(0, 1000, n), 3)
     rows["global_y"] = np.round(2133000 + rng.uniform(0, 1000, n), 3)
     rows["v_length"], rows["v_width"], rows["v_class"] = 14.5, 6.0, 2
-    rows["v_vel"] = np.round(rng.uniform(0, 70, n), 2)
+    rows["v_vel"] = np.round(step / FRAME_DT + rng.uniform(-1, 1, n), 2)
     rows["v_acc"] = np.round(rng.uniform(-11, 11, n), 2)
     rows["lane_id"] = rng.integers(1, 8, n)
     rows["preceding"] = rng.integers(0, n_vehicles, n)

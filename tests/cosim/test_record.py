@@ -12,17 +12,21 @@ import numpy as np
 import pytest
 
 from cosim.collision import box_corners, overlaps
+from cosim.errors import InputError
 from cosim.network import DEFAULT_NET, HOV_NET, REPO_ROOT, RoadMap
 from cosim.ngsim import FOOT, read_ngsim, to_tracks
 from cosim.record import (
     CACHE_ENV,
     NO_HEADWAY_S,
     SLOTS,
+    SidecarMismatch,
     TrackingNoise,
     bottleneck_speed,
+    check_output_dir,
     default_slot_path,
     demand_xml,
     record,
+    verified_sha256,
     write_recording,
 )
 
@@ -312,6 +316,36 @@ def test_default_slot_path_records_once_into_the_cache(tmp_path, monkeypatch):
     assert default_slot_path("0400-0415", minutes=0.2, seed=2) == path
     assert path.stat().st_mtime_ns == mtime  # not recorded again
     assert default_slot_path("0400-0415", minutes=0.2, seed=3) != path
+
+
+def test_a_truncated_cached_recording_is_recorded_again(tmp_path, monkeypatch):
+    # Issue 11 item 9: a cached file cut in half (sidecar intact) was used, with a warning about a bad row.
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+    path = default_slot_path("0400-0415", minutes=0.2, seed=2)
+    good = path.read_bytes()
+    path.write_bytes(good[: len(good) // 2])
+    with pytest.warns(UserWarning, match="does not match the sha256 in its sidecar.*recording it again"):
+        again = default_slot_path("0400-0415", minutes=0.2, seed=2)
+    assert again == path and path.read_bytes() == good
+    assert verified_sha256(path) == hashlib.sha256(good).hexdigest()
+    # Outside the cache (a data directory) the mismatch is an error, not a silent re-record.
+    path.write_bytes(good[:1000])
+    with pytest.raises(SidecarMismatch, match=r"re-record it .* for a deliberate edit, delete the sidecar"):
+        verified_sha256(path)
+
+
+def test_check_output_dir(tmp_path):
+    names = ["trajectories-0400-0415.txt", "trajectories-0400-0415.json"]
+    assert check_output_dir(tmp_path / "new" / "dir", names) == tmp_path / "new" / "dir"
+    (tmp_path / names[1]).write_text("{}")
+    with pytest.raises(InputError, match="trajectories-0400-0415.json: exists; pass --force"):
+        check_output_dir(tmp_path, names)
+    assert check_output_dir(tmp_path, names, overwrite=True) == tmp_path
+    with pytest.raises(InputError, match="must be a directory"):
+        check_output_dir(tmp_path / names[1], names)
+    with pytest.raises(InputError, match="cannot write here"):
+        check_output_dir(tmp_path / names[1] / "sub", names)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new", names[1]]  # no probe file left
 
 
 def test_cli_record_and_check(tmp_path, capsys):

@@ -125,3 +125,42 @@ def test_garbage_lines_are_skipped(tmp_path, garbage):
     out.write_bytes(garbage + b"\n" + r.to_json().encode() + b"\n" + garbage)
     with pytest.warns(UserWarning, match=r":1: not a result record"):
         assert read_results(out) == [r]
+
+
+def test_the_world_tells_data_sets_and_nets_apart(tmp_path):
+    # Issue 11 item 2, end to end: data B is data A with one vehicle moved sideways; their keys differ.
+    import hashlib
+
+    from cosim.errors import InputError
+    from cosim.network import DEFAULT_NET, HOV_NET
+    from cosim.world import World
+
+    slot_file = "trajectories-0500-0515.txt"
+    text = "".join(
+        f"{v} {f} 30 {1113436800000 + 100 * f} {6.0 + 12 * v:.3f} {10.0 + 3 * f:.3f} 0 0 15 6 2 30 0 {v + 1} "
+        "0 0 0 9999.99\n" for v in (1, 2) for f in range(1, 31))
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "a" / slot_file).write_text(text)
+    (tmp_path / "b" / slot_file).write_text(text.replace(" 18.000 ", " 19.500 "))
+    a, b = World(tmp_path / "a"), World(tmp_path / "b")
+    ida, idb = a.identity("0500-0515"), b.identity("0500-0515")
+    assert ida["data_hash"] == hashlib.sha256(text.encode()).hexdigest()[:16]
+    assert ida["data_hash"] != idb["data_hash"] and ida["net_hash"] == idb["net_hash"]
+    assert ida["net_hash"] == hashlib.sha256(DEFAULT_NET.read_bytes()).hexdigest()[:16]
+    hov = World(tmp_path / "a", net_file=HOV_NET).identity("0500-0515")
+    assert hov["net_hash"] != ida["net_hash"]
+    key_a = EpisodeKey("0500-0515", 1, "idm", "replay", 0, 1, **ida)
+    key_b = dataclasses.replace(key_a, **idb)
+    assert key_a.id() != key_b.id()
+    a.check_key(key_a)
+    with pytest.raises(InputError, match="data_hash"):
+        a.check_key(key_b)
+    with pytest.raises(InputError, match="data_hash '' is not the world's"):
+        a.check_key(dataclasses.replace(key_a, data_hash=""))
+    # A log built in code gets a hash of its contents: two different logs never share keys.
+    a.add_log("scenario", a.log("0500-0515"))
+    b.add_log("scenario", b.log("0500-0515"))
+    assert a.identity("scenario")["data_hash"] != b.identity("scenario")["data_hash"]
+    a.add_log("named", a.log("0500-0515"), sha256="f" * 64)
+    assert a.identity("named")["data_hash"] == "f" * 16

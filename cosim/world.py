@@ -70,7 +70,11 @@ class World:
         if slot not in self._hashes:
             from cosim.record import verified_sha256
 
-            self._hashes[slot] = verified_sha256(self.slot_path(slot))
+            path = self.slot_path(slot)
+            try:
+                self._hashes[slot] = verified_sha256(path)
+            except OSError as exc:  # unreadable (permissions, I/O error): bad input, not a traceback
+                raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
         return self._hashes[slot]
 
     def net_sha256(self) -> str:

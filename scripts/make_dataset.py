@@ -27,6 +27,7 @@ from cosim.record import (  # noqa: E402
     check_output_dir,
     record,
     slot_file_names,
+    verified_sha256,
     write_recording,
 )
 
@@ -90,11 +91,14 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def summary(path: str) -> dict:
-    """Summary of a valid NGSIM file (raises NgsimFormatError on a bad one)."""
+    """Summary of a valid NGSIM file (raises NgsimFormatError on a bad one, `SidecarMismatch` on a
+    recording that is not the file its sidecar describes)."""
+    digest = verified_sha256(path)
     table = read_ngsim(path, on_error="raise")
     rows = table.rows
     return {
         "file": path,
+        "sha256": digest,
         "vehicles": table.n_vehicles,
         "rows": table.n_rows,
         "frames": table.n_frames,

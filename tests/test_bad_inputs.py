@@ -9,7 +9,9 @@ Each case builds its bad input in tmp_path and names the check it goes through:
   simulation would take seconds; `record` is replaced by a function that fails the test);
 - "cache": `default_slot_path` with $I80_COSIM_CACHE pointing at an unusable place -> `InputError`.
 
-Results files (a torn or non-UTF-8 last line is skipped, not fatal) are tested in tests/cosim/test_results.py.
+Results files are not bad input: a torn, garbage or non-UTF-8 line is skipped (the last one silently),
+so resume keeps working (`test_a_results_file_with_a_bad_last_line_still_resumes`; more in
+tests/cosim/test_results.py).
 """
 
 from __future__ import annotations
@@ -131,6 +133,8 @@ CASES = {
     # -- a recording cut short, its sidecar intact (issue 11 item 9)
     "truncated_recording": ("world", lambda d: _with_sidecar(d, cut=True),
                             "does not match the sha256 in its sidecar"),
+    "truncated_recording_check": ("check", lambda d: _with_sidecar(d, cut=True),
+                                  "does not match the sha256 in its sidecar"),
     "unreadable_sidecar": ("world", lambda d: _with_sidecar(d, cut=False).with_suffix(".json"),
                            "unreadable sidecar"),
     # -- output and cache places
@@ -221,3 +225,14 @@ def test_the_script_itself_exits_2_with_one_line(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and out.stdout == ""
     assert _one_line(out.stderr).startswith(f"{bad}:") and "binary data" in out.stderr
+
+
+def test_a_results_file_with_a_bad_last_line_still_resumes(tmp_path):
+    from cosim.results import EpisodeKey, EpisodeResult, append_result, completed_ids
+
+    out = tmp_path / "r.jsonl"
+    key = EpisodeKey(SLOT, 31, "idm", "replay", 0, 5, data_hash="0" * 16, net_hash="1" * 16)
+    append_result(out, EpisodeResult.failed(key, "x"))
+    with open(out, "ab") as fh:
+        fh.write(b'{"slot": "\xff\xfe')  # a kill mid-write, or a stray byte
+    assert completed_ids(out) == {EpisodeResult.failed(key, "x").key_id()}

@@ -1,0 +1,558 @@
+"""The learning data: per-vehicle episodes on disk and the loader that samples training `Batch`es from them.
+
+`cosim.dataset_build` writes a dataset directory; this module reads it with NumPy memory maps and torch
+only (no cosim, no SUMO), so training runs anywhere the directory is.  Layout (all `.npy` without
+pickles, plus one JSON manifest):
+
+    manifest.json        provenance, counts, raster spec, map config, normaliser, file shapes
+    episodes.npy         (E, 5) int64: slot index, vehicle id, log frame of row 0, frames n, row offset
+    car_sizes.npy        (E, 2) float32: length, width [m]
+    split.npy            (E,) int8: 0 train, 1 val, 2 test
+    ego.npy              (E, 117, 24) uint8: the ego footprint channel of each episode
+    states.npy           (N, 5) float64: rear-centre x, y [m], unit heading, speed [m/s] per frame
+    actions.npy          (N, 2) float64: action at frame t (maps state t onto t+1); NaN on an episode's
+                         last frame (no next state)
+    costs.npy            (N, 3) float32: PPUU proximity, lane, off-road cost of each frame
+    frames.npy           (N, 3, 117, 24) uint8: lanes, vehicles, off-road (absent for a boxes-only build)
+    static_map.npy       (2, H, W) float32: the road's pre-filtered fine grid (ppuu.static_map.StaticMap)
+    vehicles-<slot>-offsets.npy  (F + 1,) int64: rows of log frame first_frame + k are [o[k], o[k+1])
+    vehicles-<slot>-boxes.npy    (R, 7) float32: centre x, y [m], unit heading, length, width [m],
+                                 speed [m/s] (backward difference |c_t - c_{t-1}| / dt, the first
+                                 frame's forward one), rows sorted by (frame, vehicle id)
+    vehicles-<slot>-ids.npy      (R,) int64: the rows' vehicle ids
+
+Episode rows are contiguous: episode e holds rows offset .. offset + n - 1, frame k of it being log frame
+first + k of its slot.  Rasters rendered on the fly (`render_scenes`) use the batched renderer of
+ppuu.raster on the stored vehicle boxes and static map, quantised to uint8 like the stored frames, and
+equal the stored frames (the builder renders them with the same function).
+
+Sampling follows the reference code (PPUU `get_batch_fm`): a uniformly random episode of the split with at
+least n_cond + n_pred frames, then a uniformly random start t0 in [0, n - n_cond - n_pred]; context =
+frames t0 .. t0 + n_cond - 1, targets the next n_pred, actions[t0 + n_cond - 1 + k] for k < n_pred.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ppuu import kinematics
+from ppuu.batch import Batch, Normaliser
+from ppuu.costs import ppuu_cost
+from ppuu.raster import render_ego, render_static, render_vehicles, to_uint8
+from ppuu.raster_spec import DEFAULT_SPEC, RasterSpec
+from ppuu.static_map import MapConfig, StaticMap
+
+FORMAT = "i80-cosim-episodes"
+"""manifest["format"] of a dataset directory."""
+FORMAT_VERSION = 1
+"""manifest["version"]: bumped when the layout changes."""
+SPLITS = ("train", "val", "test")
+"""Split names, in the order of their codes in split.npy."""
+CULL_RADIUS = 50.0
+"""Vehicles whose centre is farther than this along x or y [m] from an ego's centre cannot touch its
+raster (36.1 m half length + half a 20 m truck + slack)."""
+TARGET_MODES = ("actual", "reference")
+"""Ego poses of target frames: the logged states, or the zero-action reference trajectory from the last
+context state (`ppuu.planning.reference_trajectory`: keep speed and heading)."""
+EPISODE_COLUMNS = ("slot", "vehicle_id", "first_frame", "frames", "offset")
+"""Columns of episodes.npy."""
+
+
+# ----------------------------------------------------------------------------------------------
+# On-the-fly rendering from stored vehicle boxes
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SlotVehicles:
+    """Every logged vehicle of one slot, per frame: what the on-the-fly renderer draws."""
+
+    first_frame: int
+    """Log frame id of offsets[0]."""
+    offsets: np.ndarray
+    """(F + 1,) int64: the rows of frame first_frame + k are offsets[k] .. offsets[k + 1] - 1."""
+    boxes: np.ndarray
+    """(R, 7) float32: centre x, y [m], unit heading u_x, u_y, length, width [m], speed [m/s]."""
+    ids: np.ndarray
+    """(R,) int64 vehicle ids."""
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.offsets) - 1
+
+    def rows(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) row ranges (n,) of log frames (n,); a ValueError names a frame outside the slot."""
+        k = np.asarray(frames, dtype=np.int64) - self.first_frame
+        if k.size and (k.min() < 0 or k.max() >= self.n_frames):
+            bad = int(np.asarray(frames).ravel()[np.flatnonzero((k < 0) | (k >= self.n_frames))[0]])
+            raise ValueError(f"frame {bad} outside the slot's frames {self.first_frame}.."
+                             f"{self.first_frame + self.n_frames - 1}")
+        return self.offsets[k], self.offsets[k + 1]
+
+    def gather(self, frames: np.ndarray, exclude: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """All vehicles of each requested frame but one: boxes (n, m, 7) float32 and mask (n, m) bool
+        (False for padding and for the vehicle id `exclude` (n,) of that request)."""
+        lo, hi = self.rows(frames)
+        counts = hi - lo
+        m = max(int(counts.max()) if len(counts) else 0, 1)
+        idx = lo[:, None] + np.arange(m)[None, :]
+        mask = np.arange(m)[None, :] < counts[:, None]
+        idx = np.where(mask, idx, 0) if len(self.ids) else np.zeros_like(idx)
+        if len(self.ids) == 0:
+            return np.zeros((len(lo), m, 7), dtype=np.float32), np.zeros((len(lo), m), dtype=bool)
+        mask &= self.ids[idx] != np.asarray(exclude, dtype=np.int64)[:, None]
+        return np.asarray(self.boxes[idx]), mask
+
+
+@torch.no_grad()
+def render_boxes(static_map: StaticMap, centres: torch.Tensor, headings: torch.Tensor, boxes: torch.Tensor,
+                 mask: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
+    """uint8 frames (n, 3, rows, cols) of egos at geometric centres (n, 2) [m] with unit headings (n, 2),
+    among boxes (n, m, >=6) (BOX_FIELDS first; mask (n, m) marks the real ones).  Boxes farther than
+    CULL_RADIUS from an ego are dropped before rendering (they cannot reach its raster)."""
+    n = centres.shape[0]
+    spec = static_map.spec
+    out = torch.empty((n, 3, spec.rows, spec.cols), dtype=torch.uint8)
+    for a in range(0, n, chunk):
+        b = min(a + chunk, n)
+        c = centres[a:b].to(torch.float32)
+        h = headings[a:b].to(torch.float32)
+        bx = boxes[a:b, :, :6].to(torch.float32)
+        mk = mask[a:b] & ((bx[..., 0] - c[:, None, 0]).abs() < CULL_RADIUS) \
+            & ((bx[..., 1] - c[:, None, 1]).abs() < CULL_RADIUS)
+        static = render_static(static_map, c, h)
+        cars = render_vehicles(c, h, bx, mk, spec)
+        out[a:b, 0] = to_uint8(static[:, 0])
+        out[a:b, 1] = to_uint8(cars)
+        out[a:b, 2] = to_uint8(static[:, 1])
+    return out
+
+
+def ego_centres(states: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Geometric centres (..., 2) of kinematic states (..., 5) (rear centre) of cars of lengths (...)."""
+    return states[..., :2] + 0.5 * lengths[..., None] * states[..., 2:4]
+
+
+def render_scenes(static_map: StaticMap, vehicles: SlotVehicles, frames: np.ndarray, states: torch.Tensor,
+                  lengths: torch.Tensor, exclude: np.ndarray) -> torch.Tensor:
+    """uint8 frames (n, 3, rows, cols) of egos in kinematic states (n, 5) (rear centre, float) of lengths
+    (n,) [m] among the logged vehicles of log frames (n,) except vehicle ids `exclude` (n,)."""
+    boxes, mask = vehicles.gather(frames, exclude)
+    centres = ego_centres(states.to(torch.float64), lengths.to(torch.float64))
+    return render_boxes(static_map, centres, states[:, 2:4].to(torch.float64), torch.from_numpy(boxes),
+                        torch.from_numpy(mask))
+
+
+def frame_costs(frames_u8: torch.Tensor, lengths: torch.Tensor, widths: torch.Tensor,
+                speeds: torch.Tensor) -> torch.Tensor:
+    """PPUU (proximity, lane, off-road) costs (n, 3) float32 of uint8 frames (n, 3, rows, cols) of egos of
+    sizes (n,) [m] at speeds (n,) [m/s] (as cosim.world.World.step_costs: frames / 255)."""
+    c = ppuu_cost(frames_u8.to(torch.float32).div_(255.0), lengths.to(torch.float32),
+                  widths.to(torch.float32), speeds.to(torch.float32))
+    return torch.stack([c["proximity"], c["lane"], c["offroad"]], dim=-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The dataset
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    """Which samples a batch holds: episode e, start t0 (frame t0 of the episode is context frame 0)."""
+
+    episodes: np.ndarray
+    """(B,) int64 episode indices (rows of episodes.npy)."""
+    starts: np.ndarray
+    """(B,) int64 first context frame within the episode."""
+    n_cond: int
+    """Context frames."""
+    n_pred: int
+    """Target frames (and actions)."""
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+
+@dataclass(frozen=True)
+class ContextExamples:
+    """n dataset examples, context only (issue 9's action-spread measurement)."""
+
+    context_images: torch.Tensor
+    """(n, n_cond, 3, 117, 24) float32 in [0, 1]."""
+    context_states: torch.Tensor
+    """(n, n_cond, 5) float32, raw."""
+    ego_images: torch.Tensor
+    """(n, 1, 117, 24) float32 in [0, 1]."""
+    car_sizes: torch.Tensor
+    """(n, 2) float32: length, width [m]."""
+    actions: torch.Tensor
+    """(n, 2) float32: the logged action at the last context frame (the expert's next action)."""
+    index: SampleIndex
+    """Where the examples come from (n_pred = 1)."""
+
+
+class EpisodeDataset:
+    """A dataset directory written by `cosim.dataset_build` (arrays memory-mapped, read-only)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        path = self.root / "manifest.json"
+        try:
+            self.manifest = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: no dataset manifest (build one with "
+                                    f"`scripts/make_dataset.py episodes`)") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{exc.lineno}: not valid JSON ({exc.msg})") from None
+        if self.manifest.get("format") != FORMAT or self.manifest.get("version") != FORMAT_VERSION:
+            raise ValueError(f"{path}: format {self.manifest.get('format')!r} version "
+                             f"{self.manifest.get('version')!r}, expected {FORMAT!r} "
+                             f"version {FORMAT_VERSION}")
+        self.normaliser = Normaliser.from_dict(self.manifest["normaliser"])
+        self.slots: list[str] = list(self.manifest["slots"])
+        self.spec = RasterSpec(**self.manifest["raster_spec"])
+        self.episodes = self._load("episodes")
+        self.car_sizes = self._load("car_sizes")
+        self.split_codes = self._load("split")
+        self.ego = self._load("ego")
+        self.states = self._load("states")
+        self.actions = self._load("actions")
+        self.costs = self._load("costs")
+        self.frames = self._load("frames") if (self.root / "frames.npy").is_file() else None
+        self._static_map: StaticMap | None = None
+        self._vehicles: dict[int, SlotVehicles] = {}
+        self._lock = threading.Lock()
+
+    def _load(self, name: str) -> np.ndarray:
+        path = self.root / f"{name}.npy"
+        try:
+            return np.load(path, mmap_mode="r", allow_pickle=False)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: missing from the dataset") from None
+
+    # -- metadata ----------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        """Number of episodes."""
+        return len(self.episodes)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.states)
+
+    def split(self, name: str) -> np.ndarray:
+        """Episode indices (sorted) of split "train", "val" or "test"."""
+        if name not in SPLITS:
+            raise ValueError(f"unknown split {name!r}; available: {', '.join(SPLITS)}")
+        return np.flatnonzero(np.asarray(self.split_codes) == SPLITS.index(name))
+
+    def eligible(self, split: str, n_cond: int, n_pred: int) -> np.ndarray:
+        """Episodes of a split long enough for a sample of n_cond + n_pred frames."""
+        idx = self.split(split)
+        return idx[np.asarray(self.episodes[idx, 3]) >= n_cond + n_pred]
+
+    def skipped(self, split: str, n_cond: int, n_pred: int) -> int:
+        """Episodes of a split too short for a sample of n_cond + n_pred frames (the loader skips them)."""
+        return len(self.split(split)) - len(self.eligible(split, n_cond, n_pred))
+
+    def episode(self, e: int) -> dict:
+        """One episode's identity: slot, vehicle id, first log frame, frames, row offset, size."""
+        s, vid, first, n, off = (int(v) for v in self.episodes[e])
+        length, width = (float(v) for v in self.car_sizes[e])
+        return {"slot": self.slots[s], "vehicle_id": vid, "first_frame": first, "frames": n, "offset": off,
+                "length": length, "width": width}
+
+    @property
+    def static_map(self) -> StaticMap:
+        """The road's StaticMap, rebuilt from the stored arrays (no cosim needed)."""
+        with self._lock:
+            if self._static_map is None:
+                m = self.manifest["static_map"]
+                channels = torch.from_numpy(np.load(self.root / "static_map.npy", allow_pickle=False))
+                self._static_map = StaticMap(channels, tuple(m["origin"]), m["cell"], self.spec,
+                                             MapConfig(**m["config"]))
+            return self._static_map
+
+    def vehicles(self, slot: int) -> SlotVehicles:
+        """The stored vehicle boxes of slot index `slot`."""
+        with self._lock:
+            if slot not in self._vehicles:
+                name = self.slots[slot]
+                off = self._load(f"vehicles-{name}-offsets")
+                self._vehicles[slot] = SlotVehicles(
+                    int(self.manifest["vehicle_tables"][name]["first_frame"]), np.asarray(off),
+                    self._load(f"vehicles-{name}-boxes"), self._load(f"vehicles-{name}-ids"))
+            return self._vehicles[slot]
+
+    # -- sampling ---------------------------------------------------------------------------------
+
+    def sample_index(self, split: str, batch_size: int, generator: torch.Generator, n_cond: int = 20,
+                     n_pred: int = 20) -> SampleIndex:
+        """B uniformly random (episode, start) pairs of a split, drawn from `generator`."""
+        if n_cond < 1 or n_pred < 1 or batch_size < 1:
+            raise ValueError(f"n_cond, n_pred and batch_size must be >= 1, got {n_cond}, {n_pred}, "
+                             f"{batch_size}")
+        pool = self.eligible(split, n_cond, n_pred)
+        if len(pool) == 0:
+            raise ValueError(f"split {split!r} has no episode of at least {n_cond + n_pred} frames")
+        pick = torch.randint(0, len(pool), (batch_size,), generator=generator).numpy()
+        episodes = pool[pick]
+        room = np.asarray(self.episodes[episodes, 3]) - (n_cond + n_pred) + 1
+        u = torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
+        starts = np.minimum((u * room).astype(np.int64), room - 1)
+        return SampleIndex(episodes.astype(np.int64), starts, n_cond, n_pred)
+
+    def fixed_index(self, split: str, n: int, seed: int = 0, n_cond: int = 20,
+                    n_pred: int = 20) -> SampleIndex:
+        """The same n samples for the same (split, n, seed, n_cond, n_pred): validation batches."""
+        g = torch.Generator().manual_seed(seed)
+        return self.sample_index(split, n, g, n_cond, n_pred)
+
+    def fixed_batch(self, split: str, n: int, seed: int = 0, n_cond: int = 20, n_pred: int = 20,
+                    target_frames: str = "actual", images: str = "stored") -> Batch:
+        """A deterministic batch of n samples (see `fixed_index`)."""
+        return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred), target_frames, images)
+
+    # -- batch assembly -----------------------------------------------------------------------------
+
+    def _rows(self, index: SampleIndex) -> np.ndarray:
+        """(B, n_cond + n_pred) dataset rows of the samples' frames."""
+        off = np.asarray(self.episodes[index.episodes, 4])
+        return off[:, None] + index.starts[:, None] + np.arange(index.n_cond + index.n_pred)[None, :]
+
+    def _log_frames(self, index: SampleIndex) -> np.ndarray:
+        """(B, n_cond + n_pred) log frame ids of the samples' frames."""
+        first = np.asarray(self.episodes[index.episodes, 2])
+        return first[:, None] + index.starts[:, None] + np.arange(index.n_cond + index.n_pred)[None, :]
+
+    def _stored_images(self, rows: np.ndarray) -> torch.Tensor:
+        """uint8 (B, T, 3, rows, cols) copies of stored frames (contiguous rows per sample)."""
+        if self.frames is None:
+            raise ValueError(f"{self.root}: built without stored frames; use images='rendered'")
+        out = np.empty((rows.shape[0], rows.shape[1], *self.frames.shape[1:]), dtype=np.uint8)
+        for b in range(rows.shape[0]):
+            out[b] = self.frames[rows[b, 0]:rows[b, -1] + 1]
+        return torch.from_numpy(out)
+
+    def render_frames(self, index: SampleIndex, states: torch.Tensor, part: slice) -> torch.Tensor:
+        """uint8 (B, k, 3, rows, cols) frames of the samples' log frames `part` (a slice of the
+        n_cond + n_pred frames), the ego placed at `states` (B, k, 5) (rear centre)."""
+        frames = self._log_frames(index)[:, part]
+        bsz, k = frames.shape
+        out = torch.empty((bsz, k, 3, self.spec.rows, self.spec.cols), dtype=torch.uint8)
+        slot = np.asarray(self.episodes[index.episodes, 0])
+        vid = np.asarray(self.episodes[index.episodes, 1])
+        lengths = torch.from_numpy(np.asarray(self.car_sizes[index.episodes, 0], dtype=np.float64))
+        for s in np.unique(slot):
+            sel = np.flatnonzero(slot == s)
+            st = states[sel].reshape(-1, 5)
+            ln = lengths[sel].repeat_interleave(k)
+            img = render_scenes(self.static_map, self.vehicles(int(s)), frames[sel].ravel(), st, ln,
+                                np.repeat(vid[sel], k))
+            out[sel] = img.view(len(sel), k, *img.shape[1:])
+        return out
+
+    def reference_states(self, index: SampleIndex) -> torch.Tensor:
+        """(B, n_pred, 5) float64 zero-action reference trajectory from each sample's last context state."""
+        rows = self._rows(index)[:, index.n_cond - 1]
+        last = torch.from_numpy(np.asarray(self.states[rows]))
+        zeros = torch.zeros(len(index), index.n_pred, 2, dtype=torch.float64)
+        return kinematics.rollout(last, zeros)
+
+    def batch(self, index: SampleIndex, target_frames: str = "actual", images: str = "stored") -> Batch:
+        """The Batch of samples `index`.
+
+        target_frames "actual": target images are centred on the logged ego states; "reference": on
+        the zero-action reference trajectory from the last context state (rendered on the fly; the
+        target costs are then those of the ego at the reference poses, at the reference speed), the
+        target states stay the logged ones.  images "stored": frames from frames.npy; "rendered":
+        every frame rendered on the fly from the stored boxes (for a boxes-only build; equal to the
+        stored ones).
+        """
+        if target_frames not in TARGET_MODES:
+            raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
+        if images not in ("stored", "rendered"):
+            raise ValueError(f"images must be 'stored' or 'rendered', got {images!r}")
+        nc, npred = index.n_cond, index.n_pred
+        rows = self._rows(index)
+        states = torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(len(index), nc + npred, 5))
+        actions = torch.from_numpy(np.asarray(self.actions[rows[:, nc - 1:nc - 1 + npred].ravel()]))
+        costs = torch.from_numpy(np.asarray(self.costs[rows[:, nc:].ravel()]).reshape(len(index), npred, 3))
+        sizes = torch.from_numpy(np.asarray(self.car_sizes[index.episodes], dtype=np.float32))
+        ego = torch.from_numpy(np.asarray(self.ego[index.episodes]))
+        if images == "stored":
+            u8 = self._stored_images(rows if target_frames == "actual" else rows[:, :nc])
+        else:
+            u8 = self.render_frames(index, states if target_frames == "actual" else states[:, :nc],
+                                    slice(0, nc + npred if target_frames == "actual" else nc))
+        if target_frames == "reference":
+            ref = self.reference_states(index)
+            tgt = self.render_frames(index, ref, slice(nc, nc + npred))
+            costs = frame_costs(tgt.view(-1, *tgt.shape[2:]), sizes[:, 0].repeat_interleave(npred),
+                                sizes[:, 1].repeat_interleave(npred), ref[..., 4].reshape(-1)
+                                ).view(len(index), npred, 3)
+            u8 = torch.cat([u8, tgt], dim=1)
+        img = u8.to(torch.float32).div_(255.0)
+        states = states.to(torch.float32)
+        return Batch(
+            context_images=img[:, :nc],
+            context_states=states[:, :nc],
+            actions=actions.view(len(index), npred, 2).to(torch.float32),
+            target_images=img[:, nc:],
+            target_states=states[:, nc:],
+            ego_images=ego.to(torch.float32).div_(255.0).unsqueeze(1),
+            car_sizes=sizes,
+            target_costs=costs.to(torch.float32),
+        )
+
+    def constant_velocity(self, index: SampleIndex, target_frames: str = "actual") -> torch.Tensor:
+        """(B, n_pred, 3, rows, cols) float32 in [0, 1]: the constant-velocity prediction of the samples'
+        target frames: every other vehicle of the last context frame keeps its speed and heading, seen
+        from the same ego poses as `batch(index, target_frames)`'s targets (same rasteriser)."""
+        if target_frames not in TARGET_MODES:
+            raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
+        nc, npred = index.n_cond, index.n_pred
+        if target_frames == "actual":
+            rows = self._rows(index)[:, nc:]
+            poses = torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(len(index), npred, 5))
+        else:
+            poses = self.reference_states(index)
+        last = self._log_frames(index)[:, nc - 1]
+        slot = np.asarray(self.episodes[index.episodes, 0])
+        vid = np.asarray(self.episodes[index.episodes, 1])
+        lengths = torch.from_numpy(np.asarray(self.car_sizes[index.episodes, 0], dtype=np.float64))
+        out = torch.empty((len(index), npred, 3, self.spec.rows, self.spec.cols), dtype=torch.uint8)
+        dt = kinematics.DT * torch.arange(1, npred + 1, dtype=torch.float64)
+        for s in np.unique(slot):
+            sel = np.flatnonzero(slot == s)
+            boxes, mask = self.vehicles(int(s)).gather(last[sel], vid[sel])
+            b = torch.from_numpy(boxes).to(torch.float64)[:, None].repeat(1, npred, 1, 1)  # (n, T, m, 7)
+            b[..., 0:2] += (b[..., 6:7] * b[..., 2:4]) * dt[None, :, None, None]
+            m = torch.from_numpy(mask)[:, None].expand(-1, npred, -1)
+            p = poses[sel].reshape(-1, 5)
+            c = ego_centres(p, lengths[sel].repeat_interleave(npred))
+            img = render_boxes(self.static_map, c, p[:, 2:4], b.reshape(len(sel) * npred, -1, 7),
+                               m.reshape(len(sel) * npred, -1))
+            out[sel] = img.view(len(sel), npred, *img.shape[1:])
+        return out.to(torch.float32).div_(255.0)
+
+    def context_examples(self, split: str, n: int, seed: int = 0, n_cond: int = 20) -> ContextExamples:
+        """n deterministic examples (context frames, states, ego image, size, the logged next action)."""
+        index = self.fixed_index(split, n, seed, n_cond, 1)
+        rows = self._rows(index)[:, :n_cond]
+        img = self._stored_images(rows) if self.frames is not None else self.render_frames(
+            index, torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(n, n_cond, 5)),
+            slice(0, n_cond))
+        return ContextExamples(
+            context_images=img.to(torch.float32).div_(255.0),
+            context_states=torch.from_numpy(np.asarray(self.states[rows.ravel()], dtype=np.float32)
+                                            ).view(n, n_cond, 5),
+            ego_images=torch.from_numpy(np.asarray(self.ego[index.episodes])).to(torch.float32).div_(255.0
+                                                                                               ).unsqueeze(1),
+            car_sizes=torch.from_numpy(np.asarray(self.car_sizes[index.episodes], dtype=np.float32)),
+            actions=torch.from_numpy(np.asarray(self.actions[rows[:, -1]], dtype=np.float32)),
+            index=index,
+        )
+
+    def loader(self, split: str, batch_size: int, n_cond: int = 20, n_pred: int = 20, seed: int = 0,
+               target_frames: str = "actual", images: str = "stored", prefetch: int = 3,
+               batches: int | None = None) -> BatchLoader:
+        """An iterator of Batches (`batches` of them, or endless) assembled by a background thread."""
+        return BatchLoader(self, split, batch_size, n_cond, n_pred, seed, target_frames, images, prefetch,
+                           batches)
+
+
+class BatchLoader:
+    """Batches of one split, assembled `prefetch` ahead by a daemon thread; the same seed gives the same
+    sequence of batches (one torch.Generator, consumed in order by that one thread).  Use as an iterator,
+    ideally in a `with` block (or call `close`)."""
+
+    _END = object()
+
+    def __init__(self, dataset: EpisodeDataset, split: str, batch_size: int, n_cond: int, n_pred: int,
+                 seed: int, target_frames: str, images: str, prefetch: int, batches: int | None) -> None:
+        if prefetch < 1:
+            raise ValueError(f"prefetch must be >= 1, got {prefetch}")
+        if target_frames not in TARGET_MODES:
+            raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
+        dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred)  # fail early
+        self.dataset = dataset
+        self.args = (split, batch_size, n_cond, n_pred)
+        self.target_frames, self.images = target_frames, images
+        self.generator = torch.Generator().manual_seed(seed)
+        self.remaining = batches
+        self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ppuu-batches", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        split, bsz, nc, npred = self.args
+        done = 0
+        try:
+            while not self._stop.is_set() and (self.remaining is None or done < self.remaining):
+                index = self.dataset.sample_index(split, bsz, self.generator, nc, npred)
+                item = self.dataset.batch(index, self.target_frames, self.images)
+                done += 1
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        except BaseException as exc:  # handed to the consumer, raised there
+            self._put_final(exc)
+            return
+        self._put_final(self._END)
+
+    def _put_final(self, item) -> None:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def __iter__(self) -> BatchLoader:
+        return self
+
+    def __next__(self) -> Batch:
+        if self._stop.is_set():
+            raise StopIteration
+        item = self._queue.get()
+        if item is self._END:
+            self.close()
+            raise StopIteration
+        if isinstance(item, BaseException):
+            self.close()
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def __enter__(self) -> BatchLoader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_dataset(root: str | Path) -> EpisodeDataset:
+    """Open a dataset directory (see the module docstring)."""
+    return EpisodeDataset(root)
+
+
+def ego_image(length: float, width: float, spec: RasterSpec = DEFAULT_SPEC) -> np.ndarray:
+    """(rows, cols) uint8 ego footprint channel of a car of length x width [m]."""
+    fp = render_ego(torch.tensor([float(length)]), torch.tensor([float(width)]), spec)
+    return to_uint8(fp)[0].numpy()

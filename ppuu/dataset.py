@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -464,10 +465,17 @@ class EpisodeDataset:
 
     def loader(self, split: str, batch_size: int, n_cond: int = 20, n_pred: int = 20, seed: int = 0,
                target_frames: str = "actual", images: str = "stored", prefetch: int = 3,
-               batches: int | None = None) -> BatchLoader:
-        """An iterator of Batches (`batches` of them, or endless) assembled by a background thread."""
+               batches: int | None = None, seed_of_step: Callable[[int], int] | None = None,
+               start_step: int = 0) -> BatchLoader:
+        """An iterator of Batches (`batches` of them, or endless) assembled by a background thread.
+
+        Without `seed_of_step` the batches come from one torch.Generator seeded with `seed`, in order.
+        With it, batch k (k = start_step, start_step + 1, ...) is drawn from a fresh generator seeded
+        with seed_of_step(k), i.e. it is `batch(sample_index(split, B, Generator().manual_seed(
+        seed_of_step(k)), n_cond, n_pred), target_frames, images)`: a function of k alone, so a
+        training run resumed at step k gets the batches the uninterrupted run would have."""
         return BatchLoader(self, split, batch_size, n_cond, n_pred, seed, target_frames, images, prefetch,
-                           batches)
+                           batches, seed_of_step, start_step)
 
 
 class BatchLoader:
@@ -478,7 +486,8 @@ class BatchLoader:
     _END = object()
 
     def __init__(self, dataset: EpisodeDataset, split: str, batch_size: int, n_cond: int, n_pred: int,
-                 seed: int, target_frames: str, images: str, prefetch: int, batches: int | None) -> None:
+                 seed: int, target_frames: str, images: str, prefetch: int, batches: int | None,
+                 seed_of_step: Callable[[int], int] | None = None, start_step: int = 0) -> None:
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if target_frames not in TARGET_MODES:
@@ -489,6 +498,9 @@ class BatchLoader:
         self.target_frames, self.images = target_frames, images
         self.generator = torch.Generator().manual_seed(seed)
         self.remaining = batches
+        self.seed_of_step = seed_of_step
+        self.step = start_step
+        """Step of the next batch the producer draws."""
         self._queue: queue.Queue = queue.Queue(maxsize=prefetch)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="ppuu-batches", daemon=True)
@@ -499,7 +511,10 @@ class BatchLoader:
         done = 0
         try:
             while not self._stop.is_set() and (self.remaining is None or done < self.remaining):
-                index = self.dataset.sample_index(split, bsz, self.generator, nc, npred)
+                g = self.generator if self.seed_of_step is None else \
+                    torch.Generator().manual_seed(int(self.seed_of_step(self.step)))
+                index = self.dataset.sample_index(split, bsz, g, nc, npred)
+                self.step += 1
                 item = self.dataset.batch(index, self.target_frames, self.images)
                 done += 1
                 while not self._stop.is_set():
@@ -556,3 +571,33 @@ def ego_image(length: float, width: float, spec: RasterSpec = DEFAULT_SPEC) -> n
     """(rows, cols) uint8 ego footprint channel of a car of length x width [m]."""
     fp = render_ego(torch.tensor([float(length)]), torch.tensor([float(width)]), spec)
     return to_uint8(fp)[0].numpy()
+
+
+def bench_loader(root: str | Path, batch_sizes: tuple[int, ...] = (16, 64), n_cond: int = 20,
+                 n_pred: int = 20, batches: int = 10, seed: int = 0) -> dict:
+    """Loader throughput [samples/s] on the calling thread (no prefetch), per batch size and mode:
+    stored frames, every frame rendered on the fly, reference-pose targets (stored context + rendered
+    targets) and the constant-velocity prediction (rendered targets only).  Set torch's thread count
+    before calling (the figures in docs/learning-data.md are for one thread)."""
+    import time
+
+    ds = EpisodeDataset(root)
+    out: dict = {"root": str(root), "threads": torch.get_num_threads(), "n_cond": n_cond, "n_pred": n_pred,
+                 "batches": batches, "frames_stored": ds.frames is not None, "results": {}}
+    context = "stored" if ds.frames is not None else "rendered"
+    modes = {"rendered": lambda i: ds.batch(i, images="rendered"),
+             "reference_targets": lambda i: ds.batch(i, target_frames="reference", images=context),
+             "constant_velocity": lambda i: ds.constant_velocity(i)}
+    if ds.frames is not None:
+        modes = {"stored": lambda i: ds.batch(i), **modes}
+    for bsz in batch_sizes:
+        for name, fn in modes.items():
+            g = torch.Generator().manual_seed(seed)
+            fn(ds.sample_index("train", bsz, g, n_cond, n_pred))  # warm-up (maps, caches)
+            t0 = time.perf_counter()
+            for _ in range(batches):
+                fn(ds.sample_index("train", bsz, g, n_cond, n_pred))
+            dt = time.perf_counter() - t0
+            out["results"][f"{name}_b{bsz}"] = {"samples_per_s": round(bsz * batches / dt, 1),
+                                                "ms_per_batch": round(1e3 * dt / batches, 1)}
+    return out

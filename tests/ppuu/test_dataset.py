@@ -87,6 +87,15 @@ def test_loader_is_deterministic_and_stops(ds):
         for name in x.__dict__:
             assert torch.equal(getattr(x, name), getattr(y, name))
     assert not torch.equal(a[0].context_states, c[0].context_states)
+    # Per-step seeds: batch k is a function of k alone (resume after a kill).
+    seed_of = lambda k: 1000 + 7 * k  # noqa: E731
+    with ds.loader("train", 4, n_pred=5, batches=4, seed_of_step=seed_of) as it:
+        full = list(it)
+    with ds.loader("train", 4, n_pred=5, batches=2, seed_of_step=seed_of, start_step=2) as it:
+        resumed = list(it)
+    direct = ds.batch(ds.sample_index("train", 4, torch.Generator().manual_seed(seed_of(3)), 20, 5))
+    assert torch.equal(resumed[0].context_images, full[2].context_images)
+    assert torch.equal(resumed[1].actions, full[3].actions) and torch.equal(direct.actions, full[3].actions)
     f1, f2 = ds.fixed_batch("val", 5, seed=2), ds.fixed_batch("val", 5, seed=2)
     assert torch.equal(f1.target_images, f2.target_images) and torch.equal(f1.actions, f2.actions)
 

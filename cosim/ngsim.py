@@ -742,12 +742,18 @@ def _implied_faults(
     change (`_IMPLIED_ACCEL`), the index of the later row, of the row before it, the code and the
     column at fault (Local_X / Local_Y, whichever moved more; v_Vel).
     """
-    v = values[order]
-    step = (v[1:, 0] == v[:-1, 0]) & (v[1:, 1] == v[:-1, 1] + 1)
-    dx = v[1:, _X_COL] - v[:-1, _X_COL]
-    dy = v[1:, _Y_COL] - v[:-1, _Y_COL]
-    fast = step & (np.hypot(dx, dy) > p.max_implied_speed_ft_s * FRAME_DT)
-    jerk = step & ~fast & (np.abs(v[1:, _VEL_COL] - v[:-1, _VEL_COL]) > p.max_implied_accel_ft_s2 * FRAME_DT)
+    # Column views in file order when nothing was dropped or moved (the common case): no row copies.
+    in_place = len(order) == len(values) and np.array_equal(order, np.arange(len(values)))
+
+    def column_of(c: int) -> np.ndarray:
+        return values[:, c] if in_place else values[order, c]
+
+    vid, fr = column_of(0), column_of(1)
+    step = (vid[1:] == vid[:-1]) & (fr[1:] == fr[:-1] + 1)
+    x, y, vel = column_of(_X_COL), column_of(_Y_COL), column_of(_VEL_COL)
+    dx, dy = np.diff(x), np.diff(y)
+    fast = step & (dx * dx + dy * dy > (p.max_implied_speed_ft_s * FRAME_DT) ** 2)
+    jerk = step & ~fast & (np.abs(np.diff(vel)) > p.max_implied_accel_ft_s2 * FRAME_DT)
     k = np.flatnonzero(fast | jerk)
     code = np.where(fast[k], _IMPLIED_SPEED, _IMPLIED_ACCEL).astype(np.int8)
     column = np.where(fast[k], np.where(np.abs(dx[k]) > np.abs(dy[k]), _X_COL, _Y_COL), _VEL_COL)

@@ -760,7 +760,7 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
     with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            if not _cached_recording_ok(path):
+            if not _cached_recording_ok(path, warn=False):  # another process may have recorded it
                 rec = record(spec, minutes=minutes, seed=seed, net_file=net_file)
                 try:
                     write_recording(rec, out_dir, stem=stem)
@@ -773,14 +773,15 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
     return path
 
 
-def _cached_recording_ok(path: Path) -> bool:
+def _cached_recording_ok(path: Path, warn: bool = True) -> bool:
     """Whether a cached recording and its sidecar exist and agree (warns when they do not)."""
     if not (path.is_file() and sidecar_of(path).is_file()):
         return False
     try:
         verified_sha256(path)
     except SidecarMismatch as exc:
-        warnings.warn(f"{exc}; recording it again", stacklevel=3)
+        if warn:
+            warnings.warn(f"{exc}; recording it again", stacklevel=3)
         return False
     return True
 

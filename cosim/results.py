@@ -201,28 +201,27 @@ def append_result(path: str | Path, result: EpisodeResult) -> None:
 
 
 def read_results(path: str | Path) -> list[EpisodeResult]:
-    """All complete records of a JSONL file.  A line that is not a whole record (torn by a kill, not
-    UTF-8, not JSON, not a result) is skipped: silently if it is the last line (the expected torn
-    write), with a warning naming file:line otherwise."""
+    """All complete records of a JSONL file.  A line that is not a whole record is skipped: silently
+    where it is cut or garbled (not UTF-8, not JSON: what a kill mid-write leaves, also once later
+    records follow it), with a warning naming file:line where it is JSON but not a result (a record
+    of another format, which would otherwise be rerun without a word)."""
     out = []
     p = Path(path)
     if not p.exists():
         return out
-    lines = p.read_bytes().split(b"\n")
-    while lines and not lines[-1].strip():
-        lines.pop()
-    for i, raw in enumerate(lines):
+    for i, raw in enumerate(p.read_bytes().split(b"\n")):
         if not raw.strip():
             continue
         try:
             d = json.loads(raw.decode("utf-8"))
+        except ValueError:  # UnicodeDecodeError, JSONDecodeError: a torn or garbled line
+            continue
+        try:
             if not isinstance(d, dict):
                 raise TypeError(f"a JSON {type(d).__name__}, not an object")
             out.append(EpisodeResult.from_dict(d))
-        except (UnicodeDecodeError, json.JSONDecodeError, TypeError, ValueError) as exc:
-            if i != len(lines) - 1:
-                warnings.warn(f"{p}:{i + 1}: not a result record, skipped ({type(exc).__name__})",
-                              stacklevel=2)
+        except (TypeError, ValueError) as exc:
+            warnings.warn(f"{p}:{i + 1}: not a result record, skipped ({exc})", stacklevel=2)
     return out
 
 

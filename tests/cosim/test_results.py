@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -114,17 +115,24 @@ def test_invalid_utf8_in_the_last_line_is_a_torn_line(tmp_path):
     # Appending after it starts a new line, and both good records read back.
     r2 = EpisodeResult.from_key(dataclasses.replace(KEY, vehicle_id=32), **OUTCOME)
     append_result(out, r2)
-    with pytest.warns(UserWarning, match=r"r.jsonl:2: not a result record"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a torn line is expected after a kill: no noise about it
         assert read_results(out) == [r, r2]
 
 
-@pytest.mark.parametrize("garbage", [b"\x00\x01\x02", b"[1, 2]", b'{"slot": 3}', b"\xc3(", b'"text"'])
-def test_garbage_lines_are_skipped(tmp_path, garbage):
+@pytest.mark.parametrize("garbage,warns", [
+    (b"\x00\x01\x02", False), (b"\xc3(", False), (b'{"slot": "05', False),  # torn or garbled: silent
+    (b"[1, 2]", True), (b'{"slot": 3}', True), (b'"text"', True),  # JSON but not a record: a warning
+])
+def test_garbage_lines_are_skipped(tmp_path, garbage, warns):
     out = tmp_path / "r.jsonl"
     r = EpisodeResult.from_key(KEY, **OUTCOME)
     out.write_bytes(garbage + b"\n" + r.to_json().encode() + b"\n" + garbage)
-    with pytest.warns(UserWarning, match=r":1: not a result record"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         assert read_results(out) == [r]
+    assert len(caught) == (2 if warns else 0)
+    assert all(":1: not a result record" in str(w.message) or ":3: not" in str(w.message) for w in caught)
 
 
 def test_the_world_tells_data_sets_and_nets_apart(tmp_path):

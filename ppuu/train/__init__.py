@@ -1,0 +1,1 @@
+"""Training of the learned models (forward models: ppuu.train.forward)."""

@@ -1,0 +1,358 @@
+"""Training loop of the forward models: deterministic phase, then the latent phase (reference §3).
+
+Schedule (TrainConfig): `deterministic_steps` with z = 0 and no posterior, then `latent_steps` with the
+posterior, z-dropout and the KL weighted by beta, warm-started from the deterministic weights (one run,
+one optimiser, as the reference's warm start).  With a time budget (`minutes`) the switch happens at the
+earlier of deterministic_steps and (1 - minutes_latent_fraction) of the budget, and training stops at the
+budget.  Loss: mean-pixel image MSE over the autoregressive unroll (+ MSE of the z-scored states, CFM
+only) (+ beta KL).  Adam, gradient-norm clipping.
+
+Determinism and resume: the batch, the latent noise and dropout of step k are drawn from seeds derived
+from (seed, k) alone, so a run killed and resumed from its last checkpoint repeats exactly what the
+uninterrupted run does from there.  Output directory:
+
+* ``last.safetensors/json``: the model at the last validation (a forward-model checkpoint);
+* ``train_state.safetensors/json``: optimiser moments and counters (resume);
+* ``model.safetensors/json``: the final model, with provenance and validation metrics;
+* ``log.csv`` (per step), ``val.csv`` (per validation: image MSE per horizon step, vehicle channel,
+  copy-last-frame, state error for CFM), ``strip.png`` (predicted vs true frames).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ppuu import checkpoints
+from ppuu.batch import Batch, Normaliser
+from ppuu.models import ForwardModel, ForwardModelConfig, TrainConfig, load_forward_model, save_forward_model
+from ppuu.raster_spec import CH_VEHICLES
+from ppuu.train.synthetic import NORMALISER, synthetic_batch
+
+STATE_KIND = "train-state"
+
+
+class BatchSource(Protocol):
+    """Where training and validation batches come from (the dataset, or synthetic scenes)."""
+
+    normaliser: Normaliser
+    description: dict
+
+    def train_batch(self, step: int, batch_size: int, n_cond: int, n_pred: int) -> Batch:
+        """The batch of training step `step`: a deterministic function of the source's seed and `step`."""
+
+    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+        """The fixed validation batch (the same on every call)."""
+
+
+def target_frames_for(variant: str) -> str:
+    """Which target frames a variant trains on: DFM-KM's follow the zero-action reference trajectory."""
+    return "reference" if variant == "dfm-km" else "actual"
+
+
+def step_seed(seed: int, step: int) -> int:
+    """The seed of training step `step` (batch, latent noise, dropout)."""
+    return (seed * 1_000_003 + step * 7919 + 12345) % (2**62)
+
+
+class SyntheticSource:
+    """`synthetic_batch` scenes; with overfit=True every training step gets the same batch."""
+
+    normaliser = NORMALISER
+
+    def __init__(self, seed: int = 0, target_frames: str = "actual", overfit: bool = False):
+        self.seed = seed
+        self.target_frames = target_frames
+        self.overfit = overfit
+        self.description = {"source": "synthetic", "seed": seed, "target_frames": target_frames,
+                            "overfit": overfit}
+
+    def train_batch(self, step: int, batch_size: int, n_cond: int, n_pred: int) -> Batch:
+        g = torch.Generator().manual_seed(step_seed(self.seed, 0 if self.overfit else step))
+        return synthetic_batch(batch_size, n_cond, n_pred, g, self.target_frames)
+
+    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+        g = torch.Generator().manual_seed(step_seed(self.seed, 0) if self.overfit else self.seed + 999_983)
+        return synthetic_batch(n, n_cond, n_pred, g, self.target_frames)
+
+
+def _conditions(model: ForwardModel, batch: Batch, horizon: int) -> dict:
+    v = model.config.variant
+    if v == "cfm":
+        return {"actions": batch.actions[:, :horizon]}
+    if v == "cfm-km":
+        # The logged target states are the KM's states of the logged actions (Batch contract).
+        return {"km_states": batch.target_states[:, :horizon]}
+    return {"horizon": horizon}
+
+
+def losses(model: ForwardModel, batch: Batch, latent: bool, beta: float,
+           generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    """Training losses of one batch: 'loss' (to minimise), 'image', 'state' (CFM), 'kl' (latent phase)."""
+    T = batch.target_images.shape[1]
+    r = model.unroll(batch.context_images, batch.context_states, **_conditions(model, batch, T),
+                     targets=batch.target_images if latent else None, generator=generator)
+    out = {"image": torch.mean((r.images - batch.target_images) ** 2)}
+    loss = out["image"]
+    if model.config.predicts_states:
+        err = model.normalise_states(r.states) - model.normalise_states(batch.target_states)
+        out["state"] = torch.mean(err**2)
+        loss = loss + out["state"]
+    if latent:
+        out["kl"] = r.kl.mean()
+        loss = loss + beta * out["kl"]
+    out["loss"] = loss
+    return out
+
+
+@torch.no_grad()
+def evaluate(model: ForwardModel, batch: Batch, horizon: int | None = None, chunk: int = 16) -> dict:
+    """Validation metrics of a deterministic unroll (z = 0, eval mode) over `horizon` target frames.
+
+    -> per-step lists (horizon entries): image_mse (all channels), vehicle_mse (the vehicle channel),
+    copy_last_vehicle_mse (the last context frame as prediction), and for CFM position_error_m (mean
+    Euclidean error of the predicted rear-centre [m]); plus their means over the horizon.
+    """
+    was_training = model.training
+    model.eval()
+    T = horizon or batch.target_images.shape[1]
+    names = ("image_mse", "vehicle_mse", "copy_last_vehicle_mse")
+    sums = {k: torch.zeros(T, dtype=torch.float64) for k in names}
+    if model.config.predicts_states:
+        sums["position_error_m"] = torch.zeros(T, dtype=torch.float64)
+    n = len(batch)
+    device = next(model.parameters()).device
+    for i in range(0, n, chunk):
+        sub = Batch(**{k: v[i:i + chunk] for k, v in batch.__dict__.items()}).to(device)
+        r = model.unroll(sub.context_images, sub.context_states, **_conditions(model, sub, T))
+        tgt = sub.target_images[:, :T]
+        err = (r.images - tgt) ** 2
+        sums["image_mse"] += err.mean((2, 3, 4)).sum(0).double().cpu()
+        sums["vehicle_mse"] += err[:, :, CH_VEHICLES].mean((2, 3)).sum(0).double().cpu()
+        last = sub.context_images[:, -1:, CH_VEHICLES]
+        copy_err = (last - tgt[:, :, CH_VEHICLES]) ** 2
+        sums["copy_last_vehicle_mse"] += copy_err.mean((2, 3)).sum(0).double().cpu()
+        if "position_error_m" in sums:
+            d = torch.linalg.vector_norm(r.states[..., :2] - sub.target_states[:, :T, :2], dim=-1)
+            sums["position_error_m"] += d.sum(0).double().cpu()
+    model.train(was_training)
+    out: dict = {}
+    for k, v in sums.items():
+        per = (v / n).tolist()
+        out[k] = per
+        out[k + "_mean"] = float(np.mean(per))
+    out["samples"] = n
+    out["horizon"] = T
+    return out
+
+
+def strip_image(model: ForwardModel, batch: Batch, steps=(0, 4, 9, 19, 29), samples: int = 3,
+                scale: int = 2) -> np.ndarray:
+    """An RGB strip (H, W, 3) uint8: per sample, the last context frame, then true (top) and predicted
+    (bottom) frames at the given horizon steps (channels shown as R lanes, G vehicles, B off-road)."""
+    T = batch.target_images.shape[1]
+    steps = [s for s in steps if s < T]
+    k = min(samples, len(batch))
+    sub = Batch(**{n: v[:k] for n, v in batch.__dict__.items()}).to(next(model.parameters()).device)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        r = model.unroll(sub.context_images, sub.context_states, **_conditions(model, sub, max(steps) + 1))
+    model.train(was_training)
+    gap = 2
+    rows = []
+    for i in range(k):
+        top = [sub.context_images[i, -1]] + [sub.target_images[i, s] for s in steps]
+        bottom = [torch.zeros_like(top[0])] + [r.images[i, s] for s in steps]
+        for line in (top, bottom):
+            tiles = []
+            for f in line:
+                tiles.append(f.permute(1, 2, 0).cpu().numpy())
+                tiles.append(np.ones((f.shape[1], gap, 3)))
+            rows.append(np.concatenate(tiles, axis=1))
+        rows.append(np.ones((gap * 3, rows[-1].shape[1], 3)))
+    img = np.concatenate(rows, axis=0)
+    img = np.repeat(np.repeat(img, scale, 0), scale, 1)
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _write_strip(path: Path, model: ForwardModel, batch: Batch) -> None:
+    import imageio.v3 as iio
+
+    iio.imwrite(path, strip_image(model, batch))
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
+    sd = opt.state_dict()
+    tensors = {}
+    for idx, st in sd["state"].items():
+        for key, val in st.items():
+            tensors[f"{idx}.{key}"] = val if isinstance(val, torch.Tensor) else torch.tensor(val)
+    return tensors, sd["param_groups"]
+
+
+def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list) -> None:
+    state: dict[int, dict] = {}
+    for name, val in tensors.items():
+        idx, key = name.split(".", 1)
+        state.setdefault(int(idx), {})[key] = val
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a training run ended with."""
+
+    steps: int
+    """Optimisation steps done in total (across resumes)."""
+    latent_start_step: int | None
+    """Step at which the latent phase began (None: never)."""
+    seconds: float
+    """Training wall time [s] across resumes."""
+    val: dict
+    """Metrics of the last validation (see `evaluate`)."""
+    model_path: Path
+    """The final checkpoint (model.safetensors)."""
+
+
+def _csv_append(path: Path, header: list[str], row: list) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as f:
+        w = csv.writer(f)
+        if new:
+            w.writerow(header)
+        w.writerow(row)
+
+
+def _csv_truncate(path: Path, max_step: int) -> None:
+    """Drop rows after `max_step` (written after the checkpoint a resume starts from)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
+
+
+LOG_HEADER = ["step", "phase", "loss", "image_mse", "state_mse", "kl", "grad_norm", "seconds"]
+
+
+def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, source: BatchSource,
+                        out_dir: str | os.PathLike, *, seed: int = 0, minutes: float | None = None,
+                        device: str = "cpu", resume: bool = True, progress: bool = True,
+                        provenance: dict | None = None) -> TrainResult:
+    """Train one forward model into `out_dir` (module docstring); resumes from out_dir's last checkpoint."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    run_info = {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed, "minutes": minutes,
+                "data": source.description}
+    state_path = out / "train_state"
+    torch.manual_seed(step_seed(seed, -1))
+    model = ForwardModel(model_cfg, source.normaliser).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=train_cfg.lr)
+    step, latent_start, elapsed, last_val = 0, None, 0.0, None
+    if resume and checkpoints.paths(state_path)[1].exists():
+        tensors, meta = checkpoints.load(state_path, kind=STATE_KIND)
+        if meta["config"] != json.loads(json.dumps(run_info)):
+            raise checkpoints.CheckpointError(
+                f"{checkpoints.paths(state_path)[1]}: {out} holds a run with other settings (model, "
+                f"schedule, seed, budget or data); use another --out")
+        loaded = load_forward_model(out / "last", device=device)
+        model.load_state_dict(loaded.state_dict())
+        _restore_optimizer(opt, {k.removeprefix("opt."): v.to(device) for k, v in tensors.items()},
+                           meta["param_groups"])
+        step, latent_start, elapsed = meta["step"], meta["latent_start_step"], meta["seconds"]
+        last_val = meta.get("val")
+        for name in ("log.csv", "val.csv"):
+            _csv_truncate(out / name, step - 1 if name == "log.csv" else step)
+    else:
+        for name in ("log.csv", "val.csv"):
+            (out / name).unlink(missing_ok=True)
+    budget = None if minutes is None else minutes * 60.0
+    switch_time = None if budget is None else budget * (1.0 - train_cfg.minutes_latent_fraction)
+    total = train_cfg.total_steps
+    val_batch = source.val_batch(train_cfg.val_samples, model_cfg.n_cond, train_cfg.val_pred)
+    val_header = None
+
+    def validate_and_save(final: bool) -> dict:
+        nonlocal val_header
+        metrics = evaluate(model, val_batch)
+        per = metrics["vehicle_mse"]
+        if val_header is None:
+            val_header = ["step", "phase", "image_mse", "vehicle_mse", "copy_last_vehicle_mse",
+                          "position_error_m"] + [f"vehicle_mse_t{t + 1}" for t in range(len(per))]
+        _csv_append(out / "val.csv", val_header,
+                    [step, "latent" if latent_start is not None else "deterministic",
+                     f"{metrics['image_mse_mean']:.6g}", f"{metrics['vehicle_mse_mean']:.6g}",
+                     f"{metrics['copy_last_vehicle_mse_mean']:.6g}",
+                     f"{metrics.get('position_error_m_mean', float('nan')):.6g}"] + [f"{v:.6g}" for v in per])
+        info = {**(provenance or {}), "run": run_info, "steps": step, "latent_start_step": latent_start,
+                "training_seconds": round(elapsed, 1), "device": str(device), "val": metrics}
+        save_forward_model(out / "last", model, provenance=info)
+        opt_t, groups = _optimizer_tensors(opt)
+        checkpoints.save(state_path, {f"opt.{k}": v for k, v in opt_t.items()}, kind=STATE_KIND,
+                         config=run_info, extra={"step": step, "latent_start_step": latent_start,
+                                                 "seconds": elapsed, "param_groups": groups, "val": metrics})
+        _write_strip(out / "strip.png", model, val_batch)
+        if final:
+            save_forward_model(out / "model", model, provenance=info)
+        return metrics
+
+    bar = tqdm(total=total, initial=step, disable=not progress, mininterval=5.0, desc=model_cfg.variant)
+    model.train()
+    stopped_by_time = False
+    while step < total:
+        if budget is not None and elapsed >= budget:
+            stopped_by_time = True
+            break
+        if latent_start is None and (step >= train_cfg.deterministic_steps
+                                     or (switch_time is not None and elapsed >= switch_time)):
+            latent_start = step
+        t0 = time.perf_counter()
+        s = step_seed(seed, step)
+        torch.manual_seed(s)  # dropout
+        gen = torch.Generator(device=device).manual_seed(s)  # latent noise
+        batch = source.train_batch(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred).to(device)
+        parts = losses(model, batch, latent_start is not None, train_cfg.beta, gen)
+        opt.zero_grad(set_to_none=True)
+        loss = parts["loss"]
+        if not torch.isfinite(loss):
+            # The reference skips NaN losses; count them in the log instead of stepping.
+            grad_norm = float("nan")
+        else:
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip))
+            opt.step()
+        elapsed += time.perf_counter() - t0
+        val = {k: float(v.detach()) for k, v in parts.items()}
+        _csv_append(out / "log.csv", LOG_HEADER,
+                    [step, "latent" if latent_start is not None else "deterministic", f"{val['loss']:.6g}",
+                     f"{val['image']:.6g}", f"{val.get('state', math.nan):.6g}",
+                     f"{val.get('kl', math.nan):.6g}", f"{grad_norm:.4g}", f"{elapsed:.2f}"])
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{val['loss']:.4g}", phase="z" if latent_start is not None else "det")
+        if step % train_cfg.val_every == 0 and step < total:
+            t1 = time.perf_counter()
+            last_val = validate_and_save(final=False)
+            elapsed += time.perf_counter() - t1
+    bar.close()
+    last_val = validate_and_save(final=True)
+    info = {"stopped_by": "time budget" if stopped_by_time else "steps"}
+    (out / "summary.json").write_text(json.dumps({"steps": step, "latent_start_step": latent_start,
+                                                  "training_seconds": round(elapsed, 1), **info,
+                                                  "val": last_val}, indent=2) + "\n")
+    return TrainResult(step, latent_start, elapsed, last_val, checkpoints.paths(out / "model")[0])

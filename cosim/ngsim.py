@@ -187,8 +187,9 @@ _BLOCK_BYTES = 4 << 20  # ~40k lines: big enough for loadtxt's speed, small for 
 _VALUE_REASONS = ("", "non_finite", "non_integer", "non_positive_size", "lane_id", "v_class", "out_of_area",
                   "speed", "acceleration", "implied_speed", "implied_accel")
 _IMPLIED_SPEED, _IMPLIED_ACCEL = _VALUE_REASONS.index("implied_speed"), _VALUE_REASONS.index("implied_accel")
-# Bytes that never occur in a text file (control characters other than tab, newlines, form feed).
-_BINARY = re.compile(rb"[\x00-\x08\x0e-\x1a\x1c-\x1f\x7f]")
+# Bytes that never occur in a text file (control characters other than tab, newlines, form feed); only
+# the first 64 KB are scanned (enough for any binary format), later junk lines are ordinary bad rows.
+_BINARY = re.compile(rb"[\x00-\x08\x0e-\x1f\x7f]")
 _ARCHIVES = {b"PK\x03\x04": "zip", b"BZh": "bzip2", b"\xfd7zXZ\x00": "xz", b"\x28\xb5\x2f\xfd": "zstd",
              b"7z\xbc\xaf": "7z"}
 

@@ -56,3 +56,28 @@ def classify(ego_centre, ego_heading, ego_length, other_centre) -> str:
     if forward <= -0.5 * ego_length:
         return "behind"
     return "side"
+
+
+def overlaps_pairs(ca, ha, la, wa, cb, hb, lb, wb, tolerance: float = 0.0) -> np.ndarray:
+    """Pairwise version of `overlaps`: box a[p] against box b[p] for p pairs.
+
+    centres (p, 2) [m], unit headings (p, 2), lengths and widths (p,) [m] -> (p,) bool."""
+    p = len(ca)
+    if p == 0:
+        return np.zeros(0, dtype=bool)
+    ha, hb = np.asarray(ha, dtype=float), np.asarray(hb, dtype=float)
+    a = box_corners(ca, ha, la, wa)  # (p, 4, 2)
+    b = box_corners(cb, hb, lb, wb)
+    axes = np.stack([ha, np.stack([-ha[:, 1], ha[:, 0]], 1), hb, np.stack([-hb[:, 1], hb[:, 0]], 1)], 1)
+    pa = np.einsum("pak,pck->pac", axes, a)  # (p, 4 axes, 4 corners)
+    pb = np.einsum("pak,pck->pac", axes, b)
+    overlap = np.minimum(pa.max(-1), pb.max(-1)) - np.maximum(pa.min(-1), pb.min(-1))
+    return (overlap > tolerance).all(axis=1)
+
+
+def classify_many(centre, heading, length, other_centre) -> list[str]:
+    """`classify` for p pairs: centres (p, 2), headings (p, 2), lengths (p,), other centres (p, 2)."""
+    d = np.asarray(other_centre, dtype=float) - np.asarray(centre, dtype=float)
+    forward = np.einsum("pk,pk->p", d, np.asarray(heading, dtype=float))
+    half = 0.5 * np.asarray(length, dtype=float)
+    return np.where(forward >= half, "ahead", np.where(forward <= -half, "behind", "side")).tolist()

@@ -1,78 +1,85 @@
-"""Builds the controller an episode key names, with what it needs from the world (the static map).
+"""Builds the controllers an episode names, with what they need from the world (the static map).
 
-`EpisodeKey.options` carries overrides as 'name=value,...'. For the DFM-KM planner a name is a field
-of `KmCostConfig` (offroad_weight, proximity_weight, alpha, ...) or of `DfmKmMpcConfig` (iterations,
-lr, horizon, warm_start, ...); values are parsed as the field's type.  Options are part of the key, so
-results with different settings never mix.
+Every controller is built the same way (`ppuu.controllers.configure`): 'name=value' options set fields
+of the frozen config dataclasses its factory declares (DFM-KM MPC: any `DfmKmMpcConfig` or
+`KmCostConfig` field; IDM: any `IdmConfig` or `LaneKeepingConfig` field; ...), a factory that takes a
+`static_map` gets the world's, one that takes a `predictor` gets the key's, and one that takes a
+`checkpoint` gets the path of a `name@path` spec.  Specs are validated once before any episode runs
+(`cosim.specs`); the errors raised here are `InputError`s for the same reasons, in case a key is built
+by hand.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import inspect
 
-from ppuu.controllers import CONTROLLERS, make_controller
+from cosim.errors import InputError
+from ppuu.controllers import CONTROLLERS, configure, make_controller, takes_checkpoint
 
-PLANNERS = ("dfm-km-mpc",)
 
-
-def parse_options(text: str) -> dict[str, str]:
-    """'a=1,b=x' -> {'a': '1', 'b': 'x'} with a clear error for malformed items."""
-    out = {}
+def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
+    """'a=1,b=x' -> {'a': '1', 'b': 'x'}; `InputError` for malformed or repeated items."""
+    out: dict[str, str] = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            raise ValueError(f"controller options: expected name=value, got {item!r}")
-        out[name.strip()] = value.strip()
+        name = name.strip()
+        if not sep or not name:
+            raise InputError(f"{flag} {text!r}: expected name=value, got {item!r}")
+        if name in out:
+            raise InputError(f"{flag} {text!r}: {name!r} is given twice")
+        out[name] = value.strip()
     return out
 
 
-def _coerce(value: str, current, field: str):
-    if isinstance(current, bool):
-        if value.lower() not in ("true", "false", "1", "0"):
-            raise ValueError(f"controller option {field}: expected true or false, got {value!r}")
-        return value.lower() in ("true", "1")
+def _registry() -> dict:
+    import ppuu.planning  # noqa: F401  (registers the planners)
+
+    return CONTROLLERS
+
+
+def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "",
+                      checkpoint: str = "") -> dict:
+    """Keyword arguments of controller `name`'s factory: its configs with `options` applied, the world's
+    static map, the predictor and the checkpoint path where the factory takes them."""
+    registry = _registry()
+    if name not in registry:
+        raise InputError(f"unknown controller {name!r}; available: {', '.join(sorted(registry))}")
     try:
-        return type(current)(value)
-    except (TypeError, ValueError) as exc:
-        kind = type(current).__name__
-        raise ValueError(f"controller option {field}: cannot read {value!r} as {kind}") from exc
-
-
-def mpc_config(options: dict[str, str]):
-    """A DfmKmMpcConfig with the given overrides (cost fields and planner fields)."""
-    from ppuu.costs import KmCostConfig
-    from ppuu.mpc import DfmKmMpcConfig
-
-    base = DfmKmMpcConfig()
-    cost_fields = {f.name for f in dataclasses.fields(KmCostConfig)}
-    mpc_fields = {f.name for f in dataclasses.fields(DfmKmMpcConfig)} - {"cost"}
-    cost_kw, mpc_kw = {}, {}
-    for name, value in options.items():
-        if name in cost_fields:
-            cost_kw[name] = _coerce(value, getattr(base.cost, name), name)
-        elif name in mpc_fields and not isinstance(getattr(base, name), tuple):
-            mpc_kw[name] = _coerce(value, getattr(base, name), name)
-        else:
-            raise ValueError(f"unknown dfm-km-mpc option {name!r}; cost options: "
-                             f"{', '.join(sorted(cost_fields))}; planner options: "
-                             f"{', '.join(sorted(mpc_fields))}")
-    return dataclasses.replace(base, cost=dataclasses.replace(base.cost, **cost_kw), **mpc_kw)
+        kwargs = configure(name, parse_options(options))
+    except InputError:
+        raise
+    except ValueError as exc:
+        raise InputError(f"--options: {exc}") from None
+    params = inspect.signature(registry[name]).parameters
+    if "static_map" in params:
+        kwargs["static_map"] = world.static_map
+    if predictor and "predictor" not in params:
+        raise InputError(f"controller {name!r} takes no predictor (got {predictor!r})")
+    if "predictor" in params:
+        kwargs["predictor"] = predictor or "constant-velocity"
+    if checkpoint:
+        if not takes_checkpoint(name):
+            raise InputError(f"controller {name!r} takes no checkpoint (got {name}@{checkpoint})")
+        kwargs["checkpoint"] = checkpoint
+    return kwargs
 
 
 def build_controller(key, world, options: dict | None = None):
-    """The controller of `key.controller`; planners get the world's static map, `key.predictor` and the
-    overrides of `key.options`."""
-    import ppuu.planning  # noqa: F401  (registers the planners)
+    """The controller of `key.controller` with the overrides of `key.options` and `key.predictor`;
+    `options`: further factory keyword arguments (e.g. {'checkpoint': path})."""
+    extra = dict(options or {})
+    checkpoint = extra.pop("checkpoint", "")
+    kwargs = controller_kwargs(key.controller, world, options=getattr(key, "options", ""),
+                               predictor=getattr(key, "predictor", ""), checkpoint=checkpoint)
+    kwargs.update(extra)
+    try:
+        return make_controller(key.controller, **kwargs)
+    except ValueError as exc:  # e.g. an unknown predictor
+        raise InputError(f"controller {key.controller!r}: {exc}") from None
 
-    options = dict(options or {})
-    overrides = parse_options(getattr(key, "options", ""))
-    if key.controller in PLANNERS:
-        if overrides:
-            options["config"] = mpc_config(overrides)
-        return make_controller(key.controller, static_map=world.static_map,
-                               predictor=key.predictor or "constant-velocity", **options)
-    if overrides:
-        raise ValueError(f"controller {key.controller!r} takes no options (got {key.options!r})")
-    if key.controller not in CONTROLLERS:
-        raise KeyError(f"unknown controller {key.controller!r}; available: {', '.join(sorted(CONTROLLERS))}")
-    return make_controller(key.controller, **options)
+
+def build_traffic_controller(spec: str, world):
+    """The controller of a traffic spec 'name' or 'name@checkpoint' (default options)."""
+    name, _, checkpoint = spec.partition("@")
+    kwargs = controller_kwargs(name, world, checkpoint=checkpoint)
+    return make_controller(name, **kwargs)

@@ -1,9 +1,11 @@
 """The ego vehicle: a car chosen from the log, driven in SUMO through the kinematic model.
 
-For its first `CONTEXT` frames it follows its log (the context the controllers condition on); then each
-step a controller's action advances its kinematic state (ppuu.kinematics.step, rear-centre reference) and
-the result is placed in SUMO with `moveToXY` (keepRoute 2, or 6 on HOV nets) and `setPreviousSpeed`, so
-SUMO-driven traffic sees it at its true position and speed and reacts to it.
+The ego is agent 0 of the episode's controlled agents (`cosim.traffic.controlled.AgentGroup`, SUMO id
+`EGO_ID`): for its first `CONTEXT` frames it follows its log (the context the controllers condition on);
+then each step a controller's action advances its kinematic state (ppuu.kinematics.step, rear-centre
+reference) and the result is placed in SUMO with `moveToXY` (keepRoute 2, or 6 on HOV nets) and
+`setPreviousSpeed`, so SUMO-driven traffic sees it at its true position and speed and reacts to it.
+This module turns a logged track into the kinematic states and actions every agent follows.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import numpy as np
 import torch
 
 from cosim.ngsim import FRAME_DT, MIN_DISPLACEMENT
-from cosim.sumo import SumoSession, sumo_angle
 from ppuu import kinematics
 
 EGO_ID = "ego"
@@ -40,46 +41,3 @@ def log_states(rear: np.ndarray, heading: np.ndarray | None = None) -> np.ndarra
 def log_actions(states: np.ndarray) -> np.ndarray:
     """The log's own actions (T-1, 2) between consecutive kinematic states (T, 5)."""
     return kinematics.inverse(torch.from_numpy(states)).numpy()
-
-
-class EgoVehicle:
-    """The ego in SUMO: size, kinematic state, placement."""
-
-    def __init__(self, session: SumoSession, length: float, width: float, *, keep_route: int = 2) -> None:
-        self.session = session
-        self.length = float(length)
-        self.width = float(width)
-        self.keep_route = keep_route
-        self.state = np.zeros(5)
-        self._added = False
-
-    @property
-    def heading(self) -> np.ndarray:
-        return self.state[2:4]
-
-    @property
-    def front(self) -> np.ndarray:
-        return self.state[:2] + self.length * self.state[2:4]
-
-    @property
-    def centre(self) -> np.ndarray:
-        return self.state[:2] + 0.5 * self.length * self.state[2:4]
-
-    def apply(self, action: np.ndarray) -> None:
-        """Advance the kinematic state by one action (a0 [m/s^2], a1 [rad/s])."""
-        self.state = kinematics.step(self.state, np.asarray(action, dtype=np.float64))
-
-    def place(self) -> None:
-        """Put the ego where its state says (before the simulation step)."""
-        veh = self.session.sim.vehicle
-        if not self._added:
-            veh.add(EGO_ID, "main", typeID="ego", depart="now", departSpeed="0")
-            veh.setLength(EGO_ID, self.length)
-            veh.setWidth(EGO_ID, self.width)
-            veh.setSpeedMode(EGO_ID, 0)
-            veh.setLaneChangeMode(EGO_ID, 0)
-            self._added = True
-        x, y = self.front
-        veh.moveToXY(EGO_ID, "", -1, float(x), float(y), angle=sumo_angle(self.state[2:4]),
-                     keepRoute=self.keep_route)
-        veh.setPreviousSpeed(EGO_ID, max(float(self.state[4]), 0.0))

@@ -1,13 +1,24 @@
-"""One episode: the co-simulation loop and its outcomes.
+"""One episode: the co-simulation loop over a set of controlled agents, and its outcomes.
 
-Per step (frame f -> f+1):
+The loop owns the *controlled agents* (DESIGN.md §5): the ego (agent 0, an `AgentGroup` of one whose
+actions come from the episode's controller or from outside) and every controller-driven traffic vehicle
+(one `ControlledTraffic` group per controller named in the traffic mix).  Replayed and SUMO-driven
+vehicles are traffic providers that the loop only places and observes.  Per step (frame f -> f+1):
 
-1. the controller acts on the observation of frame f (after the ego's `CONTEXT` logged frames);
-2. the ego's kinematic state advances; every traffic provider places its vehicles for f+1; the ego is
-   placed; SUMO steps;
-3. the new state is read: our oriented-box collision test (SUMO's list logged as a cross-check), the
-   off-road test (a footprint corner outside the drivable area), success (the ego's front passes
-   `success_x`), the log's end; the ego raster is rendered and the per-step PPUU costs computed.
+1. every group advances its agents: the acting ones by one array step of the kinematic model with the
+   actions of the last step, the others (still in their `CONTEXT` logged frames) to their log's state;
+   traffic vehicles enter where and when the log has them;
+2. every provider places its vehicles for f+1, every group its agents (one placement pass); SUMO steps;
+3. one judge for all agents: oriented-box collisions of every controlled agent with every other vehicle
+   (agent-agent and agent-other; SUMO's list is logged as a cross-check for the ego), off-road (a
+   footprint corner outside the drivable area), success (the ego's front passes `success_x`), the log's
+   end.  Only the ego's outcome ends the episode: controlled traffic that crashes (into anything) or
+   leaves the road is removed and counted (`traffic_collisions`, `traffic_off_road`), and traffic leaves
+   at the end of the road;
+4. one batched render of every agent's raster (`Rasteriser.render` with each agent excluded from its own
+   view; with the ego alone, the NumPy single-ego path), written into the groups' context ring buffers;
+5. one `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
+   whoever drives it (`Episode.run`: the episode's controller; the gymnasium env: the agent).
 
 Success line: the evaluated section ends where the log no longer fills the raster ahead: the log covers
 x <= 503 m (the study area), the raster looks `RasterSpec.length / 2` = 36.1 m ahead of the ego's centre,
@@ -19,16 +30,17 @@ rule on its screen).  An episode ends at the first of: collision, off-road, succ
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import torch
 
 from cosim import collision
-from cosim.ego import EgoVehicle, log_actions, log_states
-from cosim.results import EpisodeKey, EpisodeResult, code_version
+from cosim.ego import EGO_ID
+from cosim.results import EpisodeKey, EpisodeResult
 from cosim.sumo import SumoConfig, SumoSession, VehicleStates, parse_sumo_overrides
-from cosim.traffic.base import TrafficMix
+from cosim.traffic.base import PROVIDERS, TrafficMix
+from cosim.traffic.controlled import AgentGroup, ControlledTraffic
 from cosim.traffic.log import LogIndex
 from cosim.traffic.replay import ReplayProvider
 from cosim.traffic.sumo_driven import SumoProvider
@@ -41,6 +53,13 @@ SUCCESS_X = STUDY_END_X - DEFAULT_SPEC.length / 2
 """The ego succeeds when its front passes this x [m] (see the module docstring)."""
 NEIGHBOUR_RADIUS = 60.0
 """Vehicles whose centre is within this distance [m] of the ego's are its neighbours."""
+EXIT_MARGIN = 10.0
+"""Controlled traffic leaves when its front is this close [m] to the network's downstream end."""
+CRASH_WINDOW_X = 15.0
+"""Broad phase of the crash test: no vehicle is longer than 30 m, so a box whose centre is farther than
+half the agent's length plus this [m] along x cannot touch it ..."""
+CRASH_WINDOW_Y = 5.0
+"""... nor one farther than this [m] across (the road runs along x)."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +106,25 @@ def merge_states(parts: list[VehicleStates]) -> VehicleStates:
     )
 
 
+def neighbours_many(centres: np.ndarray, own: np.ndarray, everyone: VehicleStates,
+                    radius: float = NEIGHBOUR_RADIUS) -> Neighbours:
+    """Neighbours (padded to the largest count m) of n agents with geometric centres (n, 2) [m] among
+    `everyone`; own (n,): each agent's own index in `everyone` (excluded from its neighbours)."""
+    n = len(centres)
+    if len(everyone) == 0 or n == 0:
+        z = np.zeros((n, 0))
+        return Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), z, z, z, z.astype(bool))
+    c = everyone.centre
+    d = c[None] - centres[:, None]
+    near = np.einsum("nvk,nvk->nv", d, d) < radius * radius
+    near[np.arange(n), own] = False
+    m = int(near.sum(1).max())
+    order = np.argsort(~near, axis=1, kind="stable")[:, :m]  # the near ones first, in index order
+    valid = np.take_along_axis(near, order, axis=1)
+    return Neighbours(c[order], everyone.heading[order], everyone.speed[order], everyone.length[order],
+                      everyone.width[order], valid)
+
+
 def neighbours_of(centre: np.ndarray, others: VehicleStates, radius: float = NEIGHBOUR_RADIUS) -> tuple:
     """(Neighbours with n=1, their ids) of the vehicles within `radius` of `centre`."""
     if len(others) == 0:
@@ -122,21 +160,47 @@ def oracle_future(log: LogIndex, ids: tuple, frame: int, horizon: int) -> Neighb
     return Neighbours(centre[None], heading[None], speed[None], length[None], width[None], valid[None])
 
 
+@dataclass
+class StepTimings:
+    """Accumulated wall time [ms] of the parts of the controlled steps (the bench's breakdown)."""
+
+    advance: float = 0.0
+    """Kinematic steps, log states, traffic entries."""
+    place: float = 0.0
+    """Providers' and agents' placement (moveToXY, add, remove)."""
+    sumo: float = 0.0
+    """simulationStep."""
+    judge: float = 0.0
+    """Reading the providers' states, crash / off-road / exit tests, removals."""
+    render: float = 0.0
+    """The batched render and the ring buffers."""
+    observe: float = 0.0
+    """Observations: neighbours, lane frame, context views."""
+    traffic_act: float = 0.0
+    """The traffic controllers' `act` calls."""
+    steps: int = 0
+
+
 class Episode:
-    """Runs one episode of `key` with `controller` in a `World` (network, map, renderer, log)."""
+    """Runs one episode of `key` with `controller` in a `World` (network, map, renderer, log).
+
+    traffic_controllers: controller per controller name of the traffic mix (built from the name with
+    `cosim.controller_factory.build_traffic_controller` when not given)."""
 
     def __init__(self, world, key: EpisodeKey, controller, config: EpisodeConfig = EpisodeConfig(),
-                 assignment: dict[int, str] | None = None) -> None:
+                 assignment: dict[int, str] | None = None, traffic_controllers: dict | None = None) -> None:
         self.world = world
         self.assignment = assignment
         """Provider name per vehicle id, overriding the key's traffic mix (scenarios)."""
         self.key = key
         self.controller = controller
         self.config = config
+        self.traffic_controllers = traffic_controllers if traffic_controllers is not None else {}
         self.log: LogIndex = world.log(key.slot)
         self.track = self.log.track(key.vehicle_id)
         self.start_frame = int(self.track.frames[0] if key.start_frame is None else key.start_frame)
         self.trace = EpisodeTrace() if config.record_frames else None
+        self.timings = StepTimings()
         self._steps = 0
         self._cost_inputs: list[tuple[np.ndarray, float]] = []
         self._speeds: list[float] = []
@@ -146,14 +210,15 @@ class Episode:
         self._x_takeover: float | None = None
         self._final_x = float("nan")
         self._collision = ("", "")
-        self.context_rasters: deque = deque(maxlen=CONTEXT)
-        """The last CONTEXT ego rasters (4, 117, 24) uint8, oldest first."""
-        self.context_states: deque = deque(maxlen=CONTEXT)
-        """The last CONTEXT ego states (5,) float32."""
+        self._traffic_collisions = 0
+        self._traffic_off_road = 0
+        self._vehicles: dict[str, int] = {}
+        self._groups: list[AgentGroup] = []
+        self._providers: list = []
 
     def run(self) -> EpisodeResult:
         """Run to the end with the episode's controller."""
-        self.controller.reset(1)
+        self.controller.reset((EGO_ID,))
         loop = self.steps()
         try:
             obs = next(loop)
@@ -177,137 +242,311 @@ class Episode:
         costs = self.world.step_costs(raster[None], self.track.length, self.track.width, np.array([speed]))
         return {k: float(v[0]) for k, v in costs.items()}
 
-    def result(self, outcome: str) -> EpisodeResult:
+    def result(self, outcome: str, error: str = "") -> EpisodeResult:
         """The record of an episode driven from outside (the gymnasium env)."""
-        return self._result(outcome)
+        return self._result(outcome, error)
+
+    # -- set-up -----------------------------------------------------------------------------------
+
+    def _assignment(self) -> dict[int, str]:
+        key = self.key
+        if self.assignment is not None:
+            return {v: p for v, p in self.assignment.items() if v != key.vehicle_id}
+        mix = TrafficMix.parse(key.traffic, seed=key.seed)
+        return mix.assign([v for v in self.log.tracks if v != key.vehicle_id])
+
+    def _traffic_controller(self, name: str):
+        if name not in self.traffic_controllers:
+            from cosim.controller_factory import build_traffic_controller
+
+            self.traffic_controllers[name] = build_traffic_controller(name, self.world)
+        return self.traffic_controllers[name]
 
     # -- the loop ---------------------------------------------------------------------------------
 
     def steps(self):
-        """The loop as a generator: yields an `Observation` whenever an action is due, receives the
-        action (n=1, shape (1, 2)) through `send`, and returns the outcome (StopIteration.value)."""
+        """The loop as a generator: yields the ego's `Observation` whenever its action is due, receives
+        the action (shape (1, 2)) through `send`, and returns the outcome (StopIteration.value)."""
         key, cfg, log, track = self.key, self.config, self.log, self.track
         first = int(track.frames[0])
         k0 = self.start_frame - first
         if k0 < 0 or k0 + CONTEXT + 1 >= len(track.frames):
             raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}")
-        ego_log = log_states(track.rear, track.heading)  # (T-1, 5): state at track.frames[i]
-        ego_actions = log_actions(ego_log)  # (T-2, 2): action at track.frames[i]
-        if self.assignment is not None:
-            assign = {v: p for v, p in self.assignment.items() if v != key.vehicle_id}
-        else:
-            mix = TrafficMix.parse(key.traffic, seed=key.seed)
-            assign = mix.assign([v for v in log.tracks if v != key.vehicle_id])
+        assign = self._assignment()
         sumo_cfg = replace(parse_sumo_overrides(key.sumo, cfg.sumo), seed=key.seed)
+        horizon = int(getattr(self.controller, "horizon", 0))
+        needs_oracle = bool(getattr(self.controller, "needs_oracle", False))
+        if needs_oracle and any(p != "replay" for p in assign.values()):
+            raise ValueError("the oracle predictor needs replay traffic (the log's future)")
+        exit_x = float(self.world.roadmap.bounds[2]) - EXIT_MARGIN
+        tm = self.timings
         with SumoSession(self.world.net_file, config=sumo_cfg, gui=cfg.gui) as session:
-            providers = []
-            for name, cls in (("replay", ReplayProvider), ("sumo", SumoProvider)):
+            providers, groups = [], []
+            for name in sorted(set(assign.values()), key=lambda n: (n not in PROVIDERS, n)):
                 ids = [v for v, p in assign.items() if p == name]
-                if ids:
-                    kwargs = {"keep_route": cfg.keep_route} if name == "replay" else {}
-                    providers.append(cls(session, log, ids, **kwargs))
-            ego = EgoVehicle(session, track.length, track.width, keep_route=cfg.keep_route)
-            rasters = self.context_rasters
-            states = self.context_states
-            horizon = int(getattr(self.controller, "horizon", 0))
-            needs_oracle = bool(getattr(self.controller, "needs_oracle", False))
-            if needs_oracle and any(p.name != "replay" for p in providers):
-                raise ValueError("the oracle predictor needs replay traffic (the log's future)")
+                if name == "replay":
+                    providers.append(ReplayProvider(session, log, ids, keep_route=cfg.keep_route))
+                elif name == "sumo":
+                    providers.append(SumoProvider(session, log, ids))
+                else:
+                    groups.append(ControlledTraffic(name, session, log, ids, self._traffic_controller(name),
+                                                    keep_route=cfg.keep_route, exit_x=exit_x))
+            self._providers, self._groups = providers, groups
+            ego = AgentGroup(EGO_ID, session, None, keep_route=cfg.keep_route, capacity=1)
+            ego.add(EGO_ID, log.agent_log(key.vehicle_id), self.start_frame, track.length, track.width)
+            ego.entered = 0
             frame = self.start_frame
             step = 0
-            action = None
             while True:
                 t_step = time.perf_counter()
-                i = frame - first
                 controlled = step >= CONTEXT
-                if controlled:
-                    ego.apply(action)
-                else:
-                    if i >= len(ego_log):
-                        return "log_exhausted"
-                    ego.state = ego_log[i].copy()
+                if ego.advance(frame):
+                    return "log_exhausted"
                 if frame >= log.last_frame - 1:
                     # The log's last two frames carry no action (states come from displacements), so the
                     # expert, and the oracle's future, end here.
                     return "log_exhausted"
+                for g in groups:
+                    ended = g.advance(frame)
+                    if ended:
+                        g.remove(ended)
+                    g.enter(frame)
+                t1 = time.perf_counter()
                 for p in providers:
                     p.place(frame)
+                for g in groups:
+                    g.place()
                 ego.place()
+                t2 = time.perf_counter()
                 session.step()
-                world_state = merge_states([p.observe() for p in providers])
-                outcome = self._judge(ego, world_state, session, controlled)
-                raster = self.world.renderer.render_one(ego.centre, ego.heading, ego.length, ego.width,
-                                                        world_state)
-                rasters.append(raster)
-                states.append(ego.state.astype(np.float32))
+                t3 = time.perf_counter()
+                parts = [p.observe() for p in providers]
+                others = merge_states(parts + [g.observe() for g in groups])  # everyone but the ego
+                outcome = self._judge(ego, others, session, controlled)
+                if groups and self._judge_traffic(groups, others, frame):
+                    others = merge_states(parts + [g.observe() for g in groups])
+                t4 = time.perf_counter()
+                raster = self._render(ego, groups, others, step)
+                t5 = time.perf_counter()
                 if self.trace is not None:
                     self.trace.rasters.append(raster)
-                    self.trace.boxes.append((world_state.centre, world_state.heading,
-                                             world_state.length, world_state.width))
-                    self.trace.ego_boxes.append((ego.centre.copy(), ego.heading.copy(), ego.length,
-                                                 ego.width))
+                    self.trace.boxes.append((others.centre, others.heading, others.length, others.width))
+                    self.trace.ego_boxes.append((self._ego_centre(ego), ego.state[0, 2:4].copy(),
+                                                 float(ego.length[0]), float(ego.width[0])))
+                ego_front_x = float(ego.state[0, 0] + ego.length[0] * ego.state[0, 2])
                 if controlled:
                     self._steps += 1
-                    self._speeds.append(float(ego.state[4]))
+                    self._speeds.append(float(ego.state[0, 4]))
                     # Costs are computed in one batch at the end (or on demand, `last_costs`).
-                    self._cost_inputs.append((raster, float(ego.state[4])))
-                    self._final_x = float(ego.front[0])
-                    self._ms_loop += (time.perf_counter() - t_step) * 1e3
-                if outcome is not None:
-                    return outcome
-                if self._steps >= cfg.max_steps:
-                    return "timeout"
-                if step + 1 >= CONTEXT:
+                    self._cost_inputs.append((raster, float(ego.state[0, 4])))
+                    self._final_x = ego_front_x
+                if outcome is not None or self._steps >= cfg.max_steps:
+                    if controlled:
+                        self._ms_loop += (time.perf_counter() - t_step) * 1e3
+                    return outcome if outcome is not None else "timeout"
+                if groups:
+                    self._act_traffic(groups, ego, others, step, frame)
+                t6 = time.perf_counter()
+                obs = None
+                if ego.k:
                     if self._x_takeover is None:
-                        self._x_takeover = float(ego.front[0])
-                    nb, nb_ids = neighbours_of(ego.centre, world_state)
-                    lane_offset, lane_heading = self.world.lane_frame(ego.state[None, :2])
-                    obs = Observation(
-                        rasters=np.stack(rasters)[None], states=np.stack(states)[None],
-                        length=np.array([ego.length]), width=np.array([ego.width]),
-                        lane_offset=lane_offset, lane_heading=lane_heading, neighbours=nb,
-                        expert_action=ego_actions[i][None] if i < len(ego_actions) else None,
-                        oracle_future=oracle_future(log, nb_ids, frame, horizon) if needs_oracle else None,
-                    )
+                        self._x_takeover = ego_front_x
+                    obs = self._ego_observation(ego, others, step, frame, horizon, needs_oracle)
+                t7 = time.perf_counter()
+                if controlled:
+                    tm.advance += (t1 - t_step) * 1e3
+                    tm.place += (t2 - t1) * 1e3
+                    tm.sumo += (t3 - t2) * 1e3
+                    tm.judge += (t4 - t3) * 1e3
+                    tm.render += (t5 - t4) * 1e3
+                    tm.observe += (t7 - t6) * 1e3
+                    tm.steps += 1
+                    self._ms_loop += (t7 - t_step) * 1e3
+                if obs is not None:
                     action = np.asarray((yield obs), dtype=np.float64)
                     if action.shape != (1, 2) or not np.all(np.isfinite(action)):
                         raise ValueError(f"controller {key.controller!r} returned a bad action {action!r} "
                                          f"(expected a finite array of shape (1, 2))")
-                    action = action[0]
+                    ego.set_actions(action)
                 frame += 1
                 step += 1
 
-    def _judge(self, ego: EgoVehicle, others: VehicleStates, session: SumoSession, controlled: bool):
-        """Outcome of the step just simulated, or None to go on."""
+    @staticmethod
+    def _ego_centre(ego: AgentGroup) -> np.ndarray:
+        return ego.state[0, :2] + 0.5 * ego.length[0] * ego.state[0, 2:4]
+
+    def _ego_observation(self, ego: AgentGroup, others: VehicleStates, step: int, frame: int, horizon: int,
+                         needs_oracle: bool) -> Observation:
+        centre = self._ego_centre(ego)
+        nb, nb_ids = neighbours_of(centre, others)
+        lane_offset, lane_heading = self.world.lane_frame(ego.state[:1, :2])
+        rasters, states = ego.context(step)
+        expert = ego.logs[0].action_at(frame)
+        return Observation(
+            rasters=rasters, states=states, length=ego.length[:1].copy(), width=ego.width[:1].copy(),
+            lane_offset=lane_offset, lane_heading=lane_heading, neighbours=nb,
+            expert_action=expert[None] if np.isfinite(expert).all() else None,
+            oracle_future=oracle_future(self.log, nb_ids, frame, horizon) if needs_oracle else None,
+            ids=(EGO_ID,),
+        )
+
+    def _render(self, ego: AgentGroup, groups: list[AgentGroup], others: VehicleStates,
+                step: int) -> np.ndarray:
+        """Every agent's raster of this step into its group's ring buffer; returns the ego's."""
+        renderer = self.world.renderer
+        n_traffic = sum(g.n for g in groups)
+        if n_traffic == 0:
+            raster = renderer.render_one(self._ego_centre(ego), ego.state[0, 2:4], float(ego.length[0]),
+                                         float(ego.width[0]), others)
+            ego.append(step, raster[None])
+            return raster
+        everyone = merge_states([others, ego.observe()])
+        states = np.concatenate([ego.state[:1]] + [g.state[: g.n] for g in groups])
+        lengths = np.concatenate([ego.length[:1]] + [g.length[: g.n] for g in groups])
+        widths = np.concatenate([ego.width[:1]] + [g.width[: g.n] for g in groups])
+        # Indices of the agents in `everyone` (others = providers, then the groups in order; ego last).
+        n_prov = len(others) - n_traffic
+        own = np.concatenate([[len(everyone) - 1], n_prov + np.arange(n_traffic)]).astype(np.int64)
+        centres = states[:, :2] + 0.5 * lengths[:, None] * states[:, 2:4]
+        out = renderer.render(centres, states[:, 2:4], lengths, widths, everyone,
+                              exclude=torch.from_numpy(own))
+        ego.append(step, out[:1])
+        i = 1
+        for g in groups:
+            if g.n:
+                joined = g.append(step, out[i : i + g.n])
+                if joined and g.controller is not None:
+                    g.controller.reset(tuple(g.ids[r] for r in joined))
+                i += g.n
+        return out[0]
+
+    def _act_traffic(self, groups: list[AgentGroup], ego: AgentGroup, others: VehicleStates, step: int,
+                     frame: int) -> None:
+        """One `act` per traffic group on its acting agents; the actions apply in the next step."""
+        everyone = None
+        offset = len(others) - sum(g.n for g in groups)
+        for g in groups:
+            k = g.k
+            if k == 0:
+                g.set_actions(np.zeros((0, 2)))
+                offset += g.n
+                continue
+            t0 = time.perf_counter()
+            if everyone is None:
+                everyone = merge_states([others, ego.observe()])
+            centres = g.state[:k, :2] + 0.5 * g.length[:k, None] * g.state[:k, 2:4]
+            nb = neighbours_many(centres, offset + np.arange(k), everyone)
+            lane_offset, lane_heading = self.world.lane_frame(g.state[:k, :2])
+            rasters, states = g.context(step)
+            expert = np.stack([g.logs[r].action_at(frame) for r in range(k)])
+            obs = Observation(rasters=rasters, states=states, length=g.length[:k].copy(),
+                              width=g.width[:k].copy(), lane_offset=lane_offset, lane_heading=lane_heading,
+                              neighbours=nb, expert_action=expert, ids=tuple(g.ids[:k]))
+            t1 = time.perf_counter()
+            actions = np.asarray(g.controller.act(obs), dtype=np.float64)
+            t2 = time.perf_counter()
+            if actions.shape != (k, 2) or not np.all(np.isfinite(actions)):
+                bad = "non-finite values" if actions.shape == (k, 2) else f"shape {actions.shape}"
+                raise ValueError(f"traffic controller {g.name!r} returned bad actions ({bad}; expected a "
+                                 f"finite array of shape ({k}, 2))")
+            g.set_actions(actions)
+            self.timings.observe += (t1 - t0) * 1e3
+            self.timings.traffic_act += (t2 - t1) * 1e3
+            offset += g.n
+
+    def _judge(self, ego: AgentGroup, others: VehicleStates, session: SumoSession, controlled: bool):
+        """The ego's outcome of the step just simulated, or None to go on."""
         if not controlled:
             return None
-        if any("ego" in pair for pair in session.collisions()):
+        if any(EGO_ID in pair for pair in session.collisions()):
             self._sumo_collisions += 1
+        centre = self._ego_centre(ego)
+        heading = ego.state[0, 2:4]
+        length, width = float(ego.length[0]), float(ego.width[0])
         if len(others):
-            # A cheap window first (no vehicle is longer than 30 m), then bounding circles: the exact
-            # box test runs only on the few vehicles that could touch.
-            d = others.centre - ego.centre
-            near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * ego.length + 15.0) & (np.abs(d[:, 1]) < 5.0))
+            # A cheap window first, then bounding circles: the exact box test runs only on the few
+            # vehicles that could touch.
+            d = others.centre - centre
+            near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * length + CRASH_WINDOW_X)
+                                  & (np.abs(d[:, 1]) < CRASH_WINDOW_Y))
             if len(near):
-                reach = 0.5 * (np.hypot(others.length[near], others.width[near])
-                               + np.hypot(ego.length, ego.width))
+                reach = 0.5 * (np.hypot(others.length[near], others.width[near]) + np.hypot(length, width))
                 dn = d[near]
                 near = near[dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1] < reach * reach]
             if len(near):
-                hit = collision.overlaps(ego.centre, ego.heading, ego.length, ego.width, others.centre[near],
+                hit = collision.overlaps(centre, heading, length, width, others.centre[near],
                                          others.heading[near], others.length[near], others.width[near],
                                          tolerance=self.config.collision_tolerance)
                 if hit.any():
                     j = near[np.flatnonzero(hit)[0]]
-                    kind = collision.classify(ego.centre, ego.heading, ego.length, others.centre[j])
+                    kind = collision.classify(centre, heading, length, others.centre[j])
                     self._collision = (kind, others.ids[j])
                     return "collision"
-        corners = collision.box_corners(ego.centre[None], ego.heading[None], ego.length, ego.width)[0]
+        corners = collision.box_corners(centre[None], heading[None], length, width)[0]
         if not self.world.roadmap.contains(corners).all():
             return "off_road"
-        if ego.front[0] >= self.config.success_x:
+        if ego.state[0, 0] + length * ego.state[0, 2] >= self.config.success_x:
             return "success"
         return None
+
+    def _judge_traffic(self, groups: list[AgentGroup], others: VehicleStates, frame: int) -> bool:
+        """Crashes, off-road and exits of the controlled traffic: the agents involved are removed and the
+        events counted (the episode goes on).  The ego's own crashes are the ego's judge's.  True if any
+        agent was removed."""
+        n_traffic = sum(g.n for g in groups)
+        if n_traffic == 0:
+            return False
+        n_prov = len(others) - n_traffic
+        # Global index (into `others`) -> (group, row) of every agent; the controlled ones are judged.
+        owner = []
+        for gi, g in enumerate(groups):
+            owner += [(gi, r) for r in range(g.n)]
+        ctrl = np.array([n_prov + j for j, (gi, r) in enumerate(owner) if r < groups[gi].k], dtype=np.int64)
+        remove: set[int] = set()
+        if len(ctrl):
+            c = others.centre
+            d = c[None] - c[ctrl][:, None]  # (a, V, 2)
+            la = others.length[ctrl]
+            cand = ((np.abs(d[..., 0]) < 0.5 * la[:, None] + CRASH_WINDOW_X)
+                    & (np.abs(d[..., 1]) < CRASH_WINDOW_Y))
+            cand[np.arange(len(ctrl)), ctrl] = False
+            ai, bi = np.nonzero(cand)
+            if len(ai):
+                a, b = ctrl[ai], bi
+                reach = 0.5 * (np.hypot(others.length[a], others.width[a]) + np.hypot(others.length[b],
+                                                                                      others.width[b]))
+                dd = c[b] - c[a]
+                keep = np.einsum("pk,pk->p", dd, dd) < reach * reach
+                a, b = a[keep], b[keep]
+                hit = collision.overlaps_pairs(c[a], others.heading[a], others.length[a], others.width[a],
+                                               c[b], others.heading[b], others.length[b], others.width[b],
+                                               tolerance=self.config.collision_tolerance)
+                hits = zip(a[hit].tolist(), b[hit].tolist(), strict=True)
+                pairs = {(min(x, y), max(x, y)) for x, y in hits}
+                for x, y in sorted(pairs):
+                    self._traffic_collisions += 1
+                    # Every agent involved leaves (acting or still following its log); a replayed or
+                    # SUMO-driven vehicle stays with its provider.
+                    remove.update(i for i in (x, y) if i >= n_prov)
+            # Off-road: a footprint corner outside the drivable area.
+            alive = np.array([i for i in ctrl.tolist() if i not in remove], dtype=np.int64)
+            if len(alive):
+                corners = collision.box_corners(c[alive], others.heading[alive], others.length[alive],
+                                                others.width[alive])
+                inside = self.world.roadmap.contains(corners.reshape(-1, 2)).reshape(-1, 4).all(1)
+                for i in alive[~inside].tolist():
+                    self._traffic_off_road += 1
+                    remove.add(i)
+        by_group: dict[int, list[int]] = {}
+        for i in remove:
+            gi, r = owner[i - n_prov]
+            by_group.setdefault(gi, []).append(r)
+        for gi, g in enumerate(groups):
+            rows = set(by_group.get(gi, [])) | set(g.leaving(frame))
+            if rows:
+                g.remove(sorted(rows))
+                by_group[gi] = sorted(rows)
+        return bool(by_group)
 
     def _result(self, outcome: str, error: str = "") -> EpisodeResult:
         steps = self._steps
@@ -319,11 +558,11 @@ class Episode:
             mean = lambda k: 0.0  # noqa: E731
         x0, final_x = self._x_takeover, self._final_x
         kind, other = self._collision
-        return EpisodeResult(
-            slot=self.key.slot, vehicle_id=int(self.key.vehicle_id), controller=self.key.controller,
-            traffic=self.key.traffic, seed=int(self.key.seed), start_frame=self.start_frame,
-            checkpoint=self.key.checkpoint, predictor=self.key.predictor, code_version=code_version(),
-            options=self.key.options, sumo=self.key.sumo,
+        vehicles = {p.name: p.entered for p in self._providers}
+        for g in self._groups:
+            vehicles[g.name] = vehicles.get(g.name, 0) + g.entered
+        return EpisodeResult.from_key(
+            self.key, start_frame=self.start_frame,
             outcome=outcome, success=outcome == "success", collision=kind, collision_with=str(other),
             off_road=outcome == "off_road", steps=steps, time_s=round(steps * 0.1, 1),
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,
@@ -332,5 +571,6 @@ class Episode:
             ms_per_step=(self._ms_loop + self._ms_ctrl) / max(steps, 1),
             ms_controller=self._ms_ctrl / max(steps, 1), sumo_collisions=self._sumo_collisions,
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
+            traffic_collisions=self._traffic_collisions, traffic_off_road=self._traffic_off_road,
+            vehicles=",".join(f"{k}={v}" for k, v in sorted(vehicles.items())),
         )
-

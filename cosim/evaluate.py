@@ -3,9 +3,11 @@
 Every backend runs the same `run_task` function, so results are identical for the same keys whichever
 runs them (tested).  Results are appended to a JSONL file as they arrive; a rerun with the same file skips
 the keys already there (resume after a kill), and a failed episode is a record with its error, not a
-crashed batch.  libsumo runs one simulation per process, so a worker runs its episodes one after the
-other; each worker uses one torch thread (two spin-waiting OpenMP threads per worker on two cores turn a
-1 s planning step into 30 s, cpu-cost-model.md).
+crashed batch.  Error records are retried on a rerun (as nuPlan retries failed simulations: an error is a
+crash of the code or the machine, not a result); the new record is appended and, for a key with several
+records, the last one counts (`latest_results`).  libsumo runs one simulation per process, so a worker
+runs its episodes one after the other; each worker uses one torch thread (two spin-waiting OpenMP
+threads per worker on two cores turn a 1 s planning step into 30 s, cpu-cost-model.md).
 """
 
 from __future__ import annotations
@@ -71,7 +73,9 @@ def run_batch(
     out = Path(out) if out is not None else None
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-    previous = {r.key_id(): r for r in read_results(out)} if (out is not None and resume) else {}
+    previous = {}
+    if out is not None and resume:
+        previous = {k: r for k, r in latest_results(out).items() if r.outcome != "error"}
     todo = [t for t in tasks if t.key.id() not in previous]
     results: dict[str, EpisodeResult] = {}
 
@@ -89,6 +93,11 @@ def run_batch(
     bar.close()
     merged = {**previous, **results}
     return [merged[t.key.id()] for t in tasks if t.key.id() in merged]
+
+
+def latest_results(path: str | Path) -> dict[str, EpisodeResult]:
+    """The records of a results file by key id, the last record of a key winning (a retried error)."""
+    return {r.key_id(): r for r in read_results(path)}
 
 
 def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str | None) -> Iterable:

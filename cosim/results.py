@@ -142,6 +142,13 @@ class EpisodeResult(EpisodeKey):
     """x of the ego's front at the end [m]."""
     error: str = ""
     """The error of a failed episode ('' otherwise)."""
+    traffic_collisions: int = 0
+    """Crashes of controller-driven traffic (with each other or with other traffic): the agents involved
+    were removed and the episode went on (only the ego's outcome ends it)."""
+    traffic_off_road: int = 0
+    """Controller-driven traffic vehicles that left the road (removed)."""
+    vehicles: str = ""
+    """How many vehicles each traffic provider drove, 'name=count,...' (e.g. 'idm=120,replay=95')."""
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:

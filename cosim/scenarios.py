@@ -12,17 +12,19 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from cosim.episode import Episode, EpisodeConfig
+from cosim.errors import InputError
 from cosim.ngsim import VehicleTrack
 from cosim.results import EpisodeKey, append_result
 from cosim.traffic.log import LogIndex
+from ppuu.costs import LANE_WIDTH
 from ppuu.observation import CONTEXT
 
-LANE_WIDTH = 3.7
 EGO_ID, LEADER_ID, FOLLOWER_ID = 1, 2, 3
 CAR_LENGTH, CAR_WIDTH = 4.6, 1.8
 
@@ -97,10 +99,10 @@ def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str
 
     log = stress_log(cfg)
     world.add_log(cfg.name, log)
-    if controller_name in ("dfm-km-mpc",) and predictor == "oracle" and cfg.follower != "replay":
-        raise ValueError("the oracle predictor needs replayed traffic (use follower='replay')")
+    if predictor == "oracle" and cfg.follower != "replay":
+        raise InputError("the oracle predictor needs replayed traffic (use follower='replay')")
     key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor,
-                     options=options)
+                     options=options, **world.identity(cfg.name))
     controller = build_controller(key, world, controller_options or {})
     steps = int(round(cfg.duration / 0.1)) - CONTEXT
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
@@ -118,30 +120,51 @@ def sweep(values: dict[str, list]) -> list[StressConfig]:
             for combo in itertools.product(*(values[k] for k in names))]
 
 
-def _floats(text: str | None, default: float) -> list[float]:
-    return [float(v) for v in text.split(",")] if text else [default]
+def _floats(text: str | None, default: float, flag: str) -> list[float]:
+    if not text:
+        return [default]
+    out = []
+    for v in text.split(","):
+        try:
+            x = float(v)
+        except ValueError:
+            raise InputError(f"{flag} {text!r}: {v!r} is not a number") from None
+        if not (math.isfinite(x) and x >= 0):
+            raise InputError(f"{flag} {text!r}: expected finite numbers >= 0, got {v!r}")
+        out.append(x)
+    return out
 
 
 def main_stress(args) -> int:
-    """`run_cosim.py --scenario stress`: run the sweep, print pass/fail per setting."""
+    """`run_cosim.py --scenario stress`: run the sweep, print pass/fail per setting.  Inputs are checked
+    first (InputError)."""
+    from cosim import specs
     from cosim.world import get_world
 
+    spec = specs.validate_controller(args.controller, args.options, args.predictor)
+    specs.check_out(args.out)
+    specs.check_data_dir(args.data)
     world = get_world(args.data)
     base = StressConfig()
     settings = sweep({
-        "speed": _floats(getattr(args, "stress_speed", None), base.speed),
-        "gap_front": _floats(getattr(args, "stress_gap", None), base.gap_front),
-        "decel": _floats(getattr(args, "stress_decel", None), base.decel),
+        "speed": _floats(getattr(args, "stress_speed", None), base.speed, "--stress-speed"),
+        "gap_front": _floats(getattr(args, "stress_gap", None), base.gap_front, "--stress-gap"),
+        "decel": _floats(getattr(args, "stress_decel", None), base.decel, "--stress-decel"),
         "follower": [getattr(args, "stress_follower", None) or base.follower],
     })
-    predictor = args.predictor if args.controller == "dfm-km-mpc" else ""
+    predictor = spec.predictor
+    if predictor == "oracle" and settings[0].follower != "replay":
+        raise InputError("--predictor oracle in the stress test needs --stress-follower replay")
     print(f"stress test: controller {args.controller}{' (' + predictor + ')' if predictor else ''}, "
           f"{len(settings)} setting(s)")
     n_pass = 0
+    any_error = False
     for i, cfg in enumerate(settings):
-        passed, r, ep = run_stress(world, args.controller, cfg, predictor=predictor, seed=args.seed,
-                                   options=args.options, record_frames=bool(args.video) and i == 0)
+        passed, r, ep = run_stress(world, spec.name, cfg, predictor=predictor, seed=args.seed,
+                                   options=spec.options, controller_options=dict(spec.factory_options()),
+                                   record_frames=bool(args.video) and i == 0)
         n_pass += passed
+        any_error |= r.outcome == "error"
         what = "PASS" if passed else "FAIL"
         detail = f"{r.outcome}" + (f" ({r.collision} with {r.collision_with})" if r.collision else "")
         print(f"  {what}  speed {cfg.speed:4.1f} m/s  gap {cfg.gap_front:4.1f} m  decel {cfg.decel:3.1f} m/s2"
@@ -156,7 +179,7 @@ def main_stress(args) -> int:
 
             write_episode_video(ep.trace, world, args.video, title=cfg.name)
     print(f"passed {n_pass}/{len(settings)}")
-    return 0
+    return 1 if any_error else 0
 
 
 

@@ -5,13 +5,20 @@ state of every vehicle is read into NumPy arrays (`VehicleStates`), in the world
 (SUMO network coordinates; positions are front-bumper centres, as SUMO and NGSIM report them).
 
 libsumo runs one simulation per process and a second `start` silently replaces the first
-(sumo-notes §6), so this module refuses to start a second libsumo session while one is open.
+(sumo-notes §6).  So the first session of a process gets libsumo and every further one that is started
+while it runs falls back, automatically, to a TraCI connection of its own (own label, own port, its own
+`sumo` process): two environments of a `SyncVectorEnv`, gymnasium's `check_env` (which makes a second env
+to test rendering) and stable-baselines3's `DummyVecEnv` all work in one process.  TraCI passes doubles
+over the socket, so a TraCI session gives the same results as libsumo bit for bit (tested); it is slower
+(~0.05 ms per call instead of ~0.005 ms).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import itertools
+import math
 import os
 import shutil
 import subprocess
@@ -31,6 +38,7 @@ class SumoError(RuntimeError):
 
 
 _active_libsumo: SumoSession | None = None
+_traci_labels = itertools.count()
 
 
 @dataclass(frozen=True)
@@ -92,20 +100,34 @@ class SumoConfig:
 
 
 def parse_sumo_overrides(text: str, base: SumoConfig) -> SumoConfig:
-    """`base` with 'name=value,...' overrides of its fields (not the seed, which the episode key owns)."""
+    """`base` with 'name=value,...' overrides of its fields (not the seed, which the episode key owns).
+    `InputError` (one line naming --sumo) for an unknown field or an unreadable value."""
     import dataclasses
 
+    from cosim.errors import InputError
+
+    fields = {f.name: f for f in dataclasses.fields(SumoConfig)}
+    allowed = ", ".join(n for n in fields if n not in ("seed", "extra_args"))
     kw = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         name, sep, value = (p.strip() for p in item.partition("="))
-        fields = {f.name: f for f in dataclasses.fields(SumoConfig)}
         if not sep or name not in fields or name in ("seed", "extra_args"):
-            allowed = ", ".join(n for n in fields if n not in ("seed", "extra_args"))
-            raise ValueError(f"SUMO option {item!r}: expected name=value with name one of {allowed}")
+            raise InputError(f"--sumo {item!r}: expected name=value with name one of {allowed}")
         if name == "car_follow_model":
+            if not value.isidentifier():
+                raise InputError(f"--sumo {item!r}: expected a SUMO car-following model name "
+                                 f"(Krauss, IDM, ...)")
             kw[name] = value
+        elif value.lower() in ("", "none", "off"):
+            kw[name] = None
         else:
-            kw[name] = None if value.lower() in ("", "none", "off") else float(value)
+            try:
+                number = float(value)
+            except ValueError:
+                raise InputError(f"--sumo {item!r}: {value!r} is not a number") from None
+            if not (math.isfinite(number) and number > 0):
+                raise InputError(f"--sumo {item!r}: expected a finite number > 0 (or none)")
+            kw[name] = number
     return dataclasses.replace(base, **kw)
 
 
@@ -183,6 +205,9 @@ class SumoSession:
         self.sim = None
         self._proc: subprocess.Popen | None = None
         self._traci_label: str | None = None
+        self.requested_backend = backend
+        self.fell_back = False
+        """True when libsumo was asked for but taken, so this session runs over TraCI."""
 
     # -- lifecycle --------------------------------------------------------------------------------
 
@@ -204,13 +229,11 @@ class SumoSession:
         if self.sim is not None:
             raise SumoError("this session is already running")
         cmd = self.command()
+        if self.backend == "libsumo" and _active_libsumo is not None:
+            # libsumo is taken in this process: this session runs over TraCI (module docstring).
+            self.backend = "traci"
+            self.fell_back = True
         if self.backend == "libsumo":
-            if _active_libsumo is not None:
-                raise SumoError(
-                    "a libsumo simulation is already running in this process; libsumo runs one per "
-                    "process (a second start would silently replace it): close it first, or use "
-                    "processes for parallel simulations"
-                )
             try:
                 import libsumo
             except ImportError as exc:
@@ -230,7 +253,7 @@ class SumoSession:
         import traci
 
         port = sumolib.miscutils.getFreeSocketPort()
-        label = f"cosim-{id(self)}"
+        label = f"cosim-{os.getpid()}-{next(_traci_labels)}"
         # Popen + connect avoids traci.start's 1 s sleep before its first retry (sumo-notes §6).
         self._proc = subprocess.Popen(
             [*cmd, "--remote-port", str(port)] + (["--start", "--quit-on-end"] if self.gui else []),
@@ -256,7 +279,10 @@ class SumoSession:
                 _active_libsumo = None
             if self._proc is not None:
                 self._proc.wait(timeout=10)
+                self._proc = None
             self.sim = None
+            if self.fell_back:  # a later start may find libsumo free again
+                self.backend, self.fell_back = self.requested_backend, False
 
     def __enter__(self) -> SumoSession:
         return self.start()

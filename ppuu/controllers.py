@@ -1,7 +1,16 @@
-"""Controllers behind one batched interface (DESIGN.md §5): `reset(n)`, then `act(obs) -> (n, 2)`.
+"""Controllers behind one batched interface (DESIGN.md §5): `reset(ids)`, then `act(obs) -> (n, 2)`.
 
-Actions are (a0 [m/s^2], a1 [rad/s]) as in ppuu.kinematics.  The same interface drives the ego and, later,
-learned traffic.  Baselines here need no model:
+Actions are (a0 [m/s^2], a1 [rad/s]) as in ppuu.kinematics.  The same interface drives the ego and
+controller-driven traffic: one `act` per step for all n agents a controller drives, whose ids are
+`obs.ids`.  Agents enter and leave between steps, so any per-agent state (a planner's warm-start plan, a
+policy's memory) is keyed by agent id, never by row: `reset(ids)` announces agents that start now,
+and state under ids that no longer appear in `obs.ids` may be dropped.
+
+Options: a controller factory declares what can be configured by taking frozen config dataclasses as
+keyword arguments (`IdmController(idm=IdmConfig(), lane=LaneKeepingConfig())`); `config_fields` lists
+their fields (nested dataclasses included) and `configure` turns 'name=value' overrides into those
+keyword arguments, with one clear error for an unknown name or an unreadable value.  A factory that
+takes a `checkpoint` argument accepts `name@path` specs.  Baselines here need no model:
 
 * `ExpertController`: the log's own actions (fidelity gate: in replay traffic it reproduces the log);
 * `KeepLaneController`: constant speed, steering along its lane's centre line;
@@ -12,7 +21,11 @@ The planners (DFM-KM MPC, ...) live in ppuu.planning and register here.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import dataclasses
+import inspect
+import math
+import typing
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -25,11 +38,12 @@ from ppuu.observation import Observation
 class Controller(Protocol):
     name: str
 
-    def reset(self, n: int) -> None:
-        """Start n new agents (forget any plans)."""
+    def reset(self, ids: Sequence) -> None:
+        """Agents `ids` start now (they entered, or a new episode began): forget any state held under
+        these ids.  Leaving agents are not announced; state under ids absent from `obs.ids` may go."""
 
     def act(self, obs: Observation) -> np.ndarray:
-        """(n, 2) actions for the n agents of `obs`."""
+        """(n, 2) actions for the n agents of `obs` (row i is agent obs.ids[i])."""
 
 
 def clip_actions(actions: np.ndarray) -> np.ndarray:
@@ -63,9 +77,11 @@ class ExpertController:
     """Replays the log's actions (requires `obs.expert_action`)."""
 
     name = "expert"
+    needs_log = True
+    """It can drive an agent only while the agent's log lasts (traffic it drives leaves at the log's end)."""
 
-    def reset(self, n: int) -> None:
-        pass
+    def reset(self, ids: Sequence = ()) -> None:
+        pass  # stateless
 
     def act(self, obs: Observation) -> np.ndarray:
         if obs.expert_action is None:
@@ -81,8 +97,8 @@ class KeepLaneController:
     def __init__(self, lane: LaneKeepingConfig = LaneKeepingConfig()) -> None:
         self.lane = lane
 
-    def reset(self, n: int) -> None:
-        pass
+    def reset(self, ids: Sequence = ()) -> None:
+        pass  # stateless
 
     def act(self, obs: Observation) -> np.ndarray:
         a1 = lane_keeping_turn(obs, self.lane)
@@ -137,8 +153,8 @@ class IdmController:
         self.idm = idm
         self.lane = lane
 
-    def reset(self, n: int) -> None:
-        pass
+    def reset(self, ids: Sequence = ()) -> None:
+        pass  # stateless
 
     def act(self, obs: Observation) -> np.ndarray:
         c = self.idm
@@ -168,3 +184,133 @@ def make_controller(name: str, **kwargs) -> Controller:
     if name not in CONTROLLERS:
         raise KeyError(f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}")
     return CONTROLLERS[name](**kwargs)
+
+
+# -- options ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ConfigField:
+    """One configurable field of a controller."""
+
+    kwarg: str
+    """The factory's keyword argument that takes the config dataclass."""
+    path: tuple[str, ...]
+    """Attribute path inside that dataclass (nested configs: ('cost', 'offroad_weight'))."""
+    type: type
+    """bool, int, float or str."""
+    default: object
+    """The default value."""
+
+
+def _config_type(param: inspect.Parameter, hints: dict) -> type | None:
+    default = param.default
+    if dataclasses.is_dataclass(default) and not isinstance(default, type):
+        return type(default)
+    hint = hints.get(param.name)
+    for t in (hint, *typing.get_args(hint)):
+        if isinstance(t, type) and dataclasses.is_dataclass(t):
+            return t
+    return None
+
+
+def config_kwargs(name: str) -> dict[str, type]:
+    """The factory keyword arguments of controller `name` that take config dataclasses -> their types."""
+    factory = CONTROLLERS[name]
+    target = factory.__init__ if isinstance(factory, type) else factory
+    try:
+        hints = typing.get_type_hints(target)
+    except Exception:  # unresolvable annotations: fall back to the defaults' types
+        hints = {}
+    out = {}
+    for p in inspect.signature(factory).parameters.values():
+        t = _config_type(p, hints)
+        if t is not None:
+            out[p.name] = t
+    return out
+
+
+def takes_checkpoint(name: str) -> bool:
+    """Whether controller `name`'s factory takes a `checkpoint` (path) argument."""
+    return "checkpoint" in inspect.signature(CONTROLLERS[name]).parameters
+
+
+def _fields_of(cls: type, default, kwarg: str, prefix: tuple) -> list[ConfigField]:
+    out = []
+    for f in dataclasses.fields(cls):
+        value = getattr(default, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            # One level of nesting (a planner's cost config); deeper configs (the raster geometry the
+            # models were built for) are not options.
+            if not prefix:
+                out += _fields_of(type(value), value, kwarg, prefix + (f.name,))
+        elif isinstance(value, bool | int | float | str):
+            out.append(ConfigField(kwarg, prefix + (f.name,), type(value), value))
+    return out
+
+
+def config_fields(name: str) -> dict[str, ConfigField]:
+    """Every option of controller `name` by the name a user writes: the field name where it is unique
+    among the controller's configs, else 'kwarg.field' (qualified names always work)."""
+    fields: list[ConfigField] = []
+    for kwarg, cls in config_kwargs(name).items():
+        fields += _fields_of(cls, cls(), kwarg, ())
+    out: dict[str, ConfigField] = {}
+    short = [f.path[-1] for f in fields]
+    for f, s in zip(fields, short, strict=True):
+        out[".".join((f.kwarg,) + f.path)] = f
+        if short.count(s) == 1:
+            out[s] = f
+    return out
+
+
+def coerce(text: str, kind: type, what: str):
+    """`text` read as `kind` (bool, int, float, str); floats must be finite.  ValueError naming `what`."""
+    if kind is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"{what}: expected true or false, got {text!r}")
+        return text.lower() in ("true", "1")
+    try:
+        value = kind(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: cannot read {text!r} as {kind.__name__}") from None
+    if kind is float and not math.isfinite(value):
+        raise ValueError(f"{what}: expected a finite number, got {text!r}")
+    return value
+
+
+def configure(name: str, options: dict[str, str]) -> dict[str, object]:
+    """Keyword arguments of controller `name`'s factory for 'name=value' overrides: one config dataclass
+    per keyword, the defaults with the overrides applied.  ValueError for an unknown option (listing the
+    known ones) or an unreadable value."""
+    if not options:
+        return {}
+    known = config_fields(name)
+    if not known:
+        raise ValueError(f"controller {name!r} takes no options (got {', '.join(sorted(options))})")
+    values: dict[str, dict[tuple, object]] = {}
+    for opt, text in options.items():
+        if opt not in known:
+            listed = ", ".join(sorted(k for k in known if "." not in k))
+            raise ValueError(f"unknown {name} option {opt!r}; options: {listed}")
+        f = known[opt]
+        values.setdefault(f.kwarg, {})[f.path] = coerce(text, f.type, f"{name} option {opt}")
+    kwargs = {}
+    for kwarg, cls in config_kwargs(name).items():
+        if kwarg in values:
+            try:
+                kwargs[kwarg] = _replace_path(cls(), values[kwarg])
+            except ValueError as exc:  # a config's own validation (__post_init__)
+                raise ValueError(f"{name} options: {exc}") from None
+    return kwargs
+
+
+def _replace_path(obj, values: dict[tuple, object]):
+    direct = {p[0]: v for p, v in values.items() if len(p) == 1}
+    nested: dict[str, dict[tuple, object]] = {}
+    for p, v in values.items():
+        if len(p) > 1:
+            nested.setdefault(p[0], {})[p[1:]] = v
+    for k, sub in nested.items():
+        direct[k] = _replace_path(getattr(obj, k), sub)
+    return dataclasses.replace(obj, **direct)

@@ -1,7 +1,9 @@
 """What a controller sees: the batched observation of DESIGN.md §5.
 
 One `Observation` holds n agents (the ego, or many learned-traffic vehicles).  Rasters and states are the
-last `CONTEXT` frames, oldest first.  The neighbour arrays describe the other vehicles around each agent at
+last `CONTEXT` frames, oldest first.  The co-simulation hands out views of its ring buffers: the arrays
+are valid until the next step, so a controller that keeps an observation copies it.
+The neighbour arrays describe the other vehicles around each agent at
 the current frame in the world frame, for planners whose environment predictors extrapolate them; the
 oracle future is the log's, present only where the traffic replays the log.
 """
@@ -56,6 +58,13 @@ class Observation:
     """(n, 2) the log's own next action (a0 [m/s^2], a1 [rad/s]) where the agent has a log."""
     oracle_future: Neighbours | None = None
     """The log's future of the neighbours: arrays (n, T, m, ...) for t+1..t+T (replay traffic only)."""
+    ids: tuple = ()
+    """(n,) the agents' ids (str), stable while an agent lives: per-agent controller state is keyed by
+    them (`Controller.reset`).  () for an observation built by hand: then the agents are 0..n-1."""
+
+    def agent_ids(self) -> tuple:
+        """`ids`, or 0..n-1 where none were given."""
+        return self.ids if self.ids else tuple(range(len(self)))
 
     def __len__(self) -> int:
         return len(self.states)

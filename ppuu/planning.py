@@ -120,7 +120,11 @@ class PlannerTimings:
 
 class DfmKmMpcController:
     """DFM-KM MPC (paper): predict T environment frames once, then N gradient steps on the plan through
-    the kinematic model and C^km; execute the first action.  Batched over the n agents of `obs`."""
+    the kinematic model and C^km; execute the first action.  Batched over the n agents of `obs`.
+
+    Per-agent state: each agent's last plan (T, 2), keyed by its id (`obs.ids`), the warm start of its
+    next step (`DfmKmMpcConfig.warm_start`); an agent without one (new, or `reset`) starts from zero
+    actions, exactly as a batch of new agents does.  Plans of agents that left are dropped at each act."""
 
     name = "dfm-km-mpc"
 
@@ -131,20 +135,33 @@ class DfmKmMpcController:
         self.horizon = self.config.horizon
         self.needs_oracle = predictor.needs_oracle
         self.timings = PlannerTimings()
-        self._plan: torch.Tensor | None = None
+        self._plans: dict = {}
+        """Agent id -> its last plan (T, 2) float32 [physical actions]."""
 
-    def reset(self, n: int) -> None:
-        self._plan = None
+    def reset(self, ids=()) -> None:
+        """Forget the plans of agents `ids` (an int n, as older callers pass: agents 0..n-1)."""
+        if isinstance(ids, int):
+            ids = range(ids)
+        for i in ids:
+            self._plans.pop(i, None)
+
+    def _prev_plan(self, ids: tuple) -> torch.Tensor | None:
+        if not self.config.warm_start or not any(i in self._plans for i in ids):
+            return None
+        zero = torch.zeros(self.horizon, 2)
+        return torch.stack([self._plans.get(i, zero) for i in ids])
 
     def act(self, obs: Observation) -> np.ndarray:
+        ids = obs.agent_ids()
         t0 = time.perf_counter()
         ref, frames = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
         state = torch.from_numpy(np.asarray(obs.state, dtype=np.float32))
         res = self.mpc.plan(state, ref.to(torch.float32), frames, torch.from_numpy(obs.length).float(),
-                            torch.from_numpy(obs.width).float(), prev_plan=self._plan)
+                            torch.from_numpy(obs.width).float(), prev_plan=self._prev_plan(ids))
         t2 = time.perf_counter()
-        self._plan = res.actions
+        if self.config.warm_start:
+            self._plans = {i: res.actions[r].to(torch.float32) for r, i in enumerate(ids)}
         self.timings.predict_ms += (t1 - t0) * 1e3
         self.timings.optimise_ms += (t2 - t1) * 1e3
         self.timings.calls += 1

@@ -7,8 +7,11 @@
 
 Each method is a controller name, optionally with ':predictor' and then ':options' (name=value pairs
 joined by '+', e.g. dfm-km-mpc:constant-velocity:offroad_weight=28.8); the oracle and the
-expert only run in replay traffic (they need the log).  Records are appended to --out as they finish;
-a rerun resumes.  The table (Markdown) groups by controller, predictor and traffic.
+expert only run in replay traffic (they need the log).  Traffic modes are comma-separated (replay,sumo,idm);
+to include mixes, which contain commas themselves, separate the modes with ';'
+(--traffic 'replay;replay:0.5,idm:0.5').  Records are appended to --out as they finish; a rerun resumes
+(and retries error records).  The table (Markdown) groups by controller, predictor and traffic.
+Exit status: 0 ok, 1 an episode failed, 2 bad input (one line, before anything runs).
 """
 
 from __future__ import annotations
@@ -20,9 +23,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cosim.episode import EpisodeConfig  # noqa: E402
-from cosim.evaluate import Task, run_batch  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
+from cosim.evaluate import Task, latest_results, run_batch  # noqa: E402
 from cosim.reporting import markdown_table, summary_lines  # noqa: E402
-from cosim.results import EpisodeKey, read_results  # noqa: E402
+from cosim.results import EpisodeKey  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -41,37 +45,66 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="JSONL file of per-episode records (appended, resumable)")
     p.add_argument("--table", default=None, help="write the Markdown crash-rate table here")
     args = p.parse_args(argv)
-
-    from cosim.world import get_world
-
-    world = get_world(args.data)
-    tasks = []
-    for slot in args.slots.split(","):
-        log = world.log(slot)
-        for vid in world.pick_vehicles(slot, args.episodes):
-            start = int(log.track(vid).frames[0])
-            for method in args.methods.split(","):
-                controller, _, rest = method.partition(":")
-                predictor, _, options = rest.partition(":")
-                options = options.replace("+", ",")
-                for traffic in args.traffic.split(","):
-                    if (controller == "expert" or predictor == "oracle") and traffic != "replay":
-                        continue
-                    key = EpisodeKey(slot, vid, controller, traffic, args.seed, start, predictor=predictor,
-                                     options=options, sumo=args.sumo)
-                    tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), args.data))
+    try:
+        tasks = prepare(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     print(f"{len(tasks)} episodes")
     backend = args.backend or ("process" if args.workers > 1 else "sequential")
     results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
                         ray_address=args.ray_address)
     for line in summary_lines(results):
         print(line)
-    table = markdown_table(read_results(args.out))
+    table = markdown_table(list(latest_results(args.out).values()))
     print(table)
     if args.table:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)
         Path(args.table).write_text(table + "\n")
-    return 0
+    return EXIT_EPISODE_FAILED if any(r.outcome == "error" for r in results) else EXIT_OK
+
+
+def prepare(args) -> list[Task]:
+    """Validate every input, then the tasks of the grid (InputError before anything runs)."""
+    from cosim import specs
+    from cosim.world import get_world
+
+    specs.check_count("--episodes", args.episodes)
+    specs.check_count("--workers", args.workers)
+    specs.check_count("--max-steps", args.max_steps)
+    specs.check_count("--seed", args.seed, 0)
+    specs.validate_sumo(args.sumo)
+    specs.check_out(args.out)
+    if args.table:
+        specs.check_out(args.table, "--table")
+    specs.check_data_dir(args.data)
+    methods = []
+    for method in filter(None, args.methods.split(",")):
+        controller, _, rest = method.partition(":")
+        predictor, _, options = rest.partition(":")
+        methods.append(specs.validate_controller(controller, options.replace("+", ","), predictor))
+    modes = args.traffic.split(";") if ";" in args.traffic else args.traffic.split(",")
+    modes = [specs.validate_traffic(m) for m in modes if m.strip()]
+    world = get_world(args.data)
+    slots = [s for s in args.slots.split(",") if s]
+    for slot in slots:
+        specs.check_slot(world, slot)
+    tasks = []
+    for slot in slots:
+        log = world.log(slot)
+        identity = world.identity(slot)
+        for vid in world.pick_vehicles(slot, args.episodes):
+            start = int(log.track(vid).frames[0])
+            for spec in methods:
+                for traffic in modes:
+                    if (spec.name == "expert" or spec.predictor == "oracle") and traffic != "replay":
+                        continue
+                    key = EpisodeKey(slot, vid, spec.name, traffic, args.seed, start,
+                                     checkpoint=spec.checkpoint, predictor=spec.predictor,
+                                     options=spec.options, sumo=args.sumo, **identity)
+                    tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), args.data,
+                                      spec.factory_options()))
+    return tasks
 
 
 if __name__ == "__main__":

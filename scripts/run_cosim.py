@@ -5,8 +5,13 @@ Examples:
   python scripts/run_cosim.py                                  # DFM-KM MPC, bundled slot, replay traffic
   python scripts/run_cosim.py --episodes 3 --traffic replay --controller expert --out r.jsonl
   python scripts/run_cosim.py --traffic sumo --controller idm --episodes 10 --workers 2
+  python scripts/run_cosim.py --traffic idm --controller idm    # every other car IDM-driven
+  python scripts/run_cosim.py --traffic replay:0.5,idm:0.5      # half replayed, half IDM-driven
   python scripts/run_cosim.py --scenario stress --controller dfm-km-mpc
   python scripts/run_cosim.py --vehicle 123 --video episode.gif
+
+Exit status: 0 every episode ran; 1 at least one episode failed (its record carries the error);
+2 bad input (one line on stderr; checked before anything runs, nothing written).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cosim.episode import Episode, EpisodeConfig  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
 from cosim.evaluate import Task, run_batch  # noqa: E402
 from cosim.reporting import summary_lines  # noqa: E402
 from cosim.results import EpisodeKey, append_result  # noqa: E402
@@ -29,13 +35,16 @@ DEFAULT_CONTROLLER = "dfm-km-mpc"
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", default=DEFAULT_CONTROLLER,
-                   help="controller name (dfm-km-mpc, expert, keep-lane, idm, ...); default %(default)s")
-    p.add_argument("--predictor", default="constant-velocity", choices=["constant-velocity", "oracle"],
-                   help="environment predictor of the DFM-KM planner (oracle: the log's future, replay only)")
+                   help="controller name (dfm-km-mpc, expert, keep-lane, idm, ...), optionally "
+                        "name@checkpoint; default %(default)s")
+    p.add_argument("--predictor", default="constant-velocity",
+                   help="environment predictor of a planner (constant-velocity; oracle: the log's future, "
+                        "replay only)")
     p.add_argument("--options", default="", help="controller overrides, e.g. "
                    "offroad_weight=28.8,warm_start=true (DFM-KM: any KmCostConfig or DfmKmMpcConfig field)")
     p.add_argument("--traffic", default="replay",
-                   help="replay, sumo, or a per-vehicle mix such as replay:0.5,sumo:0.5")
+                   help="NAME[:SHARE],... with NAME replay, sumo or a controller (idm, keep-lane, "
+                        "name@checkpoint, ...): e.g. idm, replay:0.5,idm:0.5, sumo:0.3,keep-lane:0.7")
     p.add_argument("--slot", default="0500-0515", help="NGSIM slot name (default %(default)s)")
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt files "
                    "(default: the bundled recording, made on first use)")
@@ -66,6 +75,42 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def prepare(args) -> tuple:
+    """Validate every input and build the tasks: (world, tasks, controller spec).  InputError for
+    anything unusable, before any episode runs."""
+    from cosim import specs
+    from cosim.world import get_world
+
+    specs.check_count("--episodes", args.episodes)
+    specs.check_count("--workers", args.workers)
+    specs.check_count("--max-steps", args.max_steps)
+    specs.check_count("--seed", args.seed, 0)
+    spec = specs.validate_controller(args.controller, args.options, args.predictor)
+    traffic = specs.validate_traffic(args.traffic)
+    specs.check_oracle(spec, traffic)
+    if args.sublane is not None and not (args.sublane > 0):
+        raise InputError(f"--sublane {args.sublane}: expected a lateral resolution > 0 [m]")
+    sumo = ",".join(filter(None, [args.sumo, f"sublane_resolution={args.sublane:g}" if args.sublane else ""]))
+    specs.validate_sumo(sumo)
+    specs.check_out(args.out)
+    specs.check_data_dir(args.data)
+    world = get_world(args.data)
+    specs.check_slot(world, args.slot)
+    if args.vehicle:
+        specs.check_vehicles(world, args.slot, args.vehicle)
+    vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
+    identity = world.identity(args.slot)
+    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui)
+    tasks = []
+    for vid in vehicles:
+        start = int(world.log(args.slot).track(vid).frames[0])
+        key = EpisodeKey(args.slot, int(vid), spec.name, traffic, args.seed, start,
+                         checkpoint=spec.checkpoint, predictor=spec.predictor, options=spec.options,
+                         sumo=sumo, **identity)
+        tasks.append(Task(key, config, args.data, spec.factory_options()))
+    return world, tasks, spec
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
@@ -73,41 +118,38 @@ def main(argv=None) -> int:
     # SUMO (and any other worker) shares the cores: one intra-op thread avoids OpenMP spin-waits that
     # turn a 10 ms planning step into hundreds (reference/cpu-cost-model.md).
     torch.set_num_threads(1)
-    if args.scenario == "stress":
-        from cosim.scenarios import main_stress
+    try:
+        if args.scenario == "stress":
+            from cosim.scenarios import main_stress
 
-        return main_stress(args)
-    from cosim.world import get_world
-
-    world = get_world(args.data)
-    predictor = args.predictor if args.controller in ("dfm-km-mpc",) else ""
-    vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
-    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui)
-    sumo = ",".join(filter(None, [args.sumo, f"sublane_resolution={args.sublane:g}" if args.sublane else ""]))
-    tasks = []
-    for vid in vehicles:
-        start = int(world.log(args.slot).track(vid).frames[0])
-        key = EpisodeKey(args.slot, int(vid), args.controller, args.traffic, args.seed, start,
-                         predictor=predictor, options=args.options, sumo=sumo)
-        tasks.append(Task(key, config, args.data))
+            return main_stress(args)
+        world, tasks, spec = prepare(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    predictor = spec.predictor
     print(f"{len(tasks)} episode(s): controller {args.controller}"
           f"{' (' + predictor + ' predictor)' if predictor else ''}"
-          f"{' [' + args.options + ']' if args.options else ''}, traffic {args.traffic}, "
+          f"{' [' + spec.options + ']' if spec.options else ''}, traffic {tasks[0].key.traffic}, "
           f"slot {args.slot}, seed {args.seed}")
 
     def line(r) -> None:
         extra = f" ({r.collision} with {r.collision_with})" if r.collision else ""
         err = f" error: {r.error}" if r.error else ""
+        traffic = f" | traffic {r.vehicles}" if r.vehicles else ""
+        if r.traffic_collisions or r.traffic_off_road:
+            traffic += f", {r.traffic_collisions} traffic crashes, {r.traffic_off_road} off-road"
         print(f"  vehicle {r.vehicle_id:>5}: {r.outcome:<13}{extra} {r.distance_m:6.1f} m in "
-              f"{r.time_s:5.1f} s, {r.mean_speed:5.1f} m/s, {r.ms_per_step:6.1f} ms/step{err}", flush=True)
+              f"{r.time_s:5.1f} s, {r.mean_speed:5.1f} m/s, {r.ms_per_step:6.1f} ms/step{traffic}{err}",
+              flush=True)
 
     if args.video or args.gui:
+        from cosim.controller_factory import build_controller
+
         results = []
         for i, t in enumerate(tasks):
-            from cosim.controller_factory import build_controller
-
             cfg = replace(t.config, record_frames=bool(args.video) and i == 0)
-            ep = Episode(world, t.key, build_controller(t.key, world, {}), cfg)
+            ep = Episode(world, t.key, build_controller(t.key, world, dict(t.controller_options)), cfg)
             r = ep.run()
             if args.out:
                 append_result(args.out, r)
@@ -127,7 +169,7 @@ def main(argv=None) -> int:
         print(text)
     if args.out:
         print(f"records: {args.out}")
-    return 1 if any(r.outcome == "error" for r in results) else 0
+    return EXIT_EPISODE_FAILED if any(r.outcome == "error" for r in results) else EXIT_OK
 
 
 if __name__ == "__main__":

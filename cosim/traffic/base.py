@@ -7,19 +7,24 @@ The episode asks every provider in turn, twice per step:
 * `observe()` after it: the states of its vehicles as they are now (`VehicleStates`).
 
 Vehicles enter where and when the log has them, whatever drives them afterwards; which provider owns a
-vehicle is decided per vehicle (`TrafficMix`), so replayed, SUMO-driven and learned traffic can share one
-road.
+vehicle is decided per vehicle (`TrafficMix`), so replayed, SUMO-driven and controller-driven traffic
+(`cosim.traffic.controlled`: any registered controller, later learned policies) can share one road.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from cosim.errors import InputError
 from cosim.sumo import SumoSession, VehicleStates
+
+PROVIDERS = ("replay", "sumo")
+"""Traffic that no controller drives: the log (replay) and SUMO's own models."""
 
 MAIN_ROUTE = ("up", "main1", "aux", "main2", "down")
 RAMP_ROUTE = ("ramp", "aux", "main2", "down")
@@ -74,24 +79,50 @@ class TrafficMix:
     """
 
     fractions: tuple[tuple[str, float], ...] = (("replay", 1.0),)
-    """(provider name, share) pairs; shares are normalised."""
+    """(provider name, share) pairs; shares are normalised.  A name is 'replay', 'sumo' or a controller
+    spec ('idm', 'name@checkpoint')."""
     seed: int = 0
     """Seed of the per-vehicle assignment."""
 
     @staticmethod
     def parse(text: str, seed: int = 0) -> TrafficMix:
-        """'replay', 'sumo' or a mix such as 'replay:0.5,sumo:0.5'."""
-        parts = []
+        """Grammar `NAME[:SHARE],...`: NAME is replay, sumo or a controller name (optionally
+        name@checkpoint); SHARE a non-negative number (default 1); shares are normalised.  One clear
+        `InputError` for anything else."""
+        import ppuu.planning  # noqa: F401  (registers the planners)
+        from ppuu.controllers import CONTROLLERS
+
+        parts: list[tuple[str, float]] = []
         for item in text.split(","):
-            name, _, share = item.partition(":")
-            name = name.strip()
-            if name not in ("replay", "sumo"):
-                raise ValueError(f"traffic: unknown provider {name!r} (expected replay or sumo)")
-            parts.append((name, float(share) if share else 1.0))
+            item = item.strip()
+            name, share = item, 1.0
+            head, sep, tail = item.rpartition(":")
+            if sep:
+                try:
+                    share = float(tail)
+                except ValueError:
+                    raise InputError(f"--traffic {text!r}: share {tail!r} of {head!r} is not a "
+                                     f"number") from None
+                name = head.strip()
+                if not math.isfinite(share) or share < 0:
+                    raise InputError(f"--traffic {text!r}: share of {name!r} must be a finite number >= 0, "
+                                     f"got {tail!r}")
+            base = name.partition("@")[0]
+            if not name or (base not in PROVIDERS and base not in CONTROLLERS):
+                raise InputError(f"--traffic {text!r}: unknown traffic {name!r} (expected replay, sumo or a "
+                                 f"controller: {', '.join(sorted(CONTROLLERS))})")
+            if name in (n for n, _ in parts):
+                raise InputError(f"--traffic {text!r}: {name!r} is listed twice")
+            parts.append((name, share))
         total = sum(s for _, s in parts)
         if total <= 0:
-            raise ValueError(f"traffic: shares must add up to a positive number in {text!r}")
+            raise InputError(f"--traffic {text!r}: shares must add up to a positive number")
         return TrafficMix(tuple((n, s / total) for n, s in parts), seed)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The providers with a positive share."""
+        return tuple(n for n, s in self.fractions if s > 0)
 
     def assign(self, vehicle_ids: Sequence[int]) -> dict[int, str]:
         out = {}

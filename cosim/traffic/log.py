@@ -86,6 +86,17 @@ class LogIndex:
             cols = {k: v[keep] for k, v in cols.items()}
         return FrameSlice(**cols)
 
+    def agent_log(self, vehicle_id: int):
+        """The vehicle's `cosim.traffic.controlled.AgentLog` (kinematic states and actions of its track),
+        computed once per process: building one costs ~10 ms, and a batch meets each vehicle many times."""
+        cache = self.__dict__.setdefault("_agent_logs", {})
+        vid = int(vehicle_id)
+        if vid not in cache:
+            from cosim.traffic.controlled import AgentLog
+
+            cache[vid] = AgentLog.of(self.track(vid))
+        return cache[vid]
+
     def track(self, vehicle_id: int):
         try:
             return self.tracks[int(vehicle_id)]

@@ -31,6 +31,7 @@ class ReplayProvider:
         self.keep_route = keep_route
         self._mask = log.row_mask(self.vehicle_ids)
         self.active: set[int] = set()
+        self._seen: set[int] = set()
         self._current = None
         install_routes_and_types(session)
 
@@ -47,6 +48,7 @@ class ReplayProvider:
             rows.length.tolist(), rows.width.tolist(), strict=True,
         ):
             if vid not in self.active:
+                self._seen.add(vid)
                 track = self.log.track(vid)
                 vtype = VCLASS_TYPES.get(int(track.v_class), "car")
                 veh.add(sid, route_for(x, int(track.lane[0])), typeID=vtype, depart="now", departSpeed="0")
@@ -58,6 +60,11 @@ class ReplayProvider:
             set_speed(sid, speed)
         self.active = present
         self._current = rows
+
+    @property
+    def entered(self) -> int:
+        """Vehicles this provider has driven so far."""
+        return len(self._seen)
 
     def observe(self) -> VehicleStates:
         """The states we placed: identical to SUMO's after the step (replay fidelity is tested)."""

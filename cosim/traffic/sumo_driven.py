@@ -69,6 +69,11 @@ class SumoProvider:
             self._pending_release.append((sid, float(rows.speed[i])))
 
     @property
+    def entered(self) -> int:
+        """Vehicles this provider has driven so far."""
+        return len(self._entered)
+
+    @property
     def _alive(self) -> set[str]:
         return set(self.session.sim.vehicle.getIDList())
 

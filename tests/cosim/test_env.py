@@ -4,18 +4,84 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import cosim.env  # noqa: F401  (registers cosim/I80-v0)
 
 
 def _env(slot_dir, **kw):
-    return gym.make("cosim/I80-v0", data_dir=str(slot_dir), max_steps=60, **kw)
+    return gym.make("cosim/I80-v0", data_dir=str(slot_dir), **{"max_steps": 60, **kw})
 
 
-def test_env_passes_the_checker(slot_dir):
+def test_env_passes_the_full_checker_with_render(slot_dir):
+    """check_env makes a second env to check rendering: two simulations in one process (TraCI for the
+    second, cosim.sumo)."""
+    env = _env(slot_dir, render_mode="rgb_array")
+    check_env(env.unwrapped)
+    env.close()
+
+
+def test_sync_vector_env_of_two_in_one_process(slot_dir):
+    envs = gym.vector.SyncVectorEnv([lambda: _env(slot_dir, max_steps=10) for _ in range(2)])
+    obs, _ = envs.reset(seed=[1, 2])
+    assert obs["rasters"].shape == (2, 20, 4, 117, 24)
+    for _ in range(12):  # past the end of the first episodes: autoreset
+        obs, rewards, term, trunc, _ = envs.step(np.zeros((2, 2), dtype=np.float32))
+    assert rewards.shape == (2,) and np.isfinite(rewards).all()
+    envs.close()
+
+
+def test_observations_are_the_agents_to_keep(slot_dir):
+    """The loop's observation is a view of its ring buffer; the env hands out copies."""
     env = _env(slot_dir)
-    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    kept = obs["states"].copy()
+    env.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert np.array_equal(obs["states"], kept)
+    env.close()
+
+
+def test_after_an_error_the_env_requires_reset(slot_dir):
+    """Issue 11 item 6: a NaN action ends the episode; stepping on says to reset, reset recovers."""
+    env = _env(slot_dir)
+    env.reset(seed=1)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, np.nan], dtype=np.float32))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0, 0.0], dtype=np.float32))
+    obs, _ = env.reset(seed=1)
+    _, _, term, trunc, _ = env.step(np.array([0.0, 0.0], dtype=np.float32))
+    assert obs["states"].shape == (20, 5)
+    env.close()
+
+
+def test_stepping_after_the_end_says_reset(slot_dir):
+    env = _env(slot_dir, max_steps=2)
+    env.reset(seed=1)
+    for _ in range(2):
+        _, _, term, trunc, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
+    assert (term or trunc) and info["result"]["outcome"] is not None
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0, 0.0], dtype=np.float32))
+    env.close()
+
+
+def test_bad_traffic_is_refused_when_the_env_is_made(slot_dir):
+    from cosim.errors import InputError
+
+    with pytest.raises(InputError, match="unknown traffic"):
+        _env(slot_dir, traffic="foo")
+
+
+def test_stable_baselines3_ppo_trains_a_few_hundred_steps(slot_dir):
+    """SB3's DummyVecEnv holds its envs in one process (TraCI fallback). Optional: pip install '.[rl]'."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = gym.make("cosim/I80-v0", data_dir=str(slot_dir), max_steps=40)
+    model = sb3.PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, verbose=0,
+                    device="cpu", policy_kwargs={"net_arch": [16]})
+    model.learn(total_timesteps=192)
+    assert model.num_timesteps >= 192
     env.close()
 
 
@@ -51,14 +117,18 @@ def test_same_seed_same_trajectory(slot_dir):
     assert np.array_equal(rollout(4), rollout(4))
 
 
-def test_async_vector_env_runs_one_libsumo_per_process(slot_dir):
+@pytest.mark.parametrize("context", [None, "spawn", "forkserver"])
+def test_async_vector_env_recipe_with_every_start_method(slot_dir, context):
+    """The README recipe as written (default context: fork on Linux) and the other start methods (issue
+    11 item 1: with fork it hung in reset, torch's OpenMP pool does not survive fork)."""
+    kw = {} if context is None else {"context": context}
     envs = gym.vector.AsyncVectorEnv(
         [lambda: gym.make("cosim.env:cosim/I80-v0", data_dir=str(slot_dir), max_steps=30) for _ in range(2)],
-        context="spawn",
+        **kw,
     )
     obs, _ = envs.reset(seed=[1, 2])
     assert obs["rasters"].shape == (2, 20, 4, 117, 24)
-    for _ in range(5):
+    for _ in range(3):
         obs, rewards, term, trunc, _ = envs.step(np.zeros((2, 2), dtype=np.float32))
     assert rewards.shape == (2,)
     envs.close()

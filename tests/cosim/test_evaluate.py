@@ -10,7 +10,7 @@ from cosim.evaluate import Task, run_batch
 from cosim.results import EpisodeKey, read_results
 
 SLOT = "0500-0515"
-VOLATILE = {"ms_per_step", "ms_controller"}
+VOLATILE = {"ms_per_step", "ms_controller", "code_version"}  # the checkout may change under a run
 
 
 def _tasks(world, slot_dir, n=2, controller="idm"):

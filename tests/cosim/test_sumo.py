@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cosim.errors import InputError
 from cosim.network import DEFAULT_NET
 from cosim.sumo import SumoConfig, SumoError, SumoSession, pinned_options
 from cosim.traffic.base import install_routes_and_types
@@ -49,12 +50,22 @@ def test_deterministic_and_traci_equals_libsumo():
     assert np.array_equal(a.front, b.front) and np.allclose(a.front, c.front)
 
 
-def test_second_libsumo_session_is_refused():
-    with SumoSession(DEFAULT_NET):
-        with pytest.raises(SumoError, match="already running"):
-            SumoSession(DEFAULT_NET).start()
-    with SumoSession(DEFAULT_NET) as s:  # after close, a new one starts
-        s.step()
+def test_a_second_session_falls_back_to_traci_with_identical_results():
+    """libsumo runs one simulation per process: the second session runs over TraCI, bit for bit the
+    same (issue 7: SyncVectorEnv, check_env and SB3's DummyVecEnv need two in one process)."""
+    with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3)) as first:
+        with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3)) as second:
+            assert first.backend == "libsumo" and second.backend == "traci" and second.fell_back
+            with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3)) as third:  # own label, own port
+                assert third.backend == "traci" and third.sim is not second.sim
+                c = _drive(third, 50)
+            b = _drive(second, 50)
+        a = _drive(first, 50)
+    assert np.array_equal(a.front, b.front) and np.array_equal(a.front, c.front)
+    assert np.array_equal(a.speed, b.speed) and np.array_equal(a.heading, b.heading)
+    with SumoSession(DEFAULT_NET) as s:  # after close, libsumo is free again
+        assert s.backend == "libsumo"
+    assert second.backend == "libsumo"  # a closed fallback session would take libsumo next time
 
 
 def test_clear_errors_for_missing_or_broken_nets(tmp_path):
@@ -83,7 +94,10 @@ def test_sumo_overrides_from_the_episode_key():
     cfg = parse_sumo_overrides("sublane_resolution=0.8, car_follow_model=IDM", SumoConfig(seed=5))
     assert cfg.sublane_resolution == 0.8 and cfg.car_follow_model == "IDM" and cfg.seed == 5
     assert parse_sumo_overrides("lanechange_duration=none", SumoConfig()).lanechange_duration is None
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(InputError, match="seed"):
         parse_sumo_overrides("seed=3", SumoConfig())
-    with pytest.raises(ValueError, match="name=value"):
+    with pytest.raises(InputError, match="name=value"):
         parse_sumo_overrides("bogus", SumoConfig())
+    for bad in ("sublane_resolution=nan", "sublane_resolution=-1", "lanechange_duration=abc"):
+        with pytest.raises(InputError, match="--sumo"):
+            parse_sumo_overrides(bad, SumoConfig())

@@ -88,7 +88,7 @@ def netconvert_command(sources_dir: str | Path, out_file: str | Path, hov: bool 
     edges = "i80_hov.edg.xml" if hov else "i80.edg.xml"
     for name in ("i80.nod.xml", edges, "i80.con.xml"):
         if not (sources_dir / name).is_file():
-            raise NetworkError(f"{sources_dir / name}: network source file missing")
+            raise NetFileError(f"{sources_dir / name}: network source file missing")
     binary = sumolib.checkBinary("netconvert")
     if not os.path.isabs(binary) or not os.path.exists(binary):
         raise NetworkError("netconvert not found: install SUMO with `pip install eclipse-sumo`")

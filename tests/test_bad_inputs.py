@@ -219,6 +219,12 @@ def test_record_with_a_bad_net_stops_before_simulating(tmp_path, monkeypatch, ca
     assert "make_dataset.py build-net" in _one_line(capsys.readouterr().err)
 
 
+def test_build_net_with_missing_sources_exits_2(tmp_path, capsys):
+    assert _make_dataset().main(["build-net", "--sources", str(tmp_path), "--out-dir", str(tmp_path)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == f"{tmp_path / 'i80.nod.xml'}: network source file missing"
+
+
 def test_the_script_itself_exits_2_with_one_line(tmp_path):
     bad = _write(tmp_path, np.random.default_rng(2).bytes(2000))
     out = subprocess.run([sys.executable, str(REPO / "scripts" / "make_dataset.py"), "check", str(bad)],

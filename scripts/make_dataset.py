@@ -6,6 +6,7 @@ Examples:
   python scripts/make_dataset.py record --slot all --out data/          # the three 15-minute slots
   python scripts/make_dataset.py check data/trajectories-0500-0515.txt  # exit 0, or 2 + file:line error
   python scripts/make_dataset.py build-net                              # rebuild sumo_nets/i80/*.net.xml
+  python scripts/make_dataset.py episodes --out /work/data/i80-episodes  # learning episodes (3 slots)
 """
 
 from __future__ import annotations
@@ -53,6 +54,22 @@ def parse_args(argv=None) -> argparse.Namespace:
 
     c = sub.add_parser("check", help="validate an NGSIM-format file and print a summary")
     c.add_argument("file", help="trajectories file (.txt, .csv, optionally .gz)")
+
+    e = sub.add_parser("episodes", help="per-vehicle learning episodes (rasters, states, actions, costs)")
+    e.add_argument("--slots", default="0400-0415,0500-0515,0515-0530",
+                   help="comma-separated slots (default %(default)s)")
+    e.add_argument("--data", default=None,
+                   help="directory of trajectories-<slot>.txt (default: our recordings, 15 min, recorded if "
+                        "missing)")
+    e.add_argument("--out", required=True, help="output dataset directory")
+    e.add_argument("--min-frames", type=int, default=50,
+                   help="skip episodes with fewer valid frames (default %(default)s = 20 + 30)")
+    e.add_argument("--split-seed", type=int, default=0,
+                   help="seed of the 80/10/10 split (default %(default)s)")
+    e.add_argument("--no-frames", action="store_true",
+                   help="do not store rendered frames (the loader renders them on the fly)")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
 
     b = sub.add_parser("build-net", help="rebuild the I-80 nets from sumo_nets/i80/*.xml with netconvert")
     b.add_argument("--sources", default=str(I80_DIR), help="directory of the plain-XML sources")
@@ -129,6 +146,25 @@ def cmd_build_net(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_episodes(args: argparse.Namespace) -> int:
+    from cosim.dataset_build import BuildConfig, build
+
+    # Bad input (a missing or malformed slot file, an unknown slot, an existing dataset) is an InputError:
+    # `main` prints its one line and exits 2.
+    manifest = build(BuildConfig(
+        slots=tuple(s.strip() for s in args.slots.split(",") if s.strip()), out=Path(args.out),
+        data_dir=Path(args.data) if args.data else None, min_frames=args.min_frames,
+        split_seed=args.split_seed, store_frames=not args.no_frames, overwrite=args.overwrite,
+        progress=not args.quiet))
+    c = manifest["counts"]
+    print(f"{args.out}: {c['episodes']} episodes, {c['frames']} frames "
+          f"(skipped {c['skipped_short']} shorter than {c['min_frames']}, "
+          f"{c['skipped_no_valid_frames']} without valid frames), "
+          f"clipped actions a0 {c['clipped_a0']} a1 {c['clipped_a1']} of {c['actions']}, "
+          f"{manifest['bytes_total'] / 1e9:.2f} GB, {manifest['timings_s']['total']:.0f} s")
+    return 0
+
+
 def main(argv=None) -> int:
     """Run a subcommand; bad input (`InputError`, NGSIM format errors included) is one line on stderr and
     exit status 2."""
@@ -141,7 +177,8 @@ def main(argv=None) -> int:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
-    return {"record": cmd_record, "check": cmd_check, "build-net": cmd_build_net}[args.command](args)
+    return {"record": cmd_record, "check": cmd_check, "build-net": cmd_build_net,
+            "episodes": cmd_episodes}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,10 @@ are what these noisy machines can compare).
 * `cosim_replay` / `cosim_sumo`: the full co-simulation step of an episode (providers, ego, step, our
   collision and off-road tests, the ego raster, its PPUU costs, the observation) with the IDM as the
   (near-free) controller, over the same frames;
+* `cosim_agents`: the full co-simulation step with every logged vehicle IDM-driven (`--traffic idm`,
+  ~150 controlled agents on the congested part of a slot): each agent observes its own raster (one
+  batched render), all act through one `act`, one kinematic step, one placement pass, one judge; steps/s,
+  ms per vehicle and where the time goes (`cosim.episode.StepTimings`);
 * `render`: rasters/s in batches of 150 and ms for one (ppuu.raster_bench.bench_rasteriser);
 * `dfm_km_mpc`: the planner per step, split into environment prediction and optimisation, for one ego
   and for 150 at once, on observations recorded from a real episode.
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
@@ -100,6 +105,41 @@ def bench_cosim(world, slot: str, vid: int, traffic: str, frames: int) -> dict:
             "outcome": r.outcome, "ms_controller": r.ms_controller}
 
 
+class _Counting(IdmController):
+    """The IDM, counting the agents of each `act` call."""
+
+    def __init__(self):
+        super().__init__()
+        self.sizes: list[int] = []
+
+    def act(self, obs):
+        self.sizes.append(len(obs))
+        return super().act(obs)
+
+
+def bench_agents(world, slot: str, vid: int, frames: int) -> dict:
+    """One co-simulation step with every other vehicle IDM-driven, each observing its own raster."""
+    log = world.log(slot)
+    for v in log.tracks:  # the per-vehicle log states are built once per process: not part of a step
+        log.agent_log(v)
+    start = int(log.track(vid).frames[0])
+    key = EpisodeKey(slot, vid, "idm", "idm", 0, start)
+    traffic = _Counting()
+    ep = Episode(world, key, IdmController(), EpisodeConfig(max_steps=frames),
+                 traffic_controllers={"idm": traffic})
+    r = ep.run()
+    tm = ep.timings
+    steps = max(tm.steps, 1)
+    agents = float(np.mean(traffic.sizes[-steps:])) + 1.0 if traffic.sizes else 1.0
+    parts = {k: v / steps for k, v in asdict(tm).items() if k != "steps"}
+    parts["ego_controller"] = r.ms_controller
+    total = r.ms_per_step
+    return {"ms_per_step": total, "steps_per_s": 1e3 / total, "steps": r.steps, "outcome": r.outcome,
+            "mean_agents": agents, "ms_per_vehicle": total / agents, "ms_parts": parts,
+            "vehicles": r.vehicles, "traffic_collisions": r.traffic_collisions,
+            "traffic_off_road": r.traffic_off_road}
+
+
 class _Recorder:
     """An IDM driver that keeps the observations it saw."""
 
@@ -115,7 +155,8 @@ class _Recorder:
         pass
 
     def act(self, obs):
-        self.seen.append(obs)
+        # The loop's observation is a view of its ring buffers, valid for this step only.
+        self.seen.append(replace(obs, rasters=obs.rasters.copy(), states=obs.states.copy()))
         return self.inner.act(obs)
 
 
@@ -149,7 +190,7 @@ def bench_planner(world, slot: str, vid: int, batch_sizes=(1, 150), repeats: int
         planner.act(obs)  # warm-up
         planner.timings.__init__()
         for _ in range(repeats):
-            planner.reset(b)
+            planner.reset(tuple(range(b)))
             planner.act(obs)
         t = planner.timings
         out[f"batch_{b}"] = {"predict_ms": t.predict_ms / t.calls, "optimise_ms": t.optimise_ms / t.calls,
@@ -183,6 +224,7 @@ def run_all(world, slot: str, quick: bool = False) -> dict:
         "cosim_replay": fulls[pick],
         "ratio_rounds": ratios,
         "cosim_sumo": bench_cosim(world, slot, vid, "sumo", frames),
+        "cosim_agents": bench_agents(world, slot, vid, frames if not quick else 30),
         "render": bench_rasteriser(batch=150, repeats=3 if quick else 20),
         "dfm_km_mpc": bench_planner(world, slot, vid, (1, 150) if not quick else (1, 8),
                                     repeats=2 if quick else 5),

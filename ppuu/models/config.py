@@ -11,10 +11,13 @@ Presets (`PRESETS`):
 
 * ``tiny``  : a few thousand parameters' worth of layers, for tests (a training step takes milliseconds);
 * ``cpu``   : trains to something useful on this 2-core machine in <= 30 minutes on 1-2 threads.  It
-  deviates from the reference in one documented way: ``frame_encoding="per-frame"`` encodes each frame
+  deviates from the reference in two documented ways: ``frame_encoding="per-frame"`` encodes each frame
   once with a shared conv stack and mixes the 20 per-frame feature maps with a 1x1 convolution, so an
   autoregressive unroll encodes only the newly predicted frame per step (the features of the older
-  frames are reused) instead of re-encoding the whole 60-channel stack;
+  frames are reused) instead of re-encoding the whole 60-channel stack; and ``image_residual="logit"``
+  adds the decoder output to the *logit* of the last frame, so the untrained model starts at
+  copy-last-frame (with the reference's sigmoid(dec + img), 150 steps on synthetic scenes still predict
+  no vehicles at all: vehicle-channel MSE 0.034 against 0.020 with the logit form, copy-last 0.035);
 * ``paper`` : the reference sizes (nfeature 256, 20 + 20 frames, batch 64, stacked 60-channel encoder).
 """
 
@@ -191,7 +194,8 @@ PRESETS: dict[str, Preset] = {
     # cores are shared, so 30 minutes give ~2-3k steps; the learning rate is raised from the reference's
     # 1e-4 (tuned for 400k steps) because the budget is ~100x shorter.
     "cpu": Preset(
-        ForwardModelConfig(nfeature=64, nz=32, frame_encoding="per-frame", frame_features=16),
+        ForwardModelConfig(nfeature=64, nz=32, frame_encoding="per-frame", frame_features=16,
+                           image_residual="logit"),
         TrainConfig(batch_size=16, n_pred=10, lr=1e-3, grad_clip=5.0, deterministic_steps=2400,
                     latent_steps=1600, val_every=200, val_samples=64, val_pred=30,
                     minutes_latent_fraction=0.4),

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -48,8 +49,9 @@ class BatchSource(Protocol):
     normaliser: Normaliser
     description: dict
 
-    def train_batch(self, step: int, batch_size: int, n_cond: int, n_pred: int) -> Batch:
-        """The batch of training step `step`: a deterministic function of the source's seed and `step`."""
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+        """The batches of training steps start_step, start_step + 1, ...: batch k is a deterministic
+        function of the source's seed and k alone (so a resumed run sees the batches it would have)."""
 
     def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
         """The fixed validation batch (the same on every call)."""
@@ -81,9 +83,44 @@ class SyntheticSource:
         g = torch.Generator().manual_seed(step_seed(self.seed, 0 if self.overfit else step))
         return synthetic_batch(batch_size, n_cond, n_pred, g, self.target_frames)
 
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+        step = start_step
+        while True:
+            yield self.train_batch(step, batch_size, n_cond, n_pred)
+            step += 1
+
     def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
         g = torch.Generator().manual_seed(step_seed(self.seed, 0) if self.overfit else self.seed + 999_983)
         return synthetic_batch(n, n_cond, n_pred, g, self.target_frames)
+
+
+class DatasetSource:
+    """Batches from a dataset directory (ppuu.dataset): training batches from the train split through
+    its prefetching loader (batch k seeded by step_seed(seed, k)), the fixed validation batch from the
+    val split.  DFM-KM's targets are rendered around the reference trajectory (`target_frames_for`)."""
+
+    def __init__(self, root: str | os.PathLike, target_frames: str, seed: int = 0, val_seed: int = 0):
+        from ppuu.dataset import open_dataset
+
+        self.dataset = open_dataset(root)
+        self.normaliser = self.dataset.normaliser
+        self.seed = seed
+        self.val_seed = val_seed
+        self.target_frames = target_frames
+        man = self.dataset.manifest
+        self.description = {"source": "dataset", "root": str(Path(root).resolve()), "seed": seed,
+                            "val_seed": val_seed, "target_frames": target_frames,
+                            "slots": list(man.get("slots", [])), "code_version": man.get("code_version"),
+                            "episodes": len(self.dataset)}
+
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+        loader = self.dataset.loader("train", batch_size, n_cond, n_pred, target_frames=self.target_frames,
+                                     seed_of_step=lambda k: step_seed(self.seed, k), start_step=start_step)
+        with loader:
+            yield from loader
+
+    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+        return self.dataset.fixed_batch("val", n, self.val_seed, n_cond, n_pred, self.target_frames)
 
 
 def _conditions(model: ForwardModel, batch: Batch, horizon: int) -> dict:
@@ -253,8 +290,12 @@ LOG_HEADER = ["step", "phase", "loss", "image_mse", "state_mse", "kl", "grad_nor
 def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, source: BatchSource,
                         out_dir: str | os.PathLike, *, seed: int = 0, minutes: float | None = None,
                         device: str = "cpu", resume: bool = True, progress: bool = True,
-                        provenance: dict | None = None) -> TrainResult:
-    """Train one forward model into `out_dir` (module docstring); resumes from out_dir's last checkpoint."""
+                        provenance: dict | None = None, stop_after: int | None = None) -> TrainResult:
+    """Train one forward model into `out_dir` (module docstring); resumes from out_dir's last checkpoint.
+
+    stop_after: end this invocation after that many steps, as a kill would but at a checkpoint (the run
+    resumes from there); it is not part of the run's settings.  Returns what the run ended with.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run_info = {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed, "minutes": minutes,
@@ -313,8 +354,12 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
 
     bar = tqdm(total=total, initial=step, disable=not progress, mininterval=5.0, desc=model_cfg.variant)
     model.train()
+    batches = source.train_batches(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred)
     stopped_by_time = False
+    first_step = step
     while step < total:
+        if stop_after is not None and step - first_step >= stop_after:
+            break
         if budget is not None and elapsed >= budget:
             stopped_by_time = True
             break
@@ -325,7 +370,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         s = step_seed(seed, step)
         torch.manual_seed(s)  # dropout
         gen = torch.Generator(device=device).manual_seed(s)  # latent noise
-        batch = source.train_batch(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred).to(device)
+        batch = next(batches).to(device)
         parts = losses(model, batch, latent_start is not None, train_cfg.beta, gen)
         opt.zero_grad(set_to_none=True)
         loss = parts["loss"]
@@ -350,6 +395,12 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
             last_val = validate_and_save(final=False)
             elapsed += time.perf_counter() - t1
     bar.close()
+    close = getattr(batches, "close", None)
+    if close is not None:
+        close()
+    if stop_after is not None and step < total and not stopped_by_time:
+        last_val = validate_and_save(final=False)
+        return TrainResult(step, latent_start, elapsed, last_val, checkpoints.paths(out / "last")[0])
     last_val = validate_and_save(final=True)
     info = {"stopped_by": "time budget" if stopped_by_time else "steps"}
     (out / "summary.json").write_text(json.dumps({"steps": step, "latent_start_step": latent_start,

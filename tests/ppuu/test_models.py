@@ -168,3 +168,16 @@ def test_config_rejects_bad_fields():
         model_config("huge", "cfm")
     with pytest.raises(ValueError, match="image_residual"):
         model_config("tiny", "cfm", image_residual="linear")
+
+
+def test_logit_residual_starts_at_copy_last_frame(batch):
+    m = _model("dfm-km", image_residual="logit")
+    last_layer = m.decoder.net[-1]
+    with torch.no_grad():
+        last_layer.weight.zero_()
+        last_layer.bias.zero_()
+        r = m.unroll(batch.context_images, horizon=2)
+    # A zero decoder output copies the last frame (up to the logit clamp of exact 0 / 1 pixels).
+    torch.testing.assert_close(r.images[:, 0], batch.context_images[:, -1].clamp(1e-3, 1 - 1e-3),
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close(r.images[:, 1], r.images[:, 0], atol=1e-5, rtol=0)

@@ -64,3 +64,23 @@ def test_ray_backend_equals_sequential(world, slot_dir):
     seq = run_batch(tasks, backend="sequential", progress=False)
     ray_res = run_batch(tasks, backend="ray", workers=2, progress=False)
     assert [_strip(r) for r in seq] == [_strip(r) for r in ray_res]
+
+
+def test_error_records_are_retried_on_rerun(world, slot_dir, tmp_path):
+    """An error is a failure of the code or the machine, not a result: a rerun retries it (as nuPlan
+    does) and the new record, appended, is the one that counts."""
+    from cosim.evaluate import latest_results
+    from cosim.results import EpisodeResult, append_result
+
+    (task,) = _tasks(world, slot_dir, n=1)
+    out = tmp_path / "r.jsonl"
+    append_result(out, EpisodeResult.failed(task.key, "RuntimeError: the machine went away"))
+    res = run_batch([task], out=out, progress=False)
+    assert res[0].outcome != "error"
+    assert len(read_results(out)) == 2
+    (latest,) = latest_results(out).values()
+    assert latest.outcome == res[0].outcome
+    # A finished record is not retried.
+    again = run_batch([task], out=out, progress=False,
+                      on_result=lambda r: (_ for _ in ()).throw(AssertionError("ran again")))
+    assert again[0].outcome == res[0].outcome and len(read_results(out)) == 2

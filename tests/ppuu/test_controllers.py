@@ -63,3 +63,60 @@ def test_registry():
     assert make_controller("idm").name == "idm"
     with pytest.raises(KeyError, match="available"):
         make_controller("nope")
+
+
+def test_options_are_the_fields_of_the_declared_configs():
+    import ppuu.planning  # noqa: F401  (registers dfm-km-mpc)
+    from ppuu.controllers import config_fields, configure
+
+    assert {"desired_speed", "omega", "idm.desired_speed", "lane.min_speed"} <= set(config_fields("idm"))
+    kw = configure("idm", {"desired_speed": "20", "lane.omega": "0.4"})
+    assert kw["idm"].desired_speed == 20.0 and kw["lane"].omega == 0.4
+    assert make_controller("idm", **kw).idm.desired_speed == 20.0
+    mpc = configure("dfm-km-mpc", {"offroad_weight": "28.8", "iterations": "3", "warm_start": "true"})
+    assert mpc["config"].cost.offroad_weight == 28.8 and mpc["config"].iterations == 3
+    assert mpc["config"].warm_start is True
+    for bad, match in [({"lr": "1"}, "unknown idm option"), ({"desired_speed": "inf"}, "finite"),
+                       ({"desired_speed": "fast"}, "cannot read")]:
+        with pytest.raises(ValueError, match=match):
+            configure("idm", bad)
+    with pytest.raises(ValueError, match="takes no options"):
+        configure("expert", {"x": "1"})
+
+
+def test_mpc_warm_start_plans_follow_agent_ids():
+    """Per-agent state is keyed by id: reordering the agents, or a new agent joining, gives each agent
+    the action it gets alone with its own history."""
+    from dataclasses import replace
+
+    from ppuu.mpc import DfmKmMpcConfig
+    from ppuu.planning import DfmKmMpcController, make_dfm_km_mpc
+    from ppuu.static_map import straight_road
+
+    road = straight_road(lanes=3, x_range=(-50.0, 400.0))
+    cfg = replace(DfmKmMpcConfig(), warm_start=True, iterations=3)
+
+    def two(oa, ob):
+        cat = lambda f: np.concatenate([getattr(oa, f), getattr(ob, f)])  # noqa: E731
+        nb = Neighbours(*(np.concatenate([getattr(oa.neighbours, f), getattr(ob.neighbours, f)])
+                          for f in ("centre", "heading", "speed", "length", "width", "valid")))
+        return Observation(cat("rasters"), cat("states"), cat("length"), cat("width"), cat("lane_offset"),
+                           cat("lane_heading"), nb, ids=oa.ids + ob.ids)
+
+    a = replace(_obs(speed=20.0, others=[(15.0, 0.0, 5.0)]), ids=("a",))
+    b = replace(_obs(speed=10.0, y_offset=0.5, others=[(15.0, 0.0, 5.0)]), ids=("b",))
+    # Alone: each agent's two consecutive actions.
+    alone = {}
+    for o in (a, b):
+        c = DfmKmMpcController(make_dfm_km_mpc(road).predictor, cfg)
+        alone[o.ids[0]] = [c.act(o)[0], c.act(o)[0]]
+    # Together, in either order, with b joining only at the second step.
+    c = DfmKmMpcController(make_dfm_km_mpc(road).predictor, cfg)
+    c.reset(("a",))
+    first = c.act(a)
+    c.reset(("b",))
+    second = c.act(two(b, a))
+    assert np.allclose(first[0], alone["a"][0])
+    assert np.allclose(second[1], alone["a"][1], atol=1e-6)  # a's warm start followed it to row 1
+    assert np.allclose(second[0], alone["b"][0], atol=1e-6)  # b is new: a cold start
+    assert isinstance(c, DfmKmMpcController)

@@ -91,7 +91,14 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     if "predictor" in params:
         predictor = predictor or "constant-velocity"
         known = _predictors()
-        if predictor not in known:
+        if predictor.startswith("dfm-km@"):  # the learned DFM-KM model: its checkpoint must resolve
+            from ppuu.models.predictor import resolve
+
+            try:
+                resolve(predictor)
+            except ValueError as exc:
+                raise InputError(f"--predictor {predictor!r}: {exc}") from None
+        elif predictor not in known:
             raise InputError(f"--predictor {predictor!r}: unknown; available: {', '.join(known)}")
     else:
         predictor = ""

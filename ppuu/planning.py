@@ -168,11 +168,22 @@ class DfmKmMpcController:
         return res.first.to(torch.float64).numpy()
 
 
+PREDICTORS = ("constant-velocity", "oracle", "dfm-km@CHECKPOINT")
+"""Environment predictors of `make_dfm_km_mpc`; CHECKPOINT: a forward-model checkpoint path or the name of a
+shipped one (ppuu.models.predictor)."""
+
+
 def make_dfm_km_mpc(static_map: StaticMap, predictor: str = "constant-velocity",
                     config: DfmKmMpcConfig | None = None) -> DfmKmMpcController:
     predictors = {"constant-velocity": ConstantVelocityPredictor, "oracle": OraclePredictor}
+    if predictor.startswith("dfm-km@"):
+        # The learned DFM-KM forward model (ppuu.models.predictor): dfm-km@PATH or dfm-km@SHIPPED_NAME.
+        from ppuu.models.predictor import learned_predictor
+
+        return DfmKmMpcController(learned_predictor(predictor), config)
     if predictor not in predictors:
-        raise ValueError(f"unknown predictor {predictor!r}; available: {', '.join(predictors)}")
+        raise ValueError(f"unknown predictor {predictor!r}; available: {', '.join(predictors)}, "
+                         f"dfm-km@CHECKPOINT")
     return DfmKmMpcController(predictors[predictor](static_map), config)
 
 

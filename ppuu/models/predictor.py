@@ -1,0 +1,86 @@
+"""The learned environment predictor of DFM-KM MPC: a DFM-KM forward model unrolled once per step.
+
+`--predictor dfm-km@CHECKPOINT` (ppuu.planning.make_dfm_km_mpc) builds a `LearnedDfmKmPredictor` from
+CHECKPOINT: a path to a forward-model checkpoint (NAME.safetensors, NAME.json or the stem NAME) or the
+name of a shipped one in ppuu/assets/forward (e.g. ``dfm-km@dfm-km-cpu``).
+
+How its frames relate to the ego the planner moves: the model sees the last n_cond observation frames
+(lanes, vehicles, off-road; each centred on the ego's pose at that frame) and predicts T frames centred
+on the ego's zero-action reference trajectory from its current state (`reference_trajectory`: keep
+speed and heading), which is how its training targets were rendered (target_frames="reference").  The
+planner receives exactly those reference poses with the frames, and C^km places the ego inside them
+by the KM pose relative to each (detached) reference pose, as for the constant-velocity and oracle
+predictors.  The prediction does not depend on the plan, so it runs once per step, under no_grad.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ppuu import checkpoints
+from ppuu.models import ForwardModel, load_forward_model, shipped_checkpoint
+from ppuu.observation import Observation
+
+PREFIX = "dfm-km@"
+"""Predictor names of the learned model start with this."""
+
+
+class LearnedDfmKmPredictor:
+    """EnvironmentPredictor (ppuu.planning) backed by a DFM-KM forward model (z = 0: the mean-like
+    deterministic prediction; the latent phase trains the model to be usable with z from the prior too)."""
+
+    needs_oracle = False
+
+    def __init__(self, model: ForwardModel, label: str = "dfm-km") -> None:
+        if model.config.variant != "dfm-km":
+            raise ValueError(f"{label}: the predictor needs a dfm-km forward model, got "
+                             f"{model.config.variant}")
+        self.model = model.eval()
+        self.label = label
+
+    def predict(self, obs: Observation, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (reference states (n, T, 5) float64, frames (n, T, 3, 117, 24) float32 in [0, 1])."""
+        from ppuu.planning import reference_trajectory
+
+        n_cond = self.model.config.n_cond
+        if obs.rasters.shape[1] < n_cond:
+            raise ValueError(f"{self.label}: needs {n_cond} context frames, the observation has "
+                             f"{obs.rasters.shape[1]}")
+        state = torch.from_numpy(np.asarray(obs.state, dtype=np.float64))
+        ref = reference_trajectory(state, horizon)
+        rasters = np.ascontiguousarray(obs.rasters[:, -n_cond:, :3])
+        images = torch.from_numpy(rasters).to(torch.float32).div_(255.0)
+        with torch.no_grad():
+            frames = self.model.unroll(images, horizon=horizon).images
+        return ref, frames
+
+
+def resolve(spec: str) -> Path:
+    """The checkpoint path a 'dfm-km@...' name (or the part after '@') refers to."""
+    name = spec[len(PREFIX):] if spec.startswith(PREFIX) else spec
+    if not name:
+        raise checkpoints.CheckpointError(f"predictor {spec!r}: expected dfm-km@CHECKPOINT (a path or a "
+                                          f"shipped name)")
+    wpath, jpath = checkpoints.paths(name)
+    if wpath.exists() or jpath.exists():
+        return wpath
+    if "/" not in name and "\\" not in name:
+        return shipped_checkpoint(name)
+    raise checkpoints.CheckpointError(f"predictor {spec!r}: no checkpoint at {wpath}")
+
+
+@functools.lru_cache(maxsize=4)
+def _load(path: str, mtime_ns: int) -> ForwardModel:
+    # Keyed by the file's mtime too, so a retrained checkpoint at the same path is reloaded.
+    return load_forward_model(path)
+
+
+def learned_predictor(spec: str) -> LearnedDfmKmPredictor:
+    """A predictor for 'dfm-km@CHECKPOINT' (module docstring); the model is loaded once per process."""
+    path = resolve(spec)
+    model = _load(str(path), path.stat().st_mtime_ns)
+    return LearnedDfmKmPredictor(model, label=spec if spec.startswith(PREFIX) else PREFIX + spec)

@@ -3,6 +3,7 @@
 
   python scripts/bench.py --json bench.json      # the full set (a few minutes)
   python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
+  python scripts/bench.py --suite fm --json fm.json   # forward models (ppuu.models.bench)
 """
 
 from __future__ import annotations
@@ -21,7 +22,18 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="short runs (smoke test)")
     p.add_argument("--slot", default="0500-0515")
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
+    p.add_argument("--suite", default="cosim", choices=("cosim", "fm"),
+                   help="cosim: the co-simulation figures; fm: the forward models (ppuu.models.bench)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of --suite fm")
     args = p.parse_args(argv)
+    if args.suite == "fm":
+        from ppuu.models.bench import bench_forward_models
+
+        text = json.dumps(bench_forward_models(quick=args.quick, threads=args.threads), indent=2)
+        print(text)
+        if args.json:
+            Path(args.json).write_text(text + "\n")
+        return 0
     from cosim.bench import run_all
     from cosim.world import get_world
 

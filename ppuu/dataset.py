@@ -34,6 +34,7 @@ frames t0 .. t0 + n_cond - 1, targets the next n_pred, actions[t0 + n_cond - 1 +
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 from collections.abc import Callable
@@ -231,6 +232,7 @@ class EpisodeDataset:
         self._static_map: StaticMap | None = None
         self._vehicles: dict[int, SlotVehicles] = {}
         self._lock = threading.Lock()
+        self._frames_fd: int | None = None
 
     def _load(self, name: str) -> np.ndarray:
         path = self.root / f"{name}.npy"
@@ -335,13 +337,39 @@ class EpisodeDataset:
         return first[:, None] + index.starts[:, None] + np.arange(index.n_cond + index.n_pred)[None, :]
 
     def _stored_images(self, rows: np.ndarray) -> torch.Tensor:
-        """uint8 (B, T, 3, rows, cols) copies of stored frames (contiguous rows per sample)."""
+        """uint8 (B, T, 3, rows, cols) copies of stored frames (contiguous rows per sample).
+
+        Read with one positional read per sample (os.preadv into the batch's buffer) rather than through
+        the memory map: a sample's 40 frames are 337 KB of one file region, and page faults on a file
+        larger than the page cache read it 3-5x slower (measured: 64 cold samples 48 ms vs 145-260 ms).
+        """
         if self.frames is None:
             raise ValueError(f"{self.root}: built without stored frames; use images='rendered'")
         out = np.empty((rows.shape[0], rows.shape[1], *self.frames.shape[1:]), dtype=np.uint8)
+        frame_bytes = out[0, 0].nbytes
+        with self._lock:
+            if self._frames_fd is None:
+                self._frames_fd = os.open(self.root / "frames.npy", os.O_RDONLY)
         for b in range(rows.shape[0]):
-            out[b] = self.frames[rows[b, 0]:rows[b, -1] + 1]
+            want = out[b].nbytes
+            got = os.preadv(self._frames_fd, [memoryview(out[b]).cast("B")],
+                            self.frames.offset + int(rows[b, 0]) * frame_bytes)
+            if got != want:
+                raise OSError(f"{self.root / 'frames.npy'}: short read ({got} of {want} bytes) at row "
+                              f"{int(rows[b, 0])}")
         return torch.from_numpy(out)
+
+    def close(self) -> None:
+        """Close the frames file (the memory maps close with the object)."""
+        with self._lock:
+            if self._frames_fd is not None:
+                os.close(self._frames_fd)
+                self._frames_fd = None
+
+    def __del__(self) -> None:
+        fd = getattr(self, "_frames_fd", None)
+        if fd is not None:
+            os.close(fd)
 
     def render_frames(self, index: SampleIndex, states: torch.Tensor, part: slice) -> torch.Tensor:
         """uint8 (B, k, 3, rows, cols) frames of the samples' log frames `part` (a slice of the
@@ -591,8 +619,10 @@ def bench_loader(root: str | Path, batch_sizes: tuple[int, ...] = (16, 64), n_co
     if ds.frames is not None:
         modes = {"stored": lambda i: ds.batch(i), **modes}
     for bsz in batch_sizes:
-        for name, fn in modes.items():
-            g = torch.Generator().manual_seed(seed)
+        for k, (name, fn) in enumerate(modes.items()):
+            # Fresh samples per measurement: stored frames read from the disk, not from the page cache
+            # that an earlier measurement filled.
+            g = torch.Generator().manual_seed(seed + 1000 * k + bsz)
             fn(ds.sample_index("train", bsz, g, n_cond, n_pred))  # warm-up (maps, caches)
             t0 = time.perf_counter()
             for _ in range(batches):

@@ -32,6 +32,7 @@ def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
 
 
 def _registry() -> dict:
+    import ppuu.coupled_mpc  # noqa: F401  (registers cfm-pl, cfm-km-pl, dfm-km-pl, cfm-km-mpc)
     import ppuu.planning  # noqa: F401  (registers the planners)
 
     return CONTROLLERS

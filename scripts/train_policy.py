@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""Learn a driving policy through a frozen forward model (docs/policies.md): CFM PL, CFM-KM PL, DFM-KM PL.
+
+  python scripts/train_policy.py --method cfm-km-pl --fm cfm-km-cpu --preset cpu --seed 1 \\
+      --data /work/data/i80-episodes --out runs/cfm-km-pl-s1 --minutes 6
+  python scripts/train_policy.py --method dfm-km-pl --fm /tmp/fm/model --preset tiny --synthetic --out /tmp/p
+
+--fm is a checkpoint path or the name of a shipped forward model (ppuu/assets/forward/NAME); its variant
+must be the method's (cfm / cfm-km / dfm-km).  Adam with the preset's schedule (lr / 10 after 70 % of the
+steps or of --minutes), tqdm, CSV logs (log.csv, val.csv: the val-split cost), safetensors + JSON
+checkpoints (model.* at the end, with the command, seed, time, forward model and val metrics).  Run it
+again with the same arguments to resume after a kill.  Same seed and arguments: the same run, bit for
+bit (same device and thread count).  With --check-batch FILE the final policy's cost on that fixed batch
+is recorded too (the shipped checkpoints' reproducibility check).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", required=True, choices=("cfm-pl", "cfm-km-pl", "dfm-km-pl"))
+    p.add_argument("--fm", required=True, help="forward-model checkpoint path, or a shipped model's name")
+    p.add_argument("--preset", default="cpu", choices=("tiny", "cpu", "paper"))
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", help="dataset directory (scripts/make_dataset.py episodes)")
+    src.add_argument("--synthetic", action="store_true", help="synthetic scenes instead of data (smoke runs)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, logs); resumed if present")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--minutes", type=float, default=None, help="training time budget [min]")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's steps")
+    p.add_argument("--val-every", type=int, default=None, help="override the preset's validation interval")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on CPU (default 1)")
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
+    p.add_argument("--stop-after", type=int, default=None, help="end after this many steps of this "
+                   "invocation (resumable)")
+    p.add_argument("--check-batch", default=None, help="a check batch (ppuu.policies.save_check_batch) "
+                   "on which the final policy's cost is recorded in model.json")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+
+    import dataclasses
+    import json
+
+    import torch
+
+    from cosim.errors import EXIT_BAD_INPUT, InputError
+    from cosim.results import code_version
+    from ppuu import checkpoints
+    from ppuu.checkpoints import CheckpointError
+    from ppuu.models import load_forward_model
+    from ppuu.models.policy import policy_config
+    from ppuu.policies import check_metrics, load_check_batch, resolve_fm
+    from ppuu.train.forward import DatasetSource, SyntheticSource
+    from ppuu.train.policy import FM_VARIANT, train_config, train_policy
+
+    try:
+        if args.minutes is not None and not args.minutes > 0:
+            raise InputError(f"--minutes: must be > 0, got {args.minutes}")
+        if args.threads < 1:
+            raise InputError(f"--threads: must be >= 1, got {args.threads}")
+        device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise InputError(f"--device {device}: CUDA is not available")
+        torch.set_num_threads(args.threads)
+        fm_path = resolve_fm(args.fm)
+        fm = load_forward_model(fm_path, device=device)
+        if fm.config.variant != FM_VARIANT[args.method]:
+            raise InputError(f"--fm {args.fm}: {args.method} needs a {FM_VARIANT[args.method]} forward "
+                             f"model, this one is {fm.config.variant}")
+        pcfg = policy_config(args.preset)
+        tcfg = train_config(args.preset)
+        for flag, name in (("steps", "steps"), ("val_every", "val_every")):
+            value = getattr(args, flag)
+            if value is not None:
+                if value < 1:
+                    raise InputError(f"--{flag.replace('_', '-')}: must be >= 1, got {value}")
+                tcfg = dataclasses.replace(tcfg, **{name: value})
+        if args.synthetic:
+            source = SyntheticSource(args.seed)
+            if source.normaliser != fm.normaliser:
+                print("note: --synthetic with a forward model trained on other statistics", file=sys.stderr)
+        else:
+            if not (Path(args.data) / "manifest.json").is_file():
+                raise InputError(f"--data {args.data}: no manifest.json (build the dataset with "
+                                 f"`scripts/make_dataset.py episodes`)")
+            try:
+                source = DatasetSource(args.data, "actual", seed=args.seed)
+            except (OSError, ValueError) as exc:
+                raise InputError(f"--data {args.data}: {exc}") from exc
+        check = load_check_batch(args.check_batch) if args.check_batch else None
+        fm_meta = checkpoints.read_meta(fm_path)
+        provenance = {
+            "command": "python scripts/train_policy.py " + " ".join(map(shlex.quote, argv if argv is not None
+                                                                         else sys.argv[1:])),
+            "method": args.method, "preset": args.preset, "seed": args.seed, "threads": args.threads,
+            "code_version": code_version(),
+            "fm": {"path": str(fm_path), "name": Path(fm_path).stem, "variant": fm.config.variant,
+                   "weights_sha256": fm_meta["weights_sha256"]},
+        }
+        res = train_policy(args.method, pcfg, tcfg, fm, source, args.out, seed=args.seed,
+                           minutes=args.minutes, device=device, resume=not args.no_resume,
+                           progress=not args.quiet, provenance=provenance, stop_after=args.stop_after)
+        if check is not None and res.model_path.name.startswith("model"):
+            from ppuu.models.policy import load_policy, save_policy
+
+            policy = load_policy(res.model_path)
+            metrics = check_metrics(args.method, policy, load_forward_model(fm_path), check, tcfg)
+            meta = checkpoints.read_meta(res.model_path)
+            prov = dict(meta["provenance"])
+            prov["check"] = {"batch": Path(args.check_batch).name, "threads": torch.get_num_threads(),
+                             **metrics}
+            save_policy(res.model_path, policy, provenance=prov)
+            print("check batch:", json.dumps(metrics))
+    except (InputError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    v = res.val
+    print(f"{args.method} ({args.preset}, seed {args.seed}): {res.steps} steps in "
+          f"{res.seconds / 60:.1f} min; val cost {v['cost']:.5f} (proximity {v['proximity']:.5f}, "
+          f"lane {v['lane']:.5f}, offroad {v['offroad']:.5f}) over {v['horizon']} steps -> {res.model_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

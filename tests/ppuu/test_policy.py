@@ -1,0 +1,139 @@
+"""The policy network, its checkpoints and the batched policy controllers (tiny models, synthetic data)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ppuu import checkpoints
+from ppuu.controllers import CONTROLLERS, make_controller, takes_checkpoint
+from ppuu.models import ForwardModel, model_config, save_forward_model
+from ppuu.models.policy import PolicyNet, load_policy, policy_config, save_policy
+from ppuu.observation import Neighbours, Observation
+from ppuu.policies import PolicyController, load_check_batch, resolve_fm, save_check_batch
+from ppuu.train.policy import PolicyWindow, with_ego
+from ppuu.train.synthetic import NORMALISER, synthetic_batch
+
+
+def _policy(preset="tiny", seed=0) -> PolicyNet:
+    torch.manual_seed(seed)
+    return PolicyNet(policy_config(preset), NORMALISER).eval()
+
+
+def _frames(n, T=20, seed=0) -> torch.Tensor:
+    b = synthetic_batch(n, T, 1, torch.Generator().manual_seed(seed))
+    return with_ego(b.context_images, b.ego_images), b.context_states
+
+
+def test_shapes_and_paper_size():
+    pol = _policy()
+    frames, states = _frames(3)
+    assert pol(frames, states).shape == (3, 2)
+    # The reference's DeterministicPolicy (nfeature 256, 80 stacked channels) has 6.54 M parameters.
+    paper = PolicyNet(policy_config("paper"), NORMALISER)
+    assert paper.parameter_counts()["total"] == pytest.approx(6.54e6, rel=0.01)
+    with pytest.raises(ValueError, match="frames"):
+        pol(frames[:, :10], states)
+
+
+def test_act_clamps_to_three_std_then_denormalises():
+    pol = _policy()
+    with torch.no_grad():
+        pol.fc[-1].bias.copy_(torch.tensor([50.0, -50.0]))
+        pol.fc[-1].weight.zero_()
+    frames, states = _frames(2)
+    a = pol.act(frames, states)
+    mean, std = NORMALISER.action_mean, NORMALISER.action_std
+    assert torch.allclose(a[:, 0], torch.tensor(mean[0] + 3 * std[0]), atol=1e-6)
+    assert torch.allclose(a[:, 1], torch.tensor(mean[1] - 3 * std[1]), atol=1e-6)
+
+
+def test_per_frame_window_equals_the_full_encoding():
+    pol = _policy()
+    frames, states = _frames(2, T=25)
+    win = PolicyWindow(pol, frames[:, :20])
+    for t in range(20, 25):
+        win.push(frames[:, t])
+    full = pol(frames[:, 5:25], states[:, 5:25] if states.shape[1] >= 25 else states[:, -20:])
+    inc = pol.from_inputs(win.inputs, states[:, 5:25] if states.shape[1] >= 25 else states[:, -20:])
+    assert torch.allclose(full, inc, atol=1e-6)
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    pol = _policy(seed=3)
+    save_policy(tmp_path / "p", pol, provenance={"method": "cfm-km-pl"})
+    back = load_policy(tmp_path / "p")
+    frames, states = _frames(2)
+    assert torch.equal(pol(frames, states), back(frames, states))
+    # A forward model's checkpoint is not a policy.
+    fm = ForwardModel(model_config("tiny", "cfm-km"), NORMALISER)
+    save_forward_model(tmp_path / "fm", fm)
+    with pytest.raises(checkpoints.CheckpointError, match="kind"):
+        load_policy(tmp_path / "fm")
+    assert resolve_fm(tmp_path / "fm") == tmp_path / "fm.safetensors"
+    with pytest.raises(checkpoints.CheckpointError, match="no shipped forward model"):
+        resolve_fm(tmp_path / "nothing-here")
+    # A policy trained for another method is refused by the controller of this one.
+    with pytest.raises(ValueError, match="cfm-km-pl policy"):
+        PolicyController("cfm-pl", tmp_path / "p")
+
+
+def _obs(frames: torch.Tensor, states: torch.Tensor, ids=()) -> Observation:
+    n = frames.shape[0]
+    nb = Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0)),
+                    np.zeros((n, 0)), np.zeros((n, 0), dtype=bool))
+    u8 = (frames * 255).round().to(torch.uint8).numpy()
+    return Observation(u8, states.numpy().astype(np.float32), np.full(n, 4.5), np.full(n, 1.8), np.zeros(n),
+                       np.tile([1.0, 0.0], (n, 1)), nb, ids=tuple(ids))
+
+
+def test_controller_cache_matches_the_uncached_policy(tmp_path):
+    pol = _policy(seed=1)
+    save_policy(tmp_path / "p", pol, provenance={"method": "dfm-km-pl"})
+    ctl = make_controller("dfm-km-pl", checkpoint=str(tmp_path / "p"))
+    frames, states = _frames(3, T=26, seed=2)
+    frames = (frames * 255).round() / 255  # what a uint8 observation holds
+    ids = ("a", "b", "c")
+    ctl.reset(ids)
+    for k in range(6):
+        sl = slice(k, k + 20)
+        if k == 3:  # agent "b" starts over: its window is re-encoded in full
+            ctl.reset(["b"])
+        order = [2, 0, 1] if k == 4 else [0, 1, 2]  # rows may come in any order: state follows the ids
+        obs = _obs(frames[order, sl], states[order, -20:], [ids[i] for i in order])
+        got = ctl.act(obs)
+        want = pol.act(frames[order, sl], states[order, -20:]).double().numpy()
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    # 3 full windows, then one new frame per agent and step, and b's second full window.
+    assert ctl.encoded_frames == 3 * 20 + 5 * 3 - 1 + 20
+    # A window that does not continue the cached one (another episode under the same id) is re-encoded.
+    before = ctl.encoded_frames
+    ctl.act(_obs(frames[:, 0:20].flip(0), states[:, -20:], ids))
+    assert ctl.encoded_frames - before == 3 * 20
+
+
+def test_registered_with_checkpoints():
+    import ppuu.coupled_mpc  # noqa: F401  (registers the four controllers)
+
+    for name in ("cfm-pl", "cfm-km-pl", "dfm-km-pl", "cfm-km-mpc"):
+        assert name in CONTROLLERS and takes_checkpoint(name)
+
+
+def test_check_batch_round_trip(tmp_path):
+    class FakeDataset:
+        root = "synthetic"
+
+        def context_examples(self, split, n, seed):
+            b = synthetic_batch(n, 20, 1, torch.Generator().manual_seed(seed))
+            from types import SimpleNamespace
+
+            return SimpleNamespace(context_images=(b.context_images * 255).round() / 255,
+                                   ego_images=b.ego_images, context_states=b.context_states,
+                                   car_sizes=b.car_sizes, actions=b.actions[:, 0])
+
+    p = save_check_batch(FakeDataset(), tmp_path / "check.safetensors", n=3, seed=4)
+    batch = load_check_batch(p)
+    ref = FakeDataset().context_examples("val", 3, 4)
+    assert torch.allclose(batch.context_images, ref.context_images, atol=1e-7)
+    assert torch.equal(batch.context_states, ref.context_states) and len(batch) == 3

@@ -1,0 +1,152 @@
+"""Policy learning (ppuu.train.policy): the three methods on tiny random forward models, synthetic data."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from ppuu.models import ForwardModel, load_forward_model, model_config, save_forward_model
+from ppuu.models.policy import PolicyNet, load_policy, policy_config
+from ppuu.train.forward import SyntheticSource
+from ppuu.train.policy import (
+    FM_VARIANT,
+    dropout_variances,
+    estimate_uncertainty_stats,
+    policy_unroll,
+    train_config,
+    train_policy,
+    uncertainty_cost,
+)
+from ppuu.train.synthetic import NORMALISER, synthetic_batch
+
+
+@pytest.fixture(scope="module")
+def fms(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fms")
+    out = {}
+    for v in ("cfm", "cfm-km", "dfm-km"):
+        torch.manual_seed(0)
+        save_forward_model(d / v, ForwardModel(model_config("tiny", v), NORMALISER))
+        out[v] = load_forward_model(d / v)
+    return out
+
+
+@pytest.mark.parametrize("method", ["cfm-pl", "cfm-km-pl", "dfm-km-pl"])
+def test_training_writes_checkpoints_logs_and_resumes_bit_for_bit(method, fms, tmp_path):
+    fm = fms[FM_VARIANT[method]]
+    cfg = train_config("tiny", steps=8, val_every=4)
+    pcfg = policy_config("tiny")
+    full = train_policy(method, pcfg, cfg, fm, SyntheticSource(3), tmp_path / "full", seed=5, progress=False,
+                        provenance={"fm": {"name": "tiny"}})
+    assert full.steps == 8 and full.model_path.exists()
+    rows = list(csv.DictReader(open(tmp_path / "full" / "log.csv")))
+    assert [int(r["step"]) for r in rows] == list(range(8))
+    assert all(float(r["grad_norm"]) > 0 for r in rows)
+    # The lr drops by 10 after 70 % of the steps.
+    assert float(rows[0]["lr"]) == pytest.approx(cfg.lr) and float(rows[-1]["lr"]) == pytest.approx(cfg.lr / 10)
+    meta = json.loads((tmp_path / "full" / "model.json").read_text())
+    assert meta["provenance"]["val"]["cost"] == pytest.approx(full.val["cost"])
+    # Killed after 3 steps (at a checkpoint), resumed: the same weights as the uninterrupted run.
+    part = tmp_path / "part"
+    train_policy(method, pcfg, cfg, fm, SyntheticSource(3), part, seed=5, progress=False, stop_after=3,
+                 provenance={"fm": {"name": "tiny"}})
+    res = train_policy(method, pcfg, cfg, fm, SyntheticSource(3), part, seed=5, progress=False,
+                       provenance={"fm": {"name": "tiny"}})
+    a, b = load_policy(full.model_path).state_dict(), load_policy(res.model_path).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [r["loss"] for r in csv.DictReader(open(part / "log.csv"))] == [r["loss"] for r in rows]
+    # Other settings in the same directory are refused.
+    with pytest.raises(ValueError, match="other settings"):
+        train_policy(method, pcfg, replace(cfg, lr=0.5), fm, SyntheticSource(3), part, seed=5, progress=False,
+                     provenance={"fm": {"name": "tiny"}})
+
+
+def test_wrong_forward_model_is_refused(fms, tmp_path):
+    with pytest.raises(ValueError, match="cfm-km forward model"):
+        train_policy("cfm-km-pl", policy_config("tiny"), train_config("tiny"), fms["cfm"], SyntheticSource(0),
+                     tmp_path, progress=False)
+
+
+def test_dfm_km_frames_do_not_depend_on_the_policy_and_gradients_reach_it(fms):
+    fm = fms["dfm-km"]
+    batch = synthetic_batch(2, 20, 5, torch.Generator().manual_seed(1))
+    torch.manual_seed(1)
+    p1 = PolicyNet(policy_config("tiny"), NORMALISER)
+    torch.manual_seed(2)
+    p2 = PolicyNet(policy_config("tiny"), NORMALISER)
+    u1 = policy_unroll("dfm-km-pl", p1, fm, batch, 5, None)
+    u2 = policy_unroll("dfm-km-pl", p2, fm, batch, 5, None)
+    assert torch.equal(u1.images, u2.images) and not u1.images.requires_grad
+    assert not torch.allclose(u1.states, u2.states)
+    # The states come from the kinematic model under the policy's own actions.
+    from ppuu import kinematics
+
+    assert torch.allclose(u1.states, kinematics.rollout(batch.context_states[:, -1], u1.actions), atol=1e-4)
+    u1.states[..., 0].sum().backward()
+    assert p1.fc[-1].weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in fm.parameters())
+
+
+def test_cfm_km_unroll_feeds_the_km_states_to_the_model(fms):
+    fm = fms["cfm-km"]
+    batch = synthetic_batch(2, 20, 4, torch.Generator().manual_seed(2))
+    torch.manual_seed(0)
+    pol = PolicyNet(policy_config("tiny"), NORMALISER)
+    u = policy_unroll("cfm-km-pl", pol, fm, batch, 4, None)
+    from ppuu import kinematics
+
+    km = kinematics.rollout(batch.context_states[:, -1], u.actions)
+    assert torch.allclose(u.states, km, atol=1e-4)
+    r = fm.unroll(batch.context_images, batch.context_states, km_states=u.states)
+    assert torch.allclose(r.images, u.images, atol=1e-6)
+
+
+def test_uncertainty_regulariser(fms):
+    fm = fms["cfm"]
+    cfg = train_config("tiny", n_models=3)
+    batch = synthetic_batch(2, 20, cfg.n_pred, torch.Generator().manual_seed(3))
+    torch.manual_seed(0)
+    var = dropout_variances("cfm-pl", fm, batch, batch.actions, None, 3, cfg)
+    assert set(var) == {"images", "costs", "states"} and all(v.shape == (2, cfg.n_pred) for v in var.values())
+    assert var["images"].min() > 0  # dropout 0.1 makes the samples differ
+    # Without dropout the samples agree: zero variance.
+    fm0 = ForwardModel(replace(fm.config, dropout=0.0), NORMALISER)
+    fm0.load_state_dict(fm.state_dict())
+    var0 = dropout_variances("cfm-pl", fm0.eval(), batch, batch.actions, None, 3, cfg)
+    assert all(float(v.detach().abs().max()) == 0.0 for v in var0.values())
+    # The hinge on z-scored variances: relu((v - mu)/sd - 0.5).
+    stats = {"images": torch.tensor([[1.0, 1.0], [2.0, 2.0]])}
+    u = uncertainty_cost({"images": torch.tensor([[5.0, 1.0]])}, stats, 0.5)
+    assert float(u) == pytest.approx((1.5 + 0.0) / 2)
+    st = estimate_uncertainty_stats("cfm-pl", fm, [batch], cfg)
+    assert st["images"].shape == (2, cfg.n_pred) and bool((st["images"][1] >= 0).all())
+
+
+class OracleWorld(torch.nn.Module):
+    """A DFM-KM stand-in that predicts the true reference-centred future of a known batch."""
+
+    def __init__(self, batch):
+        super().__init__()
+        self.config = SimpleNamespace(variant="dfm-km", nz=4)
+        self.normaliser = NORMALISER
+        self.batch = batch
+
+    def unroll(self, context_images, horizon, z="zero"):
+        assert torch.equal(context_images, self.batch.context_images[: len(context_images)])
+        return SimpleNamespace(images=self.batch.target_images[: len(context_images), :horizon])
+
+
+def test_dfm_km_policy_learns_on_a_fixed_batch(tmp_path):
+    # One synthetic batch every step, the world model exact: the C^km of the policy's unroll must fall.
+    cfg = train_config("tiny", steps=40, val_every=40, n_pred=8, lr=1e-2, batch_size=4, val_samples=4)
+    src = SyntheticSource(1, target_frames="reference", overfit=True)
+    world = OracleWorld(src.train_batch(0, 4, 20, 8))
+    res = train_policy("dfm-km-pl", policy_config("tiny"), cfg, world, src, tmp_path, seed=0, progress=False)
+    costs = [float(r["cost"]) for r in csv.DictReader(open(tmp_path / "log.csv"))]
+    assert sum(costs[-5:]) / 5 < 0.95 * sum(costs[:5]) / 5, costs
+    assert res.steps == 40 and res.val["cost"] < costs[0]

@@ -48,7 +48,8 @@ def test_training_writes_checkpoints_logs_and_resumes_bit_for_bit(method, fms, t
     assert [int(r["step"]) for r in rows] == list(range(8))
     assert all(float(r["grad_norm"]) > 0 for r in rows)
     # The lr drops by 10 after 70 % of the steps.
-    assert float(rows[0]["lr"]) == pytest.approx(cfg.lr) and float(rows[-1]["lr"]) == pytest.approx(cfg.lr / 10)
+    assert float(rows[0]["lr"]) == pytest.approx(cfg.lr)
+    assert float(rows[-1]["lr"]) == pytest.approx(cfg.lr / 10)
     meta = json.loads((tmp_path / "full" / "model.json").read_text())
     assert meta["provenance"]["val"]["cost"] == pytest.approx(full.val["cost"])
     # Killed after 3 steps (at a checkpoint), resumed: the same weights as the uninterrupted run.

@@ -34,6 +34,9 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, default=None, help="training time budget [min]")
     p.add_argument("--steps", type=int, default=None, help="override the preset's total steps (the "
                    "deterministic/latent split keeps its proportion)")
+    p.add_argument("--deterministic-steps", type=int, default=None, help="steps of the deterministic phase "
+                   "(the rest of --steps is the latent phase); with --steps, reproduces a --minutes run "
+                   "from the steps and latent_start_step its JSON records")
     p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on CPU (default 1)")
@@ -72,6 +75,12 @@ def main(argv=None) -> int:
             det = round(args.steps * tcfg.deterministic_steps / max(tcfg.total_steps, 1))
             tcfg = dataclasses.replace(tcfg, deterministic_steps=det, latent_steps=args.steps - det,
                                        val_every=min(tcfg.val_every, args.steps))
+        if args.deterministic_steps is not None:
+            if not 0 <= args.deterministic_steps <= tcfg.total_steps:
+                raise InputError(f"--deterministic-steps: must lie in [0, {tcfg.total_steps}], got "
+                                 f"{args.deterministic_steps}")
+            tcfg = dataclasses.replace(tcfg, deterministic_steps=args.deterministic_steps,
+                                       latent_steps=tcfg.total_steps - args.deterministic_steps)
         if args.batch_size is not None:
             if args.batch_size < 1:
                 raise InputError(f"--batch-size: must be >= 1, got {args.batch_size}")

@@ -521,6 +521,10 @@ class BatchLoader:
         if target_frames not in TARGET_MODES:
             raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
         dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred)  # fail early
+        self.episodes = len(dataset.eligible(split, n_cond, n_pred))
+        """Episodes of the split the loader samples from (long enough for n_cond + n_pred frames)."""
+        self.skipped = dataset.skipped(split, n_cond, n_pred)
+        """Episodes of the split it skips as too short."""
         self.dataset = dataset
         self.args = (split, batch_size, n_cond, n_pred)
         self.target_frames, self.images = target_frames, images

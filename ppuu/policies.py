@@ -125,6 +125,7 @@ class PolicyController:
         """(n_prev, n_cond, c_f, 14, 3) features of each cached agent's last window."""
         self._last: torch.Tensor | None = None
         """(n_prev, 4, 117, 24) uint8: the newest frame of each cached agent's last window."""
+        self._buf: torch.Tensor | None = None
         self.encoded_frames = 0
         """Frames encoded so far (a full window counts n_cond): how well the cache works."""
 
@@ -134,43 +135,119 @@ class PolicyController:
         for i in ids:
             self._row.pop(i, None)
 
-    def _features(self, rasters: torch.Tensor, ids: tuple) -> torch.Tensor:
+    def _float(self, u8: torch.Tensor) -> torch.Tensor:
+        """uint8 -> float32 / 255 (the training data's conversion) through a reused buffer: a fresh
+        allocation per call costs more than the conversion at 150 agents."""
+        n = u8.numel()
+        if self._buf is None or self._buf.numel() < n:
+            self._buf = torch.empty(n, dtype=torch.float32, device=self.device)
+        return self._buf[:n].view(u8.shape).copy_(u8).div_(255.0)
+
+    def _features(self, rasters: np.ndarray, ids: tuple) -> torch.Tensor:
+        """Features (n, n_cond, c_f, 14, 3) of the windows rasters (n, n_cond, 4, H, W) uint8 (NumPy: the
+        co-simulation's ring-buffer views are read where needed, never copied whole)."""
         pol = self.policy
         n, nc = rasters.shape[:2]
-        rows = torch.tensor([self._row.get(i, -1) for i in ids], dtype=torch.long)
+        rows = np.array([self._row.get(i, -1) for i in ids], dtype=np.int64)
         inc = rows >= 0
-        if bool(inc.any()):
-            idx = inc.nonzero().flatten()
-            same = (rasters[idx, -2] == self._last[rows[idx]]).flatten(1).all(1)
+        if inc.any():
+            idx = np.flatnonzero(inc)
+            prev = torch.from_numpy(np.ascontiguousarray(rasters[idx, -2]))
+            same = (_words(prev) == _words(self._last[torch.from_numpy(rows[idx])])).all(1).numpy()
             inc[idx[~same]] = False
-        inc_idx = inc.nonzero().flatten()
-        full_idx = (~inc).nonzero().flatten()
+        inc_idx, full_idx = np.flatnonzero(inc), np.flatnonzero(~inc)
+        newest = torch.from_numpy(np.ascontiguousarray(rasters[:, -1]))
         cf = pol.config.per_frame_channels
-        feats = torch.empty(n, nc, cf, 14, 3, device=self.device)
-        if len(full_idx):
-            frames = rasters[full_idx].to(self.device, torch.float32) / 255.0
-            feats[full_idx] = pol.encode_frames(frames)
+        if len(full_idx) == 0:  # the common case: every agent continues its window
+            new = pol.encode_frames(self._float(newest))
+            feats = torch.cat([self._feats[torch.from_numpy(rows), 1:], new[:, None]], dim=1)
+            self.encoded_frames += n
+        else:
+            feats = torch.empty(n, nc, cf, 14, 3, device=self.device)
+            frames = torch.from_numpy(np.ascontiguousarray(rasters[full_idx]))
+            feats[torch.from_numpy(full_idx)] = pol.encode_frames(self._float(frames))
             self.encoded_frames += len(full_idx) * nc
-        if len(inc_idx):
-            new = pol.encode_frames(rasters[inc_idx, -1].to(self.device, torch.float32) / 255.0)
-            feats[inc_idx] = torch.cat([self._feats[rows[inc_idx], 1:], new[:, None]], dim=1)
-            self.encoded_frames += len(inc_idx)
+            if len(inc_idx):
+                t_inc = torch.from_numpy(inc_idx)
+                new = pol.encode_frames(self._float(newest[t_inc]))
+                prev_feats = self._feats[torch.from_numpy(rows[inc_idx]), 1:]
+                feats[t_inc] = torch.cat([prev_feats, new[:, None]], dim=1)
+                self.encoded_frames += len(inc_idx)
         self._feats = feats
-        self._last = rasters[:, -1].clone()
+        self._last = newest
         self._row = {i: k for k, i in enumerate(ids)}
         return feats
 
     @torch.no_grad()
     def act(self, obs: Observation) -> np.ndarray:
         ids = obs.agent_ids()
-        rasters = torch.from_numpy(np.ascontiguousarray(obs.rasters))
-        states = torch.from_numpy(np.asarray(obs.states, dtype=np.float32)).to(self.device)
+        states = torch.from_numpy(np.ascontiguousarray(obs.states, dtype=np.float32)).to(self.device)
         pol = self.policy
         if pol.per_frame:
-            a_n = pol.from_inputs(self._features(rasters, ids), states)
+            a_n = pol.from_inputs(self._features(obs.rasters, ids), states)
         else:
+            rasters = torch.from_numpy(np.ascontiguousarray(obs.rasters))
             a_n = pol(rasters.to(self.device, torch.float32) / 255.0, states)
         return pol.clamp_and_denormalise(a_n).to("cpu", torch.float64).numpy()
+
+
+def observations_from_batch(batch: Batch, k: int) -> list[Observation]:
+    """k consecutive Observations of a Batch (n_pred >= k - 1): window t holds frames t .. t+19 with the
+    ego channel, t = 0..k-1, agent ids 'agent0'..; no neighbours (the learned controllers read rasters
+    and states only).  For timing and for tests of the controllers outside the co-simulation."""
+    from ppuu.observation import Neighbours
+    from ppuu.train.policy import with_ego
+
+    imgs = with_ego(torch.cat([batch.context_images, batch.target_images], 1), batch.ego_images)
+    if imgs.shape[1] < 19 + k:
+        raise ValueError(f"observations_from_batch: {k} windows need {19 + k} frames, the batch has "
+                         f"{imgs.shape[1]}")
+    u8 = (imgs * 255).round().to(torch.uint8).numpy()
+    states = torch.cat([batch.context_states, batch.target_states], 1).numpy().astype(np.float32)
+    n = len(batch)
+    nb = Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0)),
+                    np.zeros((n, 0)), np.zeros((n, 0), dtype=bool))
+    sizes = batch.car_sizes.numpy().astype(np.float64)
+    ids = tuple(f"agent{i}" for i in range(n))
+    return [Observation(u8[:, t:t + 20], states[:, t:t + 20], sizes[:, 0], sizes[:, 1], np.zeros(n),
+                        np.tile([1.0, 0.0], (n, 1)), nb, ids=ids) for t in range(k)]
+
+
+def bench_policy(checkpoint: str | os.PathLike, batch: int = 1, steps: int = 20, threads: int = 1,
+                 method: str | None = None) -> dict:
+    """Wall time of one controller step of a policy for `batch` agents on consecutive synthetic windows
+    (the timing does not depend on the pixel values).  `threads` intra-op threads (restored after).
+    -> {"batch", "threads", "steps", "ms_per_step" (median, warm feature cache), "ms_min",
+    "ms_first" (the first call: every window encoded in full), "preset_parameters"}."""
+    import statistics
+    import time
+
+    from ppuu.train.synthetic import synthetic_batch
+
+    meta = checkpoints.read_meta(checkpoint)
+    ctl = PolicyController(method or meta.get("provenance", {}).get("method", "cfm-km-pl"), checkpoint)
+    data = synthetic_batch(batch, 20, steps, torch.Generator().manual_seed(0))
+    obs = observations_from_batch(data, steps + 1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        times = []
+        for o in obs:
+            t0 = time.perf_counter()
+            ctl.act(o)
+            times.append((time.perf_counter() - t0) * 1e3)
+    finally:
+        torch.set_num_threads(old)
+    return {"batch": batch, "threads": threads, "steps": steps, "ms_per_step": statistics.median(times[1:]),
+            "ms_min": min(times[1:]), "ms_first": times[0],
+            "preset_parameters": ctl.policy.parameter_counts()["total"]}
+
+
+def _words(frames: torch.Tensor) -> torch.Tensor:
+    """(n, ...) uint8 -> (n, k) int64 views (a frame of 4 x 117 x 24 bytes is 1404 words): 8x fewer
+    comparisons."""
+    flat = frames.reshape(frames.shape[0], -1)
+    return flat.view(torch.int64) if flat.shape[1] % 8 == 0 else flat
 
 
 def make_cfm_pl(checkpoint: str = "") -> PolicyController:

@@ -48,6 +48,7 @@ class ControllerSpec:
 
 
 def _registry() -> dict:
+    import ppuu.coupled_mpc  # noqa: F401  (registers cfm-pl, cfm-km-pl, dfm-km-pl, cfm-km-mpc)
     import ppuu.planning  # noqa: F401  (registers the planners)
     from ppuu.controllers import CONTROLLERS
 

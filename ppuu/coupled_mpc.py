@@ -24,8 +24,9 @@ planner is ~20-50x slower per step than DFM-KM MPC, which predicts the frames on
 **ZeroActionPredictor** renders nothing: it unrolls a learned forward model for the zero-action
 reference trajectory (ppuu.planning.reference_trajectory) - the CFM-KM conditioned on the reference
 states, as the paper's DFM-KM MPC does ("we simply use the CFM-KM, but we always run it with
-0-actions"), or the DFM-KM, which takes no ego input - and hands the frames to ppuu.planning's DFM-KM
-MPC controller, so both planners can be timed with the same forward model.
+0-actions"), or the DFM-KM, which takes no ego input (then it is ppuu.models.predictor's
+`LearnedDfmKmPredictor`, the `--predictor dfm-km@...` of run_cosim) - and hands the frames to
+ppuu.planning's DFM-KM MPC controller, so both planners can be timed with the same forward model.
 """
 
 from __future__ import annotations

@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     from ppuu.coupled_mpc import CfmKmMpcController, ZeroActionPredictor
     from ppuu.dataset import open_dataset
     from ppuu.models.policy import ASSETS, load_policy
+    from ppuu.models.predictor import learned_predictor
     from ppuu.planning import DfmKmMpcController
     from ppuu.policies import PolicyController, observations_from_batch, resolve_fm
 
@@ -132,7 +133,8 @@ def main(argv=None) -> int:
                    for e in range(args.episodes)]
         controllers = {m: (lambda m=m: PolicyController(m, ckpt(m, seeds[0]))) for m in METHODS}
         controllers["cfm-km-mpc"] = lambda: CfmKmMpcController(cfm_km)
-        controllers["dfm-km-mpc"] = lambda: DfmKmMpcController(ZeroActionPredictor(dfm_km))
+        # The project's DFM-KM MPC (run_cosim --predictor dfm-km@...): D's learned predictor.
+        controllers["dfm-km-mpc"] = lambda: DfmKmMpcController(learned_predictor(str(dfm_km)))
         controllers["dfm-km-mpc (cfm-km fm, zero actions)"] = lambda: DfmKmMpcController(
             ZeroActionPredictor(cfm_km))
         timing = {}

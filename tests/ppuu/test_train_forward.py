@@ -34,18 +34,18 @@ def _losses(path: Path) -> list[float]:
 def test_tiny_preset_overfits_one_batch(tmp_path):
     torch.set_num_threads(1)
     rc = _script().main(["--model", "cfm", "--preset", "tiny", "--synthetic", "--overfit", "--out",
-                         str(tmp_path), "--quiet", "--steps", "120"])
+                         str(tmp_path), "--quiet", "--steps", "60"])
     assert rc == 0
     losses = _losses(tmp_path)
-    assert len(losses) == 120
+    assert len(losses) == 60
     assert losses[0] / min(losses[-10:]) >= 10.0, (losses[0], losses[-10:])
     meta = json.loads((tmp_path / "model.json").read_text())
-    assert meta["provenance"]["steps"] == 120 and meta["provenance"]["seed"] == 0
+    assert meta["provenance"]["steps"] == 60 and meta["provenance"]["seed"] == 0
     assert "--overfit" in meta["provenance"]["command"]
     assert (tmp_path / "strip.png").stat().st_size > 0
     with open(tmp_path / "val.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 and "vehicle_mse_t3" in rows[0]
+    assert len(rows) == 1 and "vehicle_mse_t3" in rows[0]
 
 
 def _train(out, stop_after=None, steps=24, variant="cfm-km"):

@@ -62,7 +62,8 @@ def _bench_batch(model: ForwardModel, b: int, horizon: int, repeats: int, device
     with torch.no_grad():
         res[f"step_b{b}_ms"] = _median_ms(lambda: model.unroll(ci, cs, **cond1), reps)
         res[f"rollout{horizon}_b{b}_ms"] = _median_ms(lambda: model.unroll(ci, cs, **cond), reps)
-    if variant != "dfm-km":
+    if variant != "dfm-km" and b == 1:
+        # The MPC case (one ego); at b150 the paper preset's autograd graph of 30 steps needs ~10 GB.
         a = act.clone().requires_grad_(True)
 
         def fwd_bwd():

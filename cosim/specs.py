@@ -93,10 +93,10 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
         predictor = predictor or "constant-velocity"
         known = _predictors()
         if predictor.startswith("dfm-km@"):  # the learned DFM-KM model: its checkpoint must resolve
-            from ppuu.models.predictor import resolve
+            from ppuu.models.predictor import canonical
 
             try:
-                resolve(predictor)
+                predictor = canonical(predictor)  # NAME#HASH: records of other weights never mix
             except ValueError as exc:
                 raise InputError(f"--predictor {predictor!r}: {exc}") from None
         elif predictor not in known:

@@ -2,7 +2,10 @@
 
 `--predictor dfm-km@CHECKPOINT` (ppuu.planning.make_dfm_km_mpc) builds a `LearnedDfmKmPredictor` from
 CHECKPOINT: a path to a forward-model checkpoint (NAME.safetensors, NAME.json or the stem NAME) or the
-name of a shipped one in ppuu/assets/forward (e.g. ``dfm-km@dfm-km-cpu``).
+name of a shipped one in ppuu/assets/forward (e.g. ``dfm-km@dfm-km-cpu``), optionally followed by
+``#HASH``, the first 12 hex digits of the weights' sha256: `canonical` appends it (the co-simulation
+puts the canonical name in each episode's key, so results of a retrained checkpoint never mix with the
+old ones), and a predictor built from a name with a hash refuses weights with another one.
 
 How its frames relate to the ego the planner moves: the model sees the last n_cond observation frames
 (lanes, vehicles, off-road; each centred on the ego's pose at that frame) and predicts T frames centred
@@ -59,9 +62,19 @@ class LearnedDfmKmPredictor:
         return ref, frames
 
 
-def resolve(spec: str) -> Path:
-    """The checkpoint path a 'dfm-km@...' name (or the part after '@') refers to."""
+HASH_DIGITS = 12
+
+
+def _split(spec: str) -> tuple[str, str]:
+    """'dfm-km@NAME#HASH' -> (NAME, HASH or '')."""
     name = spec[len(PREFIX):] if spec.startswith(PREFIX) else spec
+    name, _, digest = name.partition("#")
+    return name, digest
+
+
+def resolve(spec: str) -> Path:
+    """The checkpoint path a 'dfm-km@...[#HASH]' name (or the part after '@') refers to."""
+    name, _ = _split(spec)
     if not name:
         raise checkpoints.CheckpointError(f"predictor {spec!r}: expected dfm-km@CHECKPOINT (a path or a "
                                           f"shipped name)")
@@ -79,8 +92,26 @@ def _load(path: str, mtime_ns: int) -> ForwardModel:
     return load_forward_model(path)
 
 
+def weights_hash(spec: str) -> str:
+    """The first HASH_DIGITS hex digits of the weights' sha256 (as recorded in the checkpoint JSON)."""
+    return str(checkpoints.read_meta(resolve(spec))["weights_sha256"])[:HASH_DIGITS]
+
+
+def canonical(spec: str) -> str:
+    """'dfm-km@NAME' -> 'dfm-km@NAME#HASH' (the checkpoint must exist; a given hash must match)."""
+    name, digest = _split(spec)
+    have = weights_hash(spec)
+    if digest and digest != have:
+        raise checkpoints.CheckpointError(f"predictor {spec!r}: the checkpoint's weights are {have}, not "
+                                          f"{digest} (it was retrained or replaced)")
+    return f"{PREFIX}{name}#{have}"
+
+
 def learned_predictor(spec: str) -> LearnedDfmKmPredictor:
-    """A predictor for 'dfm-km@CHECKPOINT' (module docstring); the model is loaded once per process."""
+    """A predictor for 'dfm-km@CHECKPOINT[#HASH]' (module docstring); the model is loaded once per
+    process.  With a hash, the checkpoint must still hold those weights."""
     path = resolve(spec)
+    if _split(spec)[1]:
+        canonical(spec)
     model = _load(str(path), path.stat().st_mtime_ns)
     return LearnedDfmKmPredictor(model, label=spec if spec.startswith(PREFIX) else PREFIX + spec)

@@ -69,3 +69,19 @@ def test_bad_predictor_names(tmp_path, checkpoint):
         learned_predictor(f"dfm-km@{cfm}")
     with pytest.raises(ValueError, match="dfm-km@CHECKPOINT"):
         make_dfm_km_mpc(straight_road(lanes=3, x_range=(-50.0, 400.0)), "learned")
+
+
+def test_canonical_name_carries_the_weights_hash(tmp_path):
+    from ppuu.models.predictor import canonical
+
+    torch.manual_seed(0)
+    path = save_forward_model(tmp_path / "d", ForwardModel(model_config("tiny", "dfm-km"), NORMALISER))
+    stem = path.with_suffix("")
+    name = canonical(f"dfm-km@{stem}")
+    assert name.startswith(f"dfm-km@{stem}#") and len(name.split("#")[1]) == 12
+    assert canonical(name) == name
+    assert learned_predictor(name).label == name
+    torch.manual_seed(1)
+    save_forward_model(stem, ForwardModel(model_config("tiny", "dfm-km"), NORMALISER))  # retrained
+    with pytest.raises(CheckpointError, match="retrained or replaced"):
+        learned_predictor(name)

@@ -44,7 +44,8 @@ from cosim.traffic.controlled import AgentGroup, ControlledTraffic
 from cosim.traffic.log import LogIndex
 from cosim.traffic.replay import ReplayProvider
 from cosim.traffic.sumo_driven import SumoProvider
-from ppuu.observation import CONTEXT, Neighbours, Observation
+from ppuu.kinematics import DT
+from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, Neighbours, Observation, shift
 from ppuu.raster_spec import DEFAULT_SPEC
 
 STUDY_END_X = 503.0
@@ -153,7 +154,7 @@ def oracle_future(log: LogIndex, ids: tuple, frame: int, horizon: int) -> Neighb
         rows = log.at(frame + 1 + t, sorted_ids)
         for r, vid in enumerate(rows.vehicle_id.tolist()):
             k = order[vid]
-            centre[t, k] = rows.front[r] - 0.5 * rows.length[r] * rows.heading[r]
+            centre[t, k] = shift(rows.front[r], rows.heading[r], rows.length[r], FRONT, CENTRE)
             heading[t, k] = rows.heading[r]
             speed[t, k], length[t, k], width[t, k] = rows.speed[r], rows.length[r], rows.width[r]
             valid[t, k] = True
@@ -333,7 +334,7 @@ class Episode:
                     self.trace.boxes.append((others.centre, others.heading, others.length, others.width))
                     self.trace.ego_boxes.append((self._ego_centre(ego), ego.state[0, 2:4].copy(),
                                                  float(ego.length[0]), float(ego.width[0])))
-                ego_front_x = float(ego.state[0, 0] + ego.length[0] * ego.state[0, 2])
+                ego_front_x = float(shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)[0])
                 if controlled:
                     self._steps += 1
                     self._speeds.append(float(ego.state[0, 4]))
@@ -373,7 +374,7 @@ class Episode:
 
     @staticmethod
     def _ego_centre(ego: AgentGroup) -> np.ndarray:
-        return ego.state[0, :2] + 0.5 * ego.length[0] * ego.state[0, 2:4]
+        return shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, CENTRE)
 
     def _ego_observation(self, ego: AgentGroup, others: VehicleStates, step: int, frame: int, horizon: int,
                          needs_oracle: bool) -> Observation:
@@ -407,7 +408,7 @@ class Episode:
         # Indices of the agents in `everyone` (others = providers, then the groups in order; ego last).
         n_prov = len(others) - n_traffic
         own = np.concatenate([[len(everyone) - 1], n_prov + np.arange(n_traffic)]).astype(np.int64)
-        centres = states[:, :2] + 0.5 * lengths[:, None] * states[:, 2:4]
+        centres = shift(states[:, :2], states[:, 2:4], lengths, REAR, CENTRE)
         out = renderer.render(centres, states[:, 2:4], lengths, widths, everyone,
                               exclude=torch.from_numpy(own))
         ego.append(step, out[:1])
@@ -434,7 +435,7 @@ class Episode:
             t0 = time.perf_counter()
             if everyone is None:
                 everyone = merge_states([others, ego.observe()])
-            centres = g.state[:k, :2] + 0.5 * g.length[:k, None] * g.state[:k, 2:4]
+            centres = shift(g.state[:k, :2], g.state[:k, 2:4], g.length[:k], REAR, CENTRE)
             nb = neighbours_many(centres, offset + np.arange(k), everyone)
             lane_offset, lane_heading = self.world.lane_frame(g.state[:k, :2])
             rasters, states = g.context(step)
@@ -485,7 +486,7 @@ class Episode:
         corners = collision.box_corners(centre[None], heading[None], length, width)[0]
         if not self.world.roadmap.contains(corners).all():
             return "off_road"
-        if ego.state[0, 0] + length * ego.state[0, 2] >= self.config.success_x:
+        if shift(ego.state[0, :2], heading, length, REAR, FRONT)[0] >= self.config.success_x:
             return "success"
         return None
 
@@ -564,7 +565,7 @@ class Episode:
         return EpisodeResult.from_key(
             self.key, start_frame=self.start_frame,
             outcome=outcome, success=outcome == "success", collision=kind, collision_with=str(other),
-            off_road=outcome == "off_road", steps=steps, time_s=round(steps * 0.1, 1),
+            off_road=outcome == "off_road", steps=steps, time_s=round(steps * DT, 1),
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,
             mean_speed=float(np.mean(self._speeds)) if steps else 0.0,
             cost_proximity=mean("proximity"), cost_lane=mean("lane"), cost_offroad=mean("offroad"),

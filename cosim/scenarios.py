@@ -23,6 +23,7 @@ from cosim.ngsim import VehicleTrack
 from cosim.results import EpisodeKey, append_result
 from cosim.traffic.log import LogIndex
 from ppuu.costs import LANE_WIDTH
+from ppuu.kinematics import DT
 from ppuu.observation import CONTEXT
 
 EGO_ID, LEADER_ID, FOLLOWER_ID = 1, 2, 3
@@ -66,7 +67,7 @@ def _track(vid: int, front_x: np.ndarray, y: float, speed: np.ndarray, lane: int
     heading = np.tile([1.0, 0.0], (n, 1))
     frames = np.arange(1, n + 1, dtype=np.int64)
     return VehicleTrack(
-        vehicle_id=vid, segment=0, frames=frames, time=frames * 0.1, front=front,
+        vehicle_id=vid, segment=0, frames=frames, time=frames * DT, front=front,
         rear=front - CAR_LENGTH * heading, heading=heading, speed=speed, logged_speed=speed,
         length=CAR_LENGTH, width=CAR_WIDTH, v_class=2, lane=np.full(n, lane, dtype=np.int64),
     )
@@ -74,14 +75,14 @@ def _track(vid: int, front_x: np.ndarray, y: float, speed: np.ndarray, lane: int
 
 def stress_log(cfg: StressConfig) -> LogIndex:
     """The synthetic log: leader braking on schedule, ego and follower cruising."""
-    n = int(round(cfg.duration / 0.1)) + CONTEXT + 5
-    t = np.arange(n) * 0.1
+    n = int(round(cfg.duration / DT)) + CONTEXT + 5
+    t = np.arange(n) * DT
     y = -(cfg.lane - 0.5) * LANE_WIDTH
     # Leader: constant speed, then constant deceleration down to final_speed.
     dv = np.clip((t - cfg.brake_at) * cfg.decel, 0.0, cfg.speed - cfg.final_speed)
     v_lead = cfg.speed - dv
     x_lead0 = cfg.start_x + cfg.gap_front + CAR_LENGTH
-    x_lead = x_lead0 + np.concatenate([[0.0], np.cumsum(v_lead[:-1] * 0.1)])
+    x_lead = x_lead0 + np.concatenate([[0.0], np.cumsum(v_lead[:-1] * DT)])
     v_const = np.full(n, cfg.speed)
     x_ego = cfg.start_x + t * cfg.speed
     x_follow = cfg.start_x - cfg.gap_back - CAR_LENGTH + t * cfg.speed
@@ -104,7 +105,7 @@ def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str
     key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor,
                      options=options, **world.identity(cfg.name))
     controller = build_controller(key, world, controller_options or {})
-    steps = int(round(cfg.duration / 0.1)) - CONTEXT
+    steps = int(round(cfg.duration / DT)) - CONTEXT
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
     assignment = {LEADER_ID: "replay", FOLLOWER_ID: cfg.follower}
     episode = Episode(world, key, controller, ep_cfg, assignment=assignment)

@@ -29,8 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-STEP_LENGTH = 0.1
-"""Simulation step [s] (NGSIM's 10 Hz)."""
+from ppuu.kinematics import DT
+from ppuu.observation import CENTRE, FRONT, REAR, shift
+
+STEP_LENGTH = DT
+"""Simulation step [s] (NGSIM's 10 Hz): the kinematic model's Δt, defined once in ppuu.kinematics."""
 
 
 class SumoError(RuntimeError):
@@ -70,12 +73,12 @@ class VehicleStates:
     @property
     def rear(self) -> np.ndarray:
         """(n, 2) rear-centre [m], the kinematic reference point."""
-        return self.front - self.length[:, None] * self.heading
+        return shift(self.front, self.heading, self.length, FRONT, REAR)
 
     @cached_property
     def centre(self) -> np.ndarray:
         """(n, 2) geometric centre [m]."""
-        return self.front - 0.5 * self.length[:, None] * self.heading
+        return shift(self.front, self.heading, self.length, FRONT, CENTRE)
 
     @staticmethod
     def empty() -> VehicleStates:

@@ -32,7 +32,7 @@ from typing import Protocol
 import numpy as np
 
 from ppuu.kinematics import ACTION_HIGH, ACTION_LOW
-from ppuu.observation import Observation
+from ppuu.observation import CENTRE, REAR, Observation, shift
 
 
 class Controller(Protocol):
@@ -129,7 +129,7 @@ def leaders(obs: Observation, cfg: IdmConfig) -> tuple[np.ndarray, np.ndarray]:
     """Bumper gap [m] (inf if none) and speed [m/s] of each agent's leader in its lane."""
     st = obs.state
     heading = st[:, 2:4]
-    centre = st[:, :2] + 0.5 * obs.length[:, None] * heading
+    centre = shift(st[:, :2], heading, obs.length, REAR, CENTRE)
     nb = obs.neighbours
     if nb.centre.shape[1] == 0:
         return np.full(len(st), np.inf), np.zeros(len(st))

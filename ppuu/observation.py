@@ -17,6 +17,18 @@ import numpy as np
 CONTEXT = 20
 """Context frames (2 s at 10 Hz)."""
 
+REAR, CENTRE, FRONT = 0.0, 0.5, 1.0
+"""Reference points of a vehicle as fractions of its length from the rear bumper: the kinematic state's
+rear centre, the geometric centre (rasters, boxes, neighbours) and the front bumper (NGSIM, SUMO)."""
+
+
+def shift(points, heading, length, from_ref: float, to_ref: float):
+    """The one conversion between reference points: points (..., 2) [m] at reference `from_ref` of
+    vehicles with unit headings (..., 2) and lengths (...) [m] -> the same vehicles' points at `to_ref`
+    (REAR, CENTRE or FRONT).  NumPy arrays or torch tensors."""
+    k = (to_ref - from_ref) * length
+    return points + (k[..., None] if hasattr(k, "shape") and k.shape else k) * heading
+
 
 @dataclass(frozen=True)
 class Neighbours:

@@ -47,6 +47,11 @@ def main(argv=None) -> int:
           f" | replay floor {f['ms_per_step']:.2f} ms ({f['mean_vehicles']:.0f} veh) | full replay step "
           f"{s['ms_per_step']:.2f} ms (x{res['ratio_cosim_replay_to_floor']:.2f}) | full SUMO step "
           f"{res['cosim_sumo']['ms_per_step']:.2f} ms")
+    a = res["cosim_agents"]
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in a["ms_parts"].items())
+    print(f"controlled agents: {a['mean_agents']:.0f} IDM-driven agents, each with its raster, one act: "
+          f"{a['steps_per_s']:.1f} steps/s ({a['ms_per_step']:.1f} ms, {a['ms_per_vehicle']:.3f} ms per "
+          f"vehicle; {parts} ms)")
     r = res["render"]
     print(f"render {r['rasters_per_s']:.0f} rasters/s (batch 150), {r['ms_single']:.3f} ms single (torch), "
           f"{r['ms_single_fast']:.3f} ms single (NumPy fast path, used by the co-simulation)")

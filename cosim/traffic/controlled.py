@@ -39,7 +39,7 @@ from cosim.sumo import SumoSession, VehicleStates, sumo_angle
 from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.log import LogIndex
 from ppuu import kinematics
-from ppuu.observation import CONTEXT
+from ppuu.observation import CONTEXT, FRONT, REAR, shift
 from ppuu.raster_spec import DEFAULT_SPEC
 
 
@@ -81,7 +81,7 @@ def states_of(ids: Sequence[str], state: np.ndarray, length: np.ndarray, width: 
     """`VehicleStates` (front-bumper reference, as SUMO reports) of kinematic states (n, 5)."""
     n = len(ids)
     heading = state[:, 2:4]
-    front = state[:, :2] + length[:, None] * heading
+    front = shift(state[:, :2], heading, length, REAR, FRONT)
     return VehicleStates(tuple(ids), front, heading, state[:, 4].copy(), np.zeros(n), length.copy(),
                          width.copy(), ("",) * n)
 
@@ -230,7 +230,7 @@ class AgentGroup:
         n = self.n
         if n == 0:
             return
-        front = self.state[:n, :2] + self.length[:n, None] * self.state[:n, 2:4]
+        front = shift(self.state[:n, :2], self.state[:n, 2:4], self.length[:n], REAR, FRONT)
         angle = sumo_angle(self.state[:n, 2:4])
         angles = [float(angle)] if np.ndim(angle) == 0 else angle.tolist()
         for sid, (x, y), a, v, log, length, width in zip(
@@ -295,7 +295,7 @@ class AgentGroup:
         n = self.n
         if n == 0:
             return []
-        front_x = self.state[:n, 0] + self.length[:n] * self.state[:n, 2]
+        front_x = shift(self.state[:n, :2], self.state[:n, 2:4], self.length[:n], REAR, FRONT)[:, 0]
         out = set(np.flatnonzero(front_x >= self.exit_x).tolist())
         if getattr(self.controller, "needs_log", False):
             out.update(r for r in range(self.k) if not np.isfinite(self.logs[r].action_at(frame)).all())

@@ -120,3 +120,16 @@ def test_mpc_warm_start_plans_follow_agent_ids():
     assert np.allclose(second[1], alone["a"][1], atol=1e-6)  # a's warm start followed it to row 1
     assert np.allclose(second[0], alone["b"][0], atol=1e-6)  # b is new: a cold start
     assert isinstance(c, DfmKmMpcController)
+
+
+def test_one_conversion_between_reference_points():
+    from ppuu.observation import CENTRE, FRONT, REAR, shift
+
+    rear = np.array([[1.0, 2.0], [0.0, 0.0]])
+    heading = np.array([[0.6, 0.8], [1.0, 0.0]])
+    length = np.array([5.0, 4.0])
+    front = shift(rear, heading, length, REAR, FRONT)
+    assert np.allclose(front, [[4.0, 6.0], [4.0, 0.0]])
+    assert np.allclose(shift(front, heading, length, FRONT, CENTRE), [[2.5, 4.0], [2.0, 0.0]])
+    assert np.allclose(shift(front, heading, length, FRONT, REAR), rear)
+    assert np.allclose(shift(rear[0], heading[0], 5.0, REAR, FRONT), front[0])  # one vehicle

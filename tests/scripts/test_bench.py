@@ -17,8 +17,12 @@ def test_bench_quick_writes_json(slot_dir, tmp_path):
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     res = json.loads(out.read_text())
-    for k in ("sumo_raw", "replay_floor", "cosim_replay", "cosim_sumo", "render", "dfm_km_mpc"):
+    for k in ("sumo_raw", "replay_floor", "cosim_replay", "cosim_sumo", "cosim_agents", "render",
+              "dfm_km_mpc"):
         assert k in res
+    agents = res["cosim_agents"]
+    assert agents["mean_agents"] > 20 and agents["vehicles"].startswith("idm=")  # many agents, one act
+    assert set(agents["ms_parts"]) >= {"render", "sumo", "place", "judge", "observe", "traffic_act"}
     assert res["replay_floor"]["mean_vehicles"] > 20
     assert res["ratio_cosim_replay_to_floor"] > 0  # a figure, not a timing assertion
     assert res["dfm_km_mpc"]["batch_1"]["optimise_ms"] > 0

@@ -46,7 +46,16 @@ from cosim.network import STUDY_AREA_X
 from cosim.results import code_version
 from ppuu import kinematics
 from ppuu.batch import Normaliser
-from ppuu.dataset import FORMAT, FORMAT_VERSION, SPLITS, SlotVehicles, ego_image, frame_costs, render_scenes
+from ppuu.dataset import (
+    FORMAT,
+    FORMAT_VERSION,
+    SPLITS,
+    SlotVehicles,
+    ego_image,
+    frame_costs,
+    open_dataset,
+    render_scenes,
+)
 from ppuu.raster_spec import DEFAULT_SPEC
 
 VALID_X = (STUDY_AREA_X[0] + DEFAULT_SPEC.length / 2, STUDY_AREA_X[1] - DEFAULT_SPEC.length / 2)
@@ -97,6 +106,7 @@ class _Episode:
     actions: np.ndarray  # (n, 2) float64, last row NaN
     length: float
     width: float
+    drift: np.ndarray  # (n,) float32 [m]
 
 
 def _sha256(path: Path) -> str:
@@ -146,6 +156,62 @@ def _turn_rates(heading: np.ndarray) -> np.ndarray:
     cross = u0[:, 0] * u1[:, 1] - u0[:, 1] * u1[:, 0]
     dot = (u0 * u1).sum(-1)
     return np.abs(np.tan(np.arctan2(cross, dot))) / kinematics.DT
+
+
+def state_drift(states: np.ndarray, rear: np.ndarray) -> np.ndarray:
+    """(n,) float32 distance [m] of the states' rear centres (n, 5) from the log's (n, 2).
+
+    `log_states` integrates positions through the bicycle model, which cannot move sideways: where the
+    log's car creeps sideways (a lane change at walking pace in a jam, when its front moves less than
+    5 cm per frame and its heading is held), the kinematic car does not follow, and over a long jam it
+    drifts by metres (up to 4.6 m in our 0515-0530 recording), into the neighbouring lane's cars."""
+    return np.hypot(states[:, 0] - rear[:, 0], states[:, 1] - rear[:, 1]).astype(np.float32)
+
+
+DRIFT_LEVELS = (0.25, 0.5, 1.0, 2.0)
+"""Drift thresholds [m] the manifest counts frames and episodes above."""
+
+
+def drift_summary(drift: np.ndarray, lens: np.ndarray) -> dict:
+    """Counts of frames and episodes (by their largest drift) above DRIFT_LEVELS."""
+    starts = np.r_[0, np.cumsum(lens)[:-1]]
+    ep_max = np.maximum.reduceat(drift, starts) if len(drift) else np.zeros(0)
+    return {"max_m": round(float(drift.max()), 3) if len(drift) else 0.0,
+            "frames_above": {f"{t:g}": int((drift > t).sum()) for t in DRIFT_LEVELS},
+            "episodes_above": {f"{t:g}": int((ep_max > t).sum()) for t in DRIFT_LEVELS}}
+
+
+def add_drift(root: str | Path) -> dict:
+    """Write drift.npy into a dataset built before the builder stored it, from the sources its manifest
+    names (their sha256 must match), and add it to the manifest.  -> the drift summary."""
+    from cosim.world import World
+
+    root = Path(root)
+    ds = open_dataset(root)
+    with tempfile.TemporaryDirectory() as tmp:
+        for src in ds.manifest["sources"]:
+            path = Path(src["path"])
+            if _sha256(path) != src["sha256"]:
+                raise InputError(f"{path}: sha256 differs from the dataset's manifest ({root})")
+            (Path(tmp) / f"trajectories-{src['slot']}.txt").symlink_to(path)
+        world = World(tmp)
+        drift = np.empty(ds.n_frames, dtype=np.float32)
+        for e in range(len(ds)):
+            s, vid, first, n, off = (int(v) for v in ds.episodes[e])
+            track = world.log(ds.slots[s]).track(vid)
+            lo = first - int(track.frames[0])
+            drift[off:off + n] = state_drift(np.asarray(ds.states[off:off + n]), track.rear[lo:lo + n])
+    np.save(root / "drift.npy", drift)
+    summary = drift_summary(drift, np.asarray(ds.episodes[:, 3]))
+    manifest = dict(ds.manifest)
+    manifest["drift"] = dict(summary, added_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                             added_by="cosim.dataset_build.add_drift", code_version=code_version())
+    manifest["files"]["drift.npy"] = {"shape": [len(drift)], "dtype": "float32",
+                                      "bytes": (root / "drift.npy").stat().st_size}
+    tmp_manifest = root / "manifest.json.tmp"
+    tmp_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp_manifest, root / "manifest.json")
+    return summary
 
 
 def longest_run(valid: np.ndarray) -> tuple[int, int]:
@@ -216,7 +282,7 @@ def slot_episodes(log, slot_index: int, min_frames: int, counts: dict,
         counts["clipped_a0"] += int(clipped[lo:hi - 1].sum())
         counts["clipped_a1"] += int((_turn_rates(track.heading[lo:hi]) > kinematics.TURN_BOUND).sum())
         episodes.append(_Episode(slot_index, int(vid), int(track.frames[lo]), st, actions,
-                                 float(track.length), float(track.width)))
+                                 float(track.length), float(track.width), state_drift(st, track.rear[lo:hi])))
     return episodes
 
 
@@ -322,6 +388,8 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
     np.save(tmp / "car_sizes.npy", sizes)
     np.save(tmp / "states.npy", states)
     np.save(tmp / "actions.npy", actions)
+    drift = np.concatenate([e.drift for e in episodes])
+    np.save(tmp / "drift.npy", drift)
     np.save(tmp / "ego.npy", np.stack([ego_image(e.length, e.width) for e in episodes]))
 
     split = split_codes(n_eps, config.split_seed, config.split_fractions)
@@ -404,6 +472,7 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
         "states": "cosim.ego.log_states(track.rear, track.heading); speed steps clipped to ACCEL_BOUND "
                   "with tracking, positions re-integrated",
         "action_bounds": {"a0": kinematics.ACCEL_BOUND, "a1": kinematics.TURN_BOUND},
+        "drift": drift_summary(drift, lens),
         "counts": {
             "episodes": n_eps,
             "frames": n_rows,

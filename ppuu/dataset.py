@@ -13,6 +13,8 @@ pickles, plus one JSON manifest):
     actions.npy          (N, 2) float64: action at frame t (maps state t onto t+1); NaN on an episode's
                          last frame (no next state)
     costs.npy            (N, 3) float32: PPUU proximity, lane, off-road cost of each frame
+    drift.npy            (N,) float32: distance [m] of the state's rear centre from the log's (the
+                         bicycle model cannot follow a sideways creep; `sample_index(max_drift=...)`)
     frames.npy           (N, 3, 117, 24) uint8: lanes, vehicles, off-road (absent for a boxes-only build)
     static_map.npy       (2, H, W) float32: the road's pre-filtered fine grid (ppuu.static_map.StaticMap)
     vehicles-<slot>-offsets.npy  (F + 1,) int64: rows of log frame first_frame + k are [o[k], o[k+1])
@@ -233,6 +235,8 @@ class EpisodeDataset:
         self._vehicles: dict[int, SlotVehicles] = {}
         self._lock = threading.Lock()
         self._frames_fd: int | None = None
+        self._drift: np.ndarray | None = None
+        self._pools: dict = {}
 
     def _load(self, name: str) -> np.ndarray:
         path = self.root / f"{name}.npy"
@@ -257,14 +261,56 @@ class EpisodeDataset:
             raise ValueError(f"unknown split {name!r}; available: {', '.join(SPLITS)}")
         return np.flatnonzero(np.asarray(self.split_codes) == SPLITS.index(name))
 
-    def eligible(self, split: str, n_cond: int, n_pred: int) -> np.ndarray:
-        """Episodes of a split long enough for a sample of n_cond + n_pred frames."""
+    def eligible(self, split: str, n_cond: int, n_pred: int, max_drift: float | None = None) -> np.ndarray:
+        """Episodes of a split long enough for a sample of n_cond + n_pred frames (with `max_drift`: that
+        have at least one window of that many frames whose drift stays within max_drift)."""
+        if max_drift is not None:
+            return self._drift_pool(split, n_cond + n_pred, max_drift)[0]
         idx = self.split(split)
         return idx[np.asarray(self.episodes[idx, 3]) >= n_cond + n_pred]
 
-    def skipped(self, split: str, n_cond: int, n_pred: int) -> int:
-        """Episodes of a split too short for a sample of n_cond + n_pred frames (the loader skips them)."""
-        return len(self.split(split)) - len(self.eligible(split, n_cond, n_pred))
+    def skipped(self, split: str, n_cond: int, n_pred: int, max_drift: float | None = None) -> int:
+        """Episodes of a split the loader skips: too short for n_cond + n_pred frames (or without a window
+        within `max_drift`)."""
+        return len(self.split(split)) - len(self.eligible(split, n_cond, n_pred, max_drift))
+
+    @property
+    def drift(self) -> np.ndarray:
+        """(N,) float32 distance [m] of each stored state's rear centre from the log's (drift.npy)."""
+        with self._lock:
+            if self._drift is None:
+                if not (self.root / "drift.npy").is_file():
+                    raise FileNotFoundError(f"{self.root / 'drift.npy'}: missing (built before the builder "
+                                            "stored it: run cosim.dataset_build.add_drift on the dataset)")
+                self._drift = self._load("drift")
+            return self._drift
+
+    def _drift_pool(self, split: str, frames: int, max_drift: float):
+        """(episodes (k,), counts (k,), first (k,), starts (S,)): the split's episodes with windows of
+        `frames` frames whose drift is <= max_drift everywhere; episode i's allowed starts are
+        starts[first[i] : first[i] + counts[i]] (offsets within the episode, ascending)."""
+        key = (split, frames, float(max_drift))
+        with self._lock:
+            cached = self._pools.get(key)
+        if cached is not None:
+            return cached
+        idx = self.split(split)
+        table = np.asarray(self.episodes[idx])
+        idx, table = idx[table[:, 3] >= frames], table[table[:, 3] >= frames]
+        bad = np.r_[0, np.cumsum(np.asarray(self.drift) > max_drift)]
+        room = table[:, 3] - frames + 1
+        ep_of = np.repeat(np.arange(len(idx)), room)
+        start_in_ep = np.arange(len(ep_of)) - np.repeat(np.r_[0, np.cumsum(room)[:-1]], room)
+        rows = table[ep_of, 4] + start_in_ep
+        ok = bad[rows + frames] == bad[rows]
+        counts_all = np.bincount(ep_of[ok], minlength=len(idx))
+        keep = counts_all > 0
+        counts = counts_all[keep]
+        pool = (idx[keep], counts, np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64),
+                start_in_ep[ok].astype(np.int64))
+        with self._lock:
+            self._pools[key] = pool
+        return pool
 
     def episode(self, e: int) -> dict:
         """One episode's identity: slot, vehicle id, first log frame, frames, row offset, size."""
@@ -298,31 +344,45 @@ class EpisodeDataset:
     # -- sampling ---------------------------------------------------------------------------------
 
     def sample_index(self, split: str, batch_size: int, generator: torch.Generator, n_cond: int = 20,
-                     n_pred: int = 20) -> SampleIndex:
-        """B uniformly random (episode, start) pairs of a split, drawn from `generator`."""
+                     n_pred: int = 20, max_drift: float | None = None) -> SampleIndex:
+        """B uniformly random (episode, start) pairs of a split, drawn from `generator`.
+
+        max_drift [m]: only windows whose states all lie within this distance of the log's positions
+        (drift.npy; see `cosim.dataset_build.state_drift`): a uniform episode among those that have
+        such a window, then a uniform start among its allowed ones.  None: every window (PPUU)."""
         if n_cond < 1 or n_pred < 1 or batch_size < 1:
             raise ValueError(f"n_cond, n_pred and batch_size must be >= 1, got {n_cond}, {n_pred}, "
                              f"{batch_size}")
-        pool = self.eligible(split, n_cond, n_pred)
+        frames = n_cond + n_pred
+        if max_drift is None:
+            pool = self.eligible(split, n_cond, n_pred)
+        else:
+            pool, counts, first, allowed = self._drift_pool(split, frames, max_drift)
         if len(pool) == 0:
-            raise ValueError(f"split {split!r} has no episode of at least {n_cond + n_pred} frames")
+            within = "" if max_drift is None else f" within a drift of {max_drift} m"
+            raise ValueError(f"split {split!r} has no episode of at least {frames} frames{within}")
         pick = torch.randint(0, len(pool), (batch_size,), generator=generator).numpy()
         episodes = pool[pick]
-        room = np.asarray(self.episodes[episodes, 3]) - (n_cond + n_pred) + 1
         u = torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
-        starts = np.minimum((u * room).astype(np.int64), room - 1)
+        if max_drift is None:
+            room = np.asarray(self.episodes[episodes, 3]) - frames + 1
+            starts = np.minimum((u * room).astype(np.int64), room - 1)
+        else:
+            j = np.minimum((u * counts[pick]).astype(np.int64), counts[pick] - 1)
+            starts = allowed[first[pick] + j]
         return SampleIndex(episodes.astype(np.int64), starts, n_cond, n_pred)
 
     def fixed_index(self, split: str, n: int, seed: int = 0, n_cond: int = 20,
-                    n_pred: int = 20) -> SampleIndex:
-        """The same n samples for the same (split, n, seed, n_cond, n_pred): validation batches."""
+                    n_pred: int = 20, max_drift: float | None = None) -> SampleIndex:
+        """The same n samples for the same (split, n, seed, n_cond, n_pred, max_drift): validation."""
         g = torch.Generator().manual_seed(seed)
-        return self.sample_index(split, n, g, n_cond, n_pred)
+        return self.sample_index(split, n, g, n_cond, n_pred, max_drift)
 
     def fixed_batch(self, split: str, n: int, seed: int = 0, n_cond: int = 20, n_pred: int = 20,
-                    target_frames: str = "actual", images: str = "stored") -> Batch:
+                    target_frames: str = "actual", images: str = "stored",
+                    max_drift: float | None = None) -> Batch:
         """A deterministic batch of n samples (see `fixed_index`)."""
-        return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred), target_frames, images)
+        return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred, max_drift), target_frames, images)
 
     # -- batch assembly -----------------------------------------------------------------------------
 
@@ -473,9 +533,10 @@ class EpisodeDataset:
             out[sel] = img.view(len(sel), npred, *img.shape[1:])
         return out.to(torch.float32).div_(255.0)
 
-    def context_examples(self, split: str, n: int, seed: int = 0, n_cond: int = 20) -> ContextExamples:
+    def context_examples(self, split: str, n: int, seed: int = 0, n_cond: int = 20,
+                         max_drift: float | None = None) -> ContextExamples:
         """n deterministic examples (context frames, states, ego image, size, the logged next action)."""
-        index = self.fixed_index(split, n, seed, n_cond, 1)
+        index = self.fixed_index(split, n, seed, n_cond, 1, max_drift)
         rows = self._rows(index)[:, :n_cond]
         img = self._stored_images(rows) if self.frames is not None else self.render_frames(
             index, torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(n, n_cond, 5)),
@@ -494,16 +555,17 @@ class EpisodeDataset:
     def loader(self, split: str, batch_size: int, n_cond: int = 20, n_pred: int = 20, seed: int = 0,
                target_frames: str = "actual", images: str = "stored", prefetch: int = 3,
                batches: int | None = None, seed_of_step: Callable[[int], int] | None = None,
-               start_step: int = 0) -> BatchLoader:
+               start_step: int = 0, max_drift: float | None = None) -> BatchLoader:
         """An iterator of Batches (`batches` of them, or endless) assembled by a background thread.
 
         Without `seed_of_step` the batches come from one torch.Generator seeded with `seed`, in order.
         With it, batch k (k = start_step, start_step + 1, ...) is drawn from a fresh generator seeded
         with seed_of_step(k), i.e. it is `batch(sample_index(split, B, Generator().manual_seed(
-        seed_of_step(k)), n_cond, n_pred), target_frames, images)`: a function of k alone, so a
-        training run resumed at step k gets the batches the uninterrupted run would have."""
+        seed_of_step(k)), n_cond, n_pred, max_drift), target_frames, images)`: a function of k alone,
+        so a training run resumed at step k gets the batches the uninterrupted run would have.
+        max_drift: see `sample_index`."""
         return BatchLoader(self, split, batch_size, n_cond, n_pred, seed, target_frames, images, prefetch,
-                           batches, seed_of_step, start_step)
+                           batches, seed_of_step, start_step, max_drift)
 
 
 class BatchLoader:
@@ -515,15 +577,17 @@ class BatchLoader:
 
     def __init__(self, dataset: EpisodeDataset, split: str, batch_size: int, n_cond: int, n_pred: int,
                  seed: int, target_frames: str, images: str, prefetch: int, batches: int | None,
-                 seed_of_step: Callable[[int], int] | None = None, start_step: int = 0) -> None:
+                 seed_of_step: Callable[[int], int] | None = None, start_step: int = 0,
+                 max_drift: float | None = None) -> None:
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if target_frames not in TARGET_MODES:
             raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
-        dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred)  # fail early
-        self.episodes = len(dataset.eligible(split, n_cond, n_pred))
+        dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred, max_drift)  # early
+        self.max_drift = max_drift
+        self.episodes = len(dataset.eligible(split, n_cond, n_pred, max_drift))
         """Episodes of the split the loader samples from (long enough for n_cond + n_pred frames)."""
-        self.skipped = dataset.skipped(split, n_cond, n_pred)
+        self.skipped = dataset.skipped(split, n_cond, n_pred, max_drift)
         """Episodes of the split it skips as too short."""
         self.dataset = dataset
         self.args = (split, batch_size, n_cond, n_pred)
@@ -545,7 +609,7 @@ class BatchLoader:
             while not self._stop.is_set() and (self.remaining is None or done < self.remaining):
                 g = self.generator if self.seed_of_step is None else \
                     torch.Generator().manual_seed(int(self.seed_of_step(self.step)))
-                index = self.dataset.sample_index(split, bsz, g, nc, npred)
+                index = self.dataset.sample_index(split, bsz, g, nc, npred, self.max_drift)
                 self.step += 1
                 item = self.dataset.batch(index, self.target_frames, self.images)
                 done += 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import torch
 from cosim.dataset_build import (
     VALID_X,
     BuildConfig,
+    add_drift,
     build,
     clip_states,
     longest_run,
@@ -71,6 +73,28 @@ def test_states_are_the_cosimulations_logged_ego_states_inside_the_study_area(bu
         assert info["frames"] >= built[1]["counts"]["min_frames"]
         assert info["length"] == pytest.approx(track.length, abs=1e-5)
     assert unclipped > 0
+
+
+def test_drift_is_the_distance_from_the_logged_positions_and_add_drift_recomputes_it(built, world, tmp_path):
+    out, manifest = built
+    ds = open_dataset(out)
+    log = world.log(SLOT)
+    for e in range(len(ds)):
+        info = ds.episode(e)
+        track = log.track(info["vehicle_id"])
+        lo = int(info["first_frame"] - track.frames[0])
+        rows = slice(info["offset"], info["offset"] + info["frames"])
+        expect = np.hypot(*(np.asarray(ds.states[rows])[:, :2] - track.rear[lo:lo + info["frames"]]).T)
+        np.testing.assert_allclose(np.asarray(ds.drift[rows]), expect, rtol=1e-6, atol=1e-6)
+    assert manifest["drift"]["max_m"] == pytest.approx(float(np.asarray(ds.drift).max()), abs=1e-3)
+    # A dataset built without drift.npy gets the same array from add_drift.
+    copy = tmp_path / "old"
+    shutil.copytree(out, copy)
+    (copy / "drift.npy").unlink()
+    summary = add_drift(copy)
+    np.testing.assert_array_equal(np.load(copy / "drift.npy"), np.asarray(ds.drift))
+    assert summary["frames_above"] == manifest["drift"]["frames_above"]
+    assert json.loads((copy / "manifest.json").read_text())["files"]["drift.npy"]["shape"] == [ds.n_frames]
 
 
 def test_frames_and_costs_match_the_cosimulation_renderer(built, world):

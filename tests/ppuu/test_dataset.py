@@ -100,6 +100,36 @@ def test_loader_is_deterministic_and_stops(ds):
     assert torch.equal(f1.target_images, f2.target_images) and torch.equal(f1.actions, f2.actions)
 
 
+def test_max_drift_keeps_only_windows_close_to_the_log(ds):
+    assert ds.drift.shape == (ds.n_frames,)
+    # The short test slot hardly drifts (no long jam): give a fresh view of it spikes of drift instead.
+    ds = EpisodeDataset(ds.root)
+    rng = np.random.default_rng(0)
+    drift = np.zeros(ds.n_frames, dtype=np.float32)
+    drift[rng.integers(0, ds.n_frames, ds.n_frames // 150)] = 3.0
+    ds._drift = drift
+    limit = 0.5
+    g = torch.Generator().manual_seed(0)
+    idx = ds.sample_index("train", 256, g, 20, 20, max_drift=limit)
+    rows = np.asarray(ds.episodes[idx.episodes, 4])[:, None] + idx.starts[:, None] + np.arange(40)
+    assert drift[rows].max() <= limit
+    assert (idx.starts + 40 <= np.asarray(ds.episodes[idx.episodes, 3])).all()
+    # Every allowed window is reachable: the pool lists exactly the windows within the limit.
+    pool, counts, first, allowed = ds._drift_pool("train", 40, limit)
+    n_ok = 0
+    for e in ds.eligible("train", 20, 20):
+        _, _, _, n, off = np.asarray(ds.episodes[e])
+        n_ok += sum(drift[off + t:off + t + 40].max() <= limit for t in range(n - 39))
+    assert int(counts.sum()) == n_ok and len(allowed) == n_ok
+    assert 0 < n_ok < sum(int(ds.episodes[e, 3]) - 39 for e in ds.eligible("train", 20, 20))
+    # No limit: the plain sampler, unchanged by the option.
+    a = ds.sample_index("train", 8, torch.Generator().manual_seed(3), 20, 20)
+    b = ds.sample_index("train", 8, torch.Generator().manual_seed(3), 20, 20, max_drift=None)
+    assert np.array_equal(a.episodes, b.episodes) and np.array_equal(a.starts, b.starts)
+    with ds.loader("train", 4, max_drift=limit, batches=1) as it:
+        assert len(list(it)) == 1 and it.episodes == len(pool)
+
+
 def test_normaliser_is_the_train_split_statistics(ds):
     table = np.asarray(ds.episodes[ds.split("train")])
     rows = np.concatenate([np.arange(o, o + n) for o, n in table[:, [4, 3]]])

@@ -213,6 +213,9 @@ class Episode:
         self._collision = ("", "")
         self._traffic_collisions = 0
         self._traffic_off_road = 0
+        self.traffic_events: list[tuple] = []
+        """(frame, 'collision' | 'off_road', vehicle id(s), front x [m], front y [m]) of every controlled
+        traffic vehicle removed by the judge, for inspection (the record keeps the counts)."""
         self._vehicles: dict[str, int] = {}
         self._groups: list[AgentGroup] = []
         self._providers: list = []
@@ -526,6 +529,8 @@ class Episode:
                 pairs = {(min(x, y), max(x, y)) for x, y in hits}
                 for x, y in sorted(pairs):
                     self._traffic_collisions += 1
+                    self.traffic_events.append((frame, "collision", (others.ids[x], others.ids[y]),
+                                                *others.front[x].tolist()))
                     # Every agent involved leaves (acting or still following its log); a replayed or
                     # SUMO-driven vehicle stays with its provider.
                     remove.update(i for i in (x, y) if i >= n_prov)
@@ -537,6 +542,7 @@ class Episode:
                 inside = self.world.roadmap.contains(corners.reshape(-1, 2)).reshape(-1, 4).all(1)
                 for i in alive[~inside].tolist():
                     self._traffic_off_road += 1
+                    self.traffic_events.append((frame, "off_road", others.ids[i], *others.front[i].tolist()))
                     remove.add(i)
         by_group: dict[int, list[int]] = {}
         for i in remove:

@@ -86,6 +86,8 @@ def test_traffic_crashes_are_counted_and_do_not_end_the_episode(world):
     r = ep.run()
     assert r.traffic_collisions > 0, asdict(r)
     assert r.outcome != "error", r.error
+    kinds = [e[1] for e in ep.traffic_events]
+    assert kinds.count("collision") == r.traffic_collisions and kinds.count("off_road") == r.traffic_off_road
     # An episode that ended on time was not ended by the traffic crashes.
     assert r.steps == 150 or r.outcome in ("collision", "off_road", "success")
 

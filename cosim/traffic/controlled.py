@@ -106,7 +106,8 @@ class AgentGroup:
         """Of which acting (rows [0, k))."""
         self.ids: list[str] = []
         self.logs: list[AgentLog] = []
-        self._alloc(capacity, spec)
+        self._spec = spec
+        self._alloc(capacity)
         self.actions = np.zeros((0, 2))
         """(k, 2) the actions of rows [0, k) for the next step."""
         self.entered = 0
@@ -115,7 +116,8 @@ class AgentGroup:
         """Agents that reached the controller."""
         self._added_sumo: set[str] = set()
 
-    def _alloc(self, cap: int, spec=DEFAULT_SPEC) -> None:
+    def _alloc(self, cap: int) -> None:
+        spec = self._spec
         self.cap = cap
         self.state = np.zeros((cap, 5))
         """(cap, 5) float64 kinematic states (rear centre x, y [m], unit heading, speed [m/s])."""
@@ -129,7 +131,7 @@ class AgentGroup:
     def _grow(self) -> None:
         old = (self.state, self.length, self.width, self.age, self.rasters, self.history)
         n = self.n
-        self._alloc(max(4, 2 * self.cap), DEFAULT_SPEC)
+        self._alloc(max(4, 2 * self.cap))
         for new, o in zip((self.state, self.length, self.width, self.age, self.rasters, self.history), old,
                           strict=True):
             new[:n] = o[:n]
@@ -196,12 +198,6 @@ class AgentGroup:
         return gone
 
     # -- the step ---------------------------------------------------------------------------------
-
-    @property
-    def controlled(self) -> np.ndarray:
-        """(n,) bool: rows the kinematic model drove in this step (they acted in the last): the acting
-        block, between `advance` and `append`."""
-        return np.arange(self.n) < self.k
 
     def advance(self, frame: int) -> list[int]:
         """States for `frame`: acting rows take one kinematic step with their actions, the others their
@@ -301,8 +297,6 @@ class AgentGroup:
             out.update(r for r in range(self.k) if not np.isfinite(self.logs[r].action_at(frame)).all())
         return sorted(out)
 
-    def close(self) -> None:
-        self._added_sumo = set()
 
 
 class ControlledTraffic(AgentGroup):

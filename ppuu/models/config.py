@@ -18,6 +18,9 @@ Presets (`PRESETS`):
   adds the decoder output to the *logit* of the last frame, so the untrained model starts at
   copy-last-frame (with the reference's sigmoid(dec + img), 150 steps on synthetic scenes still predict
   no vehicles at all: vehicle-channel MSE 0.034 against 0.020 with the logit form, copy-last 0.035);
+  and ``zero_init_inputs``: the state and conditioning MLPs' last layers start at zero (docs/world-models.md:
+  with the reference's initialisation, 30 minutes of CFM-KM beat copy-last-frame by 3 %, DFM-KM, which has
+  no ego input, by 22 %);
 * ``paper`` : the reference sizes (nfeature 256, 20 + 20 frames, batch 64, stacked 60-channel encoder).
 """
 
@@ -57,6 +60,10 @@ class ForwardModelConfig:
     image_residual: str = "sigmoid"
     """'sigmoid': img' = sigmoid(dec(h) + img_last), the reference's; 'logit': img' = sigmoid(dec(h) +
     logit(img_last)), so a zero decoder output copies the last frame (a deviation, see the presets)."""
+    zero_init_inputs: bool = False
+    """Start the last layers of the state and conditioning MLPs at zero, so the untrained model ignores
+    the ego input and learns to use it (a deviation, see the presets); the reference initialises them
+    like every other layer."""
     channels: int = 3
     """Image channels the model predicts: lanes, vehicles, off-road."""
     rows: int = 117
@@ -195,7 +202,7 @@ PRESETS: dict[str, Preset] = {
     # 1e-4 (tuned for 400k steps) because the budget is ~100x shorter.
     "cpu": Preset(
         ForwardModelConfig(nfeature=64, nz=32, frame_encoding="per-frame", frame_features=16,
-                           image_residual="logit"),
+                           image_residual="logit", zero_init_inputs=True),
         TrainConfig(batch_size=16, n_pred=10, lr=1e-3, grad_clip=5.0, deterministic_steps=2400,
                     latent_steps=1600, val_every=200, val_samples=64, val_pred=30,
                     minutes_latent_fraction=0.4),

@@ -130,6 +130,14 @@ class ForwardModel(nn.Module):
             self.state_encoder = MLP(c.n_cond * c.state_dim, nf, self.hidden, layers=3, dropout=c.dropout)
         if c.condition_dim:
             self.cond_encoder = MLP(c.condition_dim, nf, self.hidden, layers=3, dropout=c.dropout)
+        if c.zero_init_inputs:
+            # The z-scored ego states (heading components have std ~0.002-0.02, so a lane change is tens
+            # of sigmas) add large random offsets to h through a fresh MLP; from zero, the model starts as
+            # the images-only one and learns what the ego input adds.
+            for mlp in (getattr(self, "state_encoder", None), getattr(self, "cond_encoder", None)):
+                if mlp is not None:
+                    nn.init.zeros_(mlp.net[-1].weight)
+                    nn.init.zeros_(mlp.net[-1].bias)
         self.z_expander = nn.Linear(c.nz, self.hidden)
         self.unet = UNet(nf, c.dropout)
         self.decoder = ImageDecoder(nf, c.channels, c.dropout, c.rows)

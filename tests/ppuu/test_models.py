@@ -181,3 +181,19 @@ def test_logit_residual_starts_at_copy_last_frame(batch):
     torch.testing.assert_close(r.images[:, 0], batch.context_images[:, -1].clamp(1e-3, 1 - 1e-3),
                                atol=1e-5, rtol=0)
     torch.testing.assert_close(r.images[:, 1], r.images[:, 0], atol=1e-5, rtol=0)
+
+
+def test_zero_init_inputs_start_without_the_ego_input(batch):
+    m = _model("cfm-km", zero_init_inputs=True)
+    other = batch.context_states.clone()
+    other[..., 4] += 5.0
+    with torch.no_grad():
+        a = m.unroll(batch.context_images, batch.context_states, km_states=batch.target_states).images
+        b = m.unroll(batch.context_images, other, km_states=batch.target_states + 1.0).images
+    assert torch.equal(a, b)
+    # ... and the ego input still gets a gradient (it is learnt, not cut off).
+    m.train()
+    r = m.unroll(batch.context_images, batch.context_states, km_states=batch.target_states)
+    r.images.mean().backward()
+    assert float(m.cond_encoder.net[-1].weight.grad.abs().sum()) > 0
+    assert float(m.state_encoder.net[-1].weight.grad.abs().sum()) > 0

@@ -103,6 +103,11 @@ class PolicyTrainConfig:
     """MC-dropout samples of the regulariser (PPUU: 10)."""
     u_stats_batches: int = 50
     """Batches of expert actions the variance statistics are estimated on (PPUU: 50)."""
+    clip_weight: float = 1.0
+    """Weight of the clip penalty mean(relu(|a_n| - 3)^2).  The unroll executes the clamped action (what
+    the controller executes); the clamp has no gradient outside +-3, the penalty brings the raw output
+    back inside, where it has.  Without it the KM methods' raw outputs ran away (to ~300 std within 300
+    steps: an ego accelerated out of the raster has no mask over any obstacle)."""
     km_cost: KmCostConfig = field(default_factory=KmCostConfig)
     """C^km of dfm-km-pl (the DFM-KM MPC's weights 91.2 / 2.88 / 3.06 / 0.1 / 0.001)."""
 
@@ -188,9 +193,12 @@ class Unroll:
     """A policy unroll of T steps through the models."""
 
     actions_n: torch.Tensor
-    """(B, T, 2) the policy's normalised actions (unclamped)."""
+    """(B, T, 2) the policy's normalised outputs (unclamped)."""
+    executed_n: torch.Tensor
+    """(B, T, 2) the executed normalised actions: actions_n clamped to +-action_clip."""
     actions: torch.Tensor
-    """(B, T, 2) the same, raw (a0 [m/s^2], a1 [rad/s])."""
+    """(B, T, 2) the executed actions, raw (a0 [m/s^2], a1 [rad/s]): the outputs clamped to +-action_clip
+    std and un-normalised, as the controller executes them."""
     images: torch.Tensor
     """(B, T, 3, 117, 24) the predicted frames the costs are read from."""
     states: torch.Tensor
@@ -206,6 +214,7 @@ def policy_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch
     ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
     b = ctx_i.shape[0]
     nc = policy.config.n_cond
+    clip = policy.config.action_clip
     acts_n, acts, images, states = [], [], [], []
     if method == "dfm-km-pl":
         with torch.no_grad():
@@ -217,18 +226,19 @@ def policy_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch
         win_s, s = ctx_s[:, -nc:], last
         for t in range(T):
             a_n = policy.from_inputs(all_inputs[:, t:t + nc], win_s)
-            a = policy.denormalise_actions(a_n)
+            a = policy.clamp_and_denormalise(a_n)
             s = kinematics.step(s, a)
             win_s = torch.cat([win_s[:, 1:], s[:, None]], dim=1)
             acts_n.append(a_n)
             acts.append(a)
             states.append(s)
-        return Unroll(torch.stack(acts_n, 1), torch.stack(acts, 1), frames, torch.stack(states, 1), ref)
+        a_n = torch.stack(acts_n, 1)
+        return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), frames, torch.stack(states, 1), ref)
     pwin = PolicyWindow(policy, with_ego(ctx_i, ego))
     window = fm.window(ctx_i, ctx_s)
     for t in range(T):
         a_n = policy.from_inputs(pwin.inputs, window.states)
-        a = policy.denormalise_actions(a_n)
+        a = policy.clamp_and_denormalise(a_n)
         cond = a if method == "cfm-pl" else kinematics.step(window.last_state, a)
         out = fm.step(window, cond, None if z is None else z[:, t])
         window = out.window
@@ -238,7 +248,8 @@ def policy_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch
         states.append(out.state)
         if t + 1 < T:
             pwin.push(torch.cat([out.image, ego], dim=1))
-    return Unroll(torch.stack(acts_n, 1), torch.stack(acts, 1), torch.stack(images, 1),
+    a_n = torch.stack(acts_n, 1)
+    return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), torch.stack(images, 1),
                   torch.stack(states, 1), None)
 
 
@@ -249,11 +260,17 @@ def ppuu_step_costs(images: torch.Tensor, states: torch.Tensor, car_sizes: torch
     return c
 
 
+def clip_penalty(u: Unroll) -> torch.Tensor:
+    """mean(relu(|a_n| - clip)^2): how far the raw outputs leave the clamp (scalar)."""
+    return ((u.actions_n - u.executed_n) ** 2).mean()
+
+
 def method_cost(method: str, u: Unroll, batch: Batch, cfg: PolicyTrainConfig) -> dict[str, torch.Tensor]:
-    """The task cost of an unroll (no regulariser): 'cost' (scalar, batch mean) and its terms (scalars)."""
+    """The task cost of an unroll (no regulariser, no clip penalty): 'cost' (scalar, batch mean) and its
+    terms (scalars)."""
     if method == "dfm-km-pl":
         sizes = batch.car_sizes
-        terms = km_cost(u.states, u.ref_states, u.images, sizes[:, 0], sizes[:, 1], u.actions_n, cfg.km_cost)
+        terms = km_cost(u.states, u.ref_states, u.images, sizes[:, 0], sizes[:, 1], u.executed_n, cfg.km_cost)
         out = {k: v.mean() for k, v in terms.items()}
         out["cost"] = out.pop("total")
         return out
@@ -343,6 +360,7 @@ def evaluate_policy(method: str, policy: PolicyNet, fm: ForwardModel, batch: Bat
         u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None)
         terms = method_cost(method, u, sub, cfg)
         terms["first_action_abs"] = u.actions_n[:, 0].abs().mean()
+        terms["clip_penalty"] = clip_penalty(u)
         terms["speed_change"] = (u.states[:, -1, 4] - sub.context_states[:, -1, 4]).mean()
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(sub)
@@ -371,8 +389,8 @@ class PolicyTrainResult:
     """The final checkpoint (model.safetensors), or last.safetensors when stopped early by stop_after."""
 
 
-LOG_HEADER = ["step", "lr", "loss", "cost", "proximity", "lane", "offroad", "uncertainty", "grad_norm",
-              "seconds"]
+LOG_HEADER = ["step", "lr", "loss", "cost", "proximity", "lane", "offroad", "uncertainty", "clip",
+              "grad_norm", "seconds"]
 
 
 def _check_fm(method: str, fm: ForwardModel) -> None:
@@ -492,7 +510,8 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         z = torch.randn(len(batch), T, fm.config.nz, generator=gen, device=device)
         u = policy_unroll(method, policy, fm, batch, T, z)
         terms = method_cost(method, u, batch, train_cfg)
-        loss = terms["cost"]
+        clip = clip_penalty(u)
+        loss = terms["cost"] + train_cfg.clip_weight * clip
         unc = torch.zeros(())
         if use_u:
             var = dropout_variances(method, fm, batch, u.actions, z, train_cfg.n_models, train_cfg)
@@ -507,7 +526,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
             grad_norm = float("nan")
         elapsed += time.perf_counter() - t0
         vals = [float(v.detach()) for v in (loss, terms["cost"], terms["proximity"], terms["lane"],
-                                            terms["offroad"], unc)]
+                                            terms["offroad"], unc, clip)]
         _csv_append(out / "log.csv", LOG_HEADER, [step, f"{opt.param_groups[0]['lr']:.3g}"] +
                     [f"{v:.6g}" for v in vals] + [f"{grad_norm:.4g}", f"{elapsed:.2f}"])
         step += 1

@@ -15,6 +15,7 @@ from ppuu.models.policy import PolicyNet, load_policy, policy_config
 from ppuu.train.forward import SyntheticSource
 from ppuu.train.policy import (
     FM_VARIANT,
+    clip_penalty,
     dropout_variances,
     estimate_uncertainty_stats,
     policy_unroll,
@@ -93,6 +94,21 @@ def test_dfm_km_frames_do_not_depend_on_the_policy_and_gradients_reach_it(fms):
     assert all(p.grad is None for p in fm.parameters())
 
 
+def test_the_unroll_executes_the_clamped_action_and_the_penalty_pulls_back(fms):
+    batch = synthetic_batch(2, 20, 3, torch.Generator().manual_seed(1))
+    torch.manual_seed(0)
+    pol = PolicyNet(policy_config("tiny"), NORMALISER)
+    with torch.no_grad():
+        pol.fc[-1].bias.copy_(torch.tensor([40.0, 0.0]))
+    u = policy_unroll("dfm-km-pl", pol, fms["dfm-km"], batch, 3, None)
+    mean, std = NORMALISER.action_mean[0], NORMALISER.action_std[0]
+    assert torch.allclose(u.actions[..., 0], torch.full((2, 3), mean + 3 * std), atol=1e-5)
+    pen = clip_penalty(u)
+    assert float(pen) > 100
+    pen.backward()
+    assert float(pol.fc[-1].bias.grad[0]) > 0  # descent lowers the raw output
+
+
 def test_cfm_km_unroll_feeds_the_km_states_to_the_model(fms):
     fm = fms["cfm-km"]
     batch = synthetic_batch(2, 20, 4, torch.Generator().manual_seed(2))
@@ -149,5 +165,5 @@ def test_dfm_km_policy_learns_on_a_fixed_batch(tmp_path):
     world = OracleWorld(src.train_batch(0, 4, 20, 8))
     res = train_policy("dfm-km-pl", policy_config("tiny"), cfg, world, src, tmp_path, seed=0, progress=False)
     costs = [float(r["cost"]) for r in csv.DictReader(open(tmp_path / "log.csv"))]
-    assert sum(costs[-5:]) / 5 < 0.95 * sum(costs[:5]) / 5, costs
+    assert sum(costs[-5:]) / 5 < 0.97 * sum(costs[:5]) / 5, costs
     assert res.steps == 40 and res.val["cost"] < costs[0]

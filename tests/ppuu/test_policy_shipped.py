@@ -1,0 +1,55 @@
+"""The shipped policy checkpoints (ppuu/assets/policy): each loads and reproduces the metric recorded at
+training time on the shipped check batch, through the shipped forward model it was trained with - so a
+shipped file can never silently be a random initialisation or be paired with another forward model."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ppuu import checkpoints
+from ppuu.models import load_forward_model, shipped_checkpoint
+from ppuu.models.policy import METHODS, load_policy, shipped_policy
+from ppuu.policies import CHECK_BATCH, check_metrics, load_check_batch
+from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig
+
+SEEDS = (1, 2, 3)
+
+
+@pytest.fixture(scope="module")
+def check_batch():
+    return load_check_batch(CHECK_BATCH)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("seed", SEEDS)
+def test_shipped_policy_reproduces_its_recorded_metric(method, seed, check_batch):
+    path = shipped_policy(method, seed)
+    meta = checkpoints.read_meta(path, kind="policy")
+    prov = meta["provenance"]
+    assert prov["method"] == method and prov["seed"] == seed and prov["preset"] == "cpu"
+    assert prov["steps"] > 0 and prov["training_seconds"] > 0 and "command" in prov
+    fm_path = shipped_checkpoint(prov["fm"]["name"])
+    assert checkpoints.read_meta(fm_path)["weights_sha256"] == prov["fm"]["weights_sha256"], \
+        "the shipped forward model is not the one this policy was trained through"
+    fm = load_forward_model(fm_path)
+    assert fm.config.variant == FM_VARIANT[method]
+    cfg = PolicyTrainConfig.from_dict(prov["run"]["train"])
+    old = torch.get_num_threads()
+    torch.set_num_threads(prov["check"]["threads"])  # the recorded metric's thread count
+    try:
+        got = check_metrics(method, load_policy(path), fm, check_batch, cfg)
+    finally:
+        torch.set_num_threads(old)
+    rec = prov["check"]
+    assert got["cost"] == pytest.approx(rec["cost"], rel=1e-4, abs=1e-6)
+    for k in ("proximity", "lane", "offroad"):
+        assert got[k] == pytest.approx(rec[k], rel=1e-3, abs=1e-6)
+    assert torch.allclose(torch.tensor(got["first_actions"]), torch.tensor(rec["first_actions"]), atol=1e-5)
+
+
+def test_the_seeds_differ():
+    # Three seeds of one method are three trainings, not one file thrice.
+    for method in METHODS:
+        shas = {checkpoints.read_meta(shipped_policy(method, s))["weights_sha256"] for s in SEEDS}
+        assert len(shas) == len(SEEDS)

@@ -92,7 +92,7 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     if "predictor" in params:
         predictor = predictor or "constant-velocity"
         known = _predictors()
-        if predictor.startswith("dfm-km@"):  # the learned DFM-KM model: its checkpoint must resolve
+        if predictor.startswith(("dfm-km@", "dfm-km+map@")):  # a learned DFM-KM model: must resolve
             from ppuu.models.predictor import canonical
 
             try:

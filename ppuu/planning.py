@@ -168,7 +168,7 @@ class DfmKmMpcController:
         return res.first.to(torch.float64).numpy()
 
 
-PREDICTORS = ("constant-velocity", "oracle", "dfm-km@CHECKPOINT")
+PREDICTORS = ("constant-velocity", "oracle", "dfm-km@CHECKPOINT", "dfm-km+map@CHECKPOINT")
 """Environment predictors of `make_dfm_km_mpc`; CHECKPOINT: a forward-model checkpoint path or the name of a
 shipped one (ppuu.models.predictor)."""
 
@@ -176,14 +176,14 @@ shipped one (ppuu.models.predictor)."""
 def make_dfm_km_mpc(static_map: StaticMap, predictor: str = "constant-velocity",
                     config: DfmKmMpcConfig | None = None) -> DfmKmMpcController:
     predictors = {"constant-velocity": ConstantVelocityPredictor, "oracle": OraclePredictor}
-    if predictor.startswith("dfm-km@"):
+    if predictor.startswith(("dfm-km@", "dfm-km+map@")):
         # The learned DFM-KM forward model (ppuu.models.predictor): dfm-km@PATH or dfm-km@SHIPPED_NAME.
         from ppuu.models.predictor import learned_predictor
 
-        return DfmKmMpcController(learned_predictor(predictor), config)
+        return DfmKmMpcController(learned_predictor(predictor, static_map), config)
     if predictor not in predictors:
         raise ValueError(f"unknown predictor {predictor!r}; available: {', '.join(predictors)}, "
-                         f"dfm-km@CHECKPOINT")
+                         f"dfm-km@CHECKPOINT, dfm-km+map@CHECKPOINT")
     return DfmKmMpcController(predictors[predictor](static_map), config)
 
 

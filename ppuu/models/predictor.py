@@ -14,6 +14,10 @@ speed and heading), which is how its training targets were rendered (target_fram
 planner receives exactly those reference poses with the frames, and C^km places the ego inside them
 by the KM pose relative to each (detached) reference pose, as for the constant-velocity and oracle
 predictors.  The prediction does not depend on the plan, so it runs once per step, under no_grad.
+
+`dfm-km+map@CHECKPOINT` keeps only the model's vehicle channel and renders the lane and off-road
+channels from the static map at the same reference poses (they do not move; the model's versions of
+them blur over the horizon, and C^km's lane and off-road terms read them).
 """
 
 from __future__ import annotations
@@ -30,6 +34,17 @@ from ppuu.observation import Observation
 
 PREFIX = "dfm-km@"
 """Predictor names of the learned model start with this."""
+MAP_PREFIX = "dfm-km+map@"
+"""... or with this: the model's vehicle channel, the static channels rendered from the map."""
+
+
+def _prefix(spec: str) -> str:
+    return MAP_PREFIX if spec.startswith(MAP_PREFIX) else PREFIX
+
+
+def is_learned(spec: str) -> bool:
+    """Whether a predictor name refers to a learned forward model."""
+    return spec.startswith((PREFIX, MAP_PREFIX))
 
 
 class LearnedDfmKmPredictor:
@@ -38,12 +53,14 @@ class LearnedDfmKmPredictor:
 
     needs_oracle = False
 
-    def __init__(self, model: ForwardModel, label: str = "dfm-km") -> None:
+    def __init__(self, model: ForwardModel, label: str = "dfm-km", static_map=None) -> None:
         if model.config.variant != "dfm-km":
             raise ValueError(f"{label}: the predictor needs a dfm-km forward model, got "
                              f"{model.config.variant}")
         self.model = model.eval()
         self.label = label
+        self.static_map = static_map
+        """With a StaticMap, the lane and off-road channels are rendered from it (MAP_PREFIX)."""
 
     def predict(self, obs: Observation, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (reference states (n, T, 5) float64, frames (n, T, 3, 117, 24) float32 in [0, 1])."""
@@ -59,6 +76,20 @@ class LearnedDfmKmPredictor:
         images = torch.from_numpy(rasters).to(torch.float32).div_(255.0)
         with torch.no_grad():
             frames = self.model.unroll(images, horizon=horizon).images
+        if self.static_map is not None:
+            from ppuu.raster import render_static
+            from ppuu.raster_spec import CH_LANES, CH_OFFROAD
+
+            n = ref.shape[0]
+            heading = ref[..., 2:4]
+            length = torch.from_numpy(np.asarray(obs.length, np.float64))[:, None, None]
+            centre = ref[..., :2] + 0.5 * length * heading  # the raster's centre (ppuu.raster_spec)
+            static = render_static(self.static_map, centre.reshape(-1, 2).float(),
+                                   heading.reshape(-1, 2).float())
+            static = static.view(n, horizon, 2, *static.shape[-2:])
+            frames = frames.clone()
+            frames[:, :, CH_LANES] = static[:, :, 0]
+            frames[:, :, CH_OFFROAD] = static[:, :, 1]
         return ref, frames
 
 
@@ -67,7 +98,8 @@ HASH_DIGITS = 12
 
 def _split(spec: str) -> tuple[str, str]:
     """'dfm-km@NAME#HASH' -> (NAME, HASH or '')."""
-    name = spec[len(PREFIX):] if spec.startswith(PREFIX) else spec
+    p = _prefix(spec)
+    name = spec[len(p):] if spec.startswith(p) else spec
     name, _, digest = name.partition("#")
     return name, digest
 
@@ -104,14 +136,20 @@ def canonical(spec: str) -> str:
     if digest and digest != have:
         raise checkpoints.CheckpointError(f"predictor {spec!r}: the checkpoint's weights are {have}, not "
                                           f"{digest} (it was retrained or replaced)")
-    return f"{PREFIX}{name}#{have}"
+    return f"{_prefix(spec)}{name}#{have}"
 
 
-def learned_predictor(spec: str) -> LearnedDfmKmPredictor:
+def learned_predictor(spec: str, static_map=None) -> LearnedDfmKmPredictor:
     """A predictor for 'dfm-km@CHECKPOINT[#HASH]' (module docstring); the model is loaded once per
-    process.  With a hash, the checkpoint must still hold those weights."""
+    process.  With a hash, the checkpoint must still hold those weights.  A 'dfm-km+map@' name needs
+    the road's `static_map`."""
     path = resolve(spec)
     if _split(spec)[1]:
         canonical(spec)
     model = _load(str(path), path.stat().st_mtime_ns)
-    return LearnedDfmKmPredictor(model, label=spec if spec.startswith(PREFIX) else PREFIX + spec)
+    label = spec if is_learned(spec) else PREFIX + spec
+    if spec.startswith(MAP_PREFIX):
+        if static_map is None:
+            raise ValueError(f"{spec}: needs the road's static map")
+        return LearnedDfmKmPredictor(model, label=label, static_map=static_map)
+    return LearnedDfmKmPredictor(model, label=label)

@@ -85,3 +85,20 @@ def test_canonical_name_carries_the_weights_hash(tmp_path):
     save_forward_model(stem, ForwardModel(model_config("tiny", "dfm-km"), NORMALISER))  # retrained
     with pytest.raises(CheckpointError, match="retrained or replaced"):
         learned_predictor(name)
+
+
+def test_map_variant_renders_the_static_channels_from_the_map(checkpoint):
+    from ppuu.planning import ConstantVelocityPredictor
+    from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES
+
+    road = straight_road(lanes=3, x_range=(-50.0, 400.0))
+    obs = _obs()
+    plain = learned_predictor(f"dfm-km@{checkpoint}").predict(obs, 5)[1]
+    ctrl = make_dfm_km_mpc(road, f"dfm-km+map@{checkpoint}")
+    ref, frames = ctrl.predictor.predict(obs, 5)
+    _, cv = ConstantVelocityPredictor(road).predict(obs, 5)  # the same renderer, no other vehicles
+    assert torch.equal(frames[:, :, CH_VEHICLES], plain[:, :, CH_VEHICLES])
+    torch.testing.assert_close(frames[:, :, CH_LANES], cv[:, :, CH_LANES])
+    torch.testing.assert_close(frames[:, :, CH_OFFROAD], cv[:, :, CH_OFFROAD])
+    with pytest.raises(ValueError, match="static map"):
+        learned_predictor(f"dfm-km+map@{checkpoint}")

@@ -48,7 +48,7 @@ import torch
 from tqdm import tqdm
 
 from ppuu import checkpoints, kinematics
-from ppuu.batch import Batch
+from ppuu.batch import Batch, Normaliser
 from ppuu.costs import KmCostConfig, km_cost, ppuu_cost
 from ppuu.models import ForwardModel
 from ppuu.models.policy import METHODS, PolicyConfig, PolicyNet, load_policy, save_policy
@@ -103,6 +103,13 @@ class PolicyTrainConfig:
     """MC-dropout samples of the regulariser (PPUU: 10)."""
     u_stats_batches: int = 50
     """Batches of expert actions the variance statistics are estimated on (PPUU: 50)."""
+    action_mean: tuple[float, float] = (0.0, 0.0)
+    """Mean of (a0 [m/s^2], a1 [rad/s]) the policy's outputs are un-normalised with."""
+    action_std: tuple[float, float] = (1.0, 0.05)
+    """Std of the same; the +-3 std clamp bounds the executed action to +-3 m/s^2, +-0.15 rad/s.  The
+    DFM-KM MPC's scale (ppuu.mpc: chosen, not fitted): the learning data's own std (0.33 m/s^2, 0.012
+    rad/s) would cap braking at 1 m/s^2 and the turn at 0.035 rad/s - no escape from a braking leader.
+    Empty: the forward model's (the dataset's) statistics, as PPUU."""
     clip_weight: float = 1.0
     """Weight of the clip penalty mean(relu(|a_n| - 3)^2).  The unroll executes the clamped action (what
     the controller executes); the clamp has no gradient outside +-3, the penalty brings the raw output
@@ -117,6 +124,9 @@ class PolicyTrainConfig:
                              "be >= 1")
         if self.n_models < 2 or self.u_stats_batches < 1:
             raise ValueError("PolicyTrainConfig: n_models must be >= 2 (a variance), u_stats_batches >= 1")
+        if self.action_std and (len(self.action_std) != 2 or len(self.action_mean) != 2
+                                or min(self.action_std) <= 0):
+            raise ValueError("PolicyTrainConfig.action_mean/std: two values each, std > 0 (or both empty)")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.lr_decay_at <= 1.0 or not self.lr > 0:
             raise ValueError("PolicyTrainConfig: gamma in (0, 1], lr_decay_at in [0, 1], lr > 0")
 
@@ -135,6 +145,9 @@ class PolicyTrainConfig:
         if unknown:
             raise ValueError(f"policy training config: unknown field(s) {', '.join(unknown)}")
         d = dict(d)
+        for k in ("action_mean", "action_std"):
+            if isinstance(d.get(k), list):
+                d[k] = tuple(d[k])
         if isinstance(d.get("km_cost"), dict):
             raw = dict(d["km_cost"])
             raw.pop("raster", None)  # the default geometry (not an option)
@@ -393,6 +406,13 @@ LOG_HEADER = ["step", "lr", "loss", "cost", "proximity", "lane", "offroad", "unc
               "grad_norm", "seconds"]
 
 
+def policy_normaliser(fm: ForwardModel, cfg: PolicyTrainConfig) -> Normaliser:
+    """The policy's statistics: the forward model's states, the configured action scale (or the model's)."""
+    if not cfg.action_std:
+        return fm.normaliser
+    return replace(fm.normaliser, action_mean=tuple(cfg.action_mean), action_std=tuple(cfg.action_std))
+
+
 def _check_fm(method: str, fm: ForwardModel) -> None:
     want = FM_VARIANT[method]
     if fm.config.variant != want:
@@ -425,7 +445,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     run_info = json.loads(json.dumps(run_info))
     state_path = out / "train_state"
     torch.manual_seed(step_seed(seed, -1))
-    policy = PolicyNet(policy_cfg, fm.normaliser).to(device)
+    policy = PolicyNet(policy_cfg, policy_normaliser(fm, train_cfg)).to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=train_cfg.lr)
     step, elapsed, decayed, last_val, u_stats = 0, 0.0, False, None, None
     if resume and checkpoints.paths(state_path)[1].exists():

@@ -14,9 +14,10 @@ C is the PPUU cost (ppuu.costs.ppuu_cost) read off the predicted frames around t
 centred on s_t), the speed that sizes the proximity mask detached: the paper's "C" of the CFM methods,
 not C^km; gradients reach the actions through the forward model and the KM states it is conditioned on.
 The uncertainty term is not used (paper: it made each iteration impractically slow).  Plain gradient
-descent as the pseudocode; the actions are z-scored with the forward model's normaliser (the dataset's
-statistics).  The forward model runs in eval mode with z = 0.  Agents are independent (no batch-coupled
-layers), so a batch of agents is planned in one unroll per iteration.
+descent as the pseudocode; the actions are z-scored with the DFM-KM MPC's scale (std 1 m/s^2, 0.05
+rad/s: `CfmKmMpcConfig.action_std`), the policies' too.  The forward model runs in eval mode with
+z = 0.  Agents are independent (no batch-coupled layers), so a batch of agents is planned in one
+unroll per iteration.
 
 Cost: every iteration re-runs the forward model over the horizon forward and backward - the reason this
 planner is ~20-50x slower per step than DFM-KM MPC, which predicts the frames once (scripts/table2.py).
@@ -72,8 +73,17 @@ class CfmKmMpcConfig:
     """Inf-norm clip of each agent's gradient per iteration (reference: 1); inf disables."""
     action_clip: float = 3.0
     """The executed action is clamped to mean +- action_clip * std."""
+    action_mean: tuple[float, float] = (0.0, 0.0)
+    """Mean of (a0 [m/s^2], a1 [rad/s]) of the z-scoring of the plan."""
+    action_std: tuple[float, float] = (1.0, 0.05)
+    """Std of the same: the DFM-KM MPC's scale (ppuu.mpc; chosen, not fitted: the learning data's
+    0.33 m/s^2 and 0.012 rad/s would cap the plan at 1 m/s^2 under the +-3 std clamp), so both planners
+    and the policies share one action range and one meaning of the learning rate."""
 
     def __post_init__(self):
+        if len(self.action_mean) != 2 or len(self.action_std) != 2 or min(self.action_std) <= 0:
+            raise ValueError(f"CfmKmMpcConfig.action_mean/std: two values each, std > 0, got "
+                             f"{self.action_mean}, {self.action_std}")
         if self.horizon < 1 or self.iterations < 0:
             raise ValueError(f"CfmKmMpcConfig: horizon >= 1 and iterations >= 0, got {self.horizon}, "
                              f"{self.iterations}")
@@ -106,12 +116,17 @@ class CfmKmMpc:
             p.requires_grad_(False)
         self.config = config or CfmKmMpcConfig()
 
+    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
+        """(..., 2) z-scored plan -> physical actions."""
+        c = self.config
+        return z * torch.tensor(c.action_std, dtype=z.dtype) + torch.tensor(c.action_mean, dtype=z.dtype)
+
     def objective(self, z: torch.Tensor, context_images: torch.Tensor, context_states: torch.Tensor,
                   lengths: torch.Tensor, widths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """J (B,) of z-scored plans z (B, T, 2) and the KM states (B, T, 5); differentiable w.r.t. z."""
         c = self.config
         fm = self.fm
-        actions = z * fm.action_std + fm.action_mean  # the FM's own un-normalisation (buffers)
+        actions = self.denormalise(z)
         km = kinematics.rollout(context_states[:, -1], actions)
         r = fm.unroll(context_images, context_states, km_states=km)
         T = z.shape[1]
@@ -129,7 +144,8 @@ class CfmKmMpc:
         c = self.config
         b = context_images.shape[0]
         zero = torch.zeros(b, c.horizon, 2, dtype=context_states.dtype, device=context_states.device)
-        z = self.fm.normalise_actions(zero)
+        mean = torch.tensor(c.action_mean, dtype=zero.dtype)
+        z = (zero - mean) / torch.tensor(c.action_std, dtype=zero.dtype)
         trace = []
         J = torch.zeros(b)
         with torch.enable_grad():
@@ -143,7 +159,7 @@ class CfmKmMpc:
                     g = g * (c.grad_clip / (norm + 1e-6)).clamp_max(1.0)
                 z = z.detach() - c.lr * g
         z = z.detach().clamp(-c.action_clip, c.action_clip)
-        actions = z * self.fm.action_std + self.fm.action_mean
+        actions = self.denormalise(z)
         return CoupledPlan(actions, actions[:, 0], J.detach(), trace)
 
 

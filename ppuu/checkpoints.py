@@ -65,6 +65,7 @@ def save(path: str | os.PathLike, tensors: dict[str, torch.Tensor], *, kind: str
     flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     tmp_w = wpath.with_name(wpath.name + ".tmp")
     save_file(flat, str(tmp_w), metadata={"format": FORMAT, "kind": kind})
+    os.chmod(tmp_w, 0o644)  # safetensors creates the file owner-only; checkpoints are shared data
     meta = {
         "format": FORMAT,
         "kind": kind,

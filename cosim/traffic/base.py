@@ -89,8 +89,9 @@ class TrafficMix:
         """Grammar `NAME[:SHARE],...`: NAME is replay, sumo or a controller name (optionally
         name@checkpoint); SHARE a non-negative number (default 1); shares are normalised.  One clear
         `InputError` for anything else."""
-        import ppuu.planning  # noqa: F401  (registers the planners)
-        from ppuu.controllers import CONTROLLERS
+        from cosim.controller_factory import _registry
+
+        CONTROLLERS = _registry()  # every registered controller: baselines, planners, policies
 
         parts: list[tuple[str, float]] = []
         for item in text.split(","):

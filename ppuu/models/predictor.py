@@ -125,8 +125,15 @@ def _load(path: str, mtime_ns: int) -> ForwardModel:
 
 
 def weights_hash(spec: str) -> str:
-    """The first HASH_DIGITS hex digits of the weights' sha256 (as recorded in the checkpoint JSON)."""
-    return str(checkpoints.read_meta(resolve(spec))["weights_sha256"])[:HASH_DIGITS]
+    """The first HASH_DIGITS hex digits of the weights' sha256 (as recorded in the checkpoint JSON), of
+    a dfm-km forward model (another kind or variant is refused here, before any episode runs)."""
+    path = resolve(spec)
+    meta = checkpoints.read_meta(path, kind="forward-model")
+    variant = meta["config"].get("variant") if isinstance(meta["config"], dict) else None
+    if variant != "dfm-km":
+        raise checkpoints.CheckpointError(f"predictor {spec!r}: {path.name} is a {variant} model; the "
+                                          f"predictor needs a dfm-km one")
+    return str(meta["weights_sha256"])[:HASH_DIGITS]
 
 
 def canonical(spec: str) -> str:

@@ -67,6 +67,10 @@ def test_bad_predictor_names(tmp_path, checkpoint):
     cfm = save_forward_model(tmp_path / "cfm", ForwardModel(model_config("tiny", "cfm"), NORMALISER))
     with pytest.raises(ValueError, match="needs a dfm-km forward model"):
         learned_predictor(f"dfm-km@{cfm}")
+    from ppuu.models.predictor import canonical
+
+    with pytest.raises(CheckpointError, match="is a cfm model; the predictor needs a dfm-km one"):
+        canonical(f"dfm-km@{cfm}")
     with pytest.raises(ValueError, match="dfm-km@CHECKPOINT"):
         make_dfm_km_mpc(straight_road(lanes=3, x_range=(-50.0, 400.0)), "learned")
 

@@ -96,9 +96,16 @@ def main(argv=None) -> int:
                 source = DatasetSource(args.data, frames, seed=args.seed)
             except (OSError, ValueError) as exc:
                 raise InputError(f"--data {args.data}: {exc}") from exc
-        provenance = {"command": "python scripts/train_forward_model.py " + " ".join(map(shlex.quote, argv
-                      if argv is not None else sys.argv[1:])), "preset": args.preset, "seed": args.seed,
-                      "threads": args.threads, "code_version": code_version()}
+        from ppuu.models import ForwardModel
+
+        counts = ForwardModel(mcfg, source.normaliser).parameter_counts()
+        print(f"{args.model} ({args.preset}): {counts['total'] / 1e6:.3f} M parameters "
+              f"({counts['inference'] / 1e6:.3f} M used at inference, the rest is the posterior)",
+              file=sys.stderr)
+        given = argv if argv is not None else sys.argv[1:]
+        provenance = {"command": "python scripts/train_forward_model.py " + " ".join(map(shlex.quote, given)),
+                      "preset": args.preset, "seed": args.seed, "threads": args.threads,
+                      "code_version": code_version(), "parameters": counts}
         res = train_forward_model(mcfg, tcfg, source, args.out, seed=args.seed, minutes=args.minutes,
                                   device=device, resume=not args.no_resume, progress=not args.quiet,
                                   provenance=provenance, stop_after=args.stop_after)

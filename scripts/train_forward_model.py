@@ -100,8 +100,7 @@ def main(argv=None) -> int:
 
         counts = ForwardModel(mcfg, source.normaliser).parameter_counts()
         print(f"{args.model} ({args.preset}): {counts['total'] / 1e6:.3f} M parameters "
-              f"({counts['inference'] / 1e6:.3f} M used at inference, the rest is the posterior)",
-              file=sys.stderr)
+              f"({counts['inference'] / 1e6:.3f} M used at inference, the rest is the posterior)")
         given = argv if argv is not None else sys.argv[1:]
         provenance = {"command": "python scripts/train_forward_model.py " + " ".join(map(shlex.quote, given)),
                       "preset": args.preset, "seed": args.seed, "threads": args.threads,

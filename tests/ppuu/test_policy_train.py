@@ -104,7 +104,7 @@ def test_the_unroll_executes_the_clamped_action_and_the_penalty_pulls_back(fms):
     mean, std = NORMALISER.action_mean[0], NORMALISER.action_std[0]
     assert torch.allclose(u.actions[..., 0], torch.full((2, 3), mean + 3 * std), atol=1e-5)
     pen = clip_penalty(u)
-    assert float(pen) > 100
+    assert float(pen.detach()) > 100
     pen.backward()
     assert float(pol.fc[-1].bias.grad[0]) > 0  # descent lowers the raw output
 

@@ -81,6 +81,16 @@ def build_controller(key, world, options: dict | None = None):
 
 def build_traffic_controller(spec: str, world):
     """The controller of a traffic spec 'name' or 'name@checkpoint' (default options)."""
+    from ppuu.models.policy import METHODS
+
     name, _, checkpoint = spec.partition("@")
+    if name in METHODS and checkpoint:  # 'REF#HASH' (cosim.specs.validate_traffic): the same checkpoint
+        from ppuu.checkpoints import CheckpointError
+        from ppuu.policies import resolve_policy
+
+        try:
+            checkpoint = str(resolve_policy(name, checkpoint))
+        except CheckpointError as exc:
+            raise InputError(f"--traffic {spec!r}: {exc}") from None
     kwargs = controller_kwargs(name, world, checkpoint=checkpoint)
     return make_controller(name, **kwargs)

@@ -116,14 +116,37 @@ def _predictors() -> tuple[str, ...]:
 
 def validate_traffic(text: str) -> str:
     """The traffic mix text, checked (`TrafficMix.parse`); traffic controller specs are checked like
-    `--controller` (checkpoints exist, no oracle)."""
+    `--controller` (checkpoints exist, no oracle).  Learned-policy items are made canonical,
+    'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH' (`ppuu.policies.canonical_policy`), so the episode
+    key (and each record) names the checkpoint and its weights: results of a retrained checkpoint never
+    mix with the old ones on resume."""
     from cosim.traffic.base import PROVIDERS, TrafficMix
+    from ppuu.models.policy import METHODS
 
-    mix = TrafficMix.parse(text)
-    for name, _ in mix.fractions:
-        if name not in PROVIDERS:
+    TrafficMix.parse(text)
+    items = []
+    for item in (t.strip() for t in text.split(",")):
+        head, sep, share = item.rpartition(":")
+        name = head.strip() if sep else item
+        base, _, ref = name.partition("@")
+        if base in METHODS:
+            from ppuu.checkpoints import CheckpointError
+            from ppuu.policies import canonical_policy
+
+            try:
+                name = canonical_policy(base, ref)
+            except CheckpointError as exc:
+                raise InputError(f"--traffic {item!r}: {exc}") from None
+            validate_controller(base, flag="--traffic")  # the controller itself (its checkpoint: above)
+        elif name not in PROVIDERS:
             validate_controller(name, flag="--traffic")
-    return ",".join(item.strip() for item in text.split(","))
+        items.append(f"{name}:{share.strip()}" if sep else name)
+    out = ",".join(items)
+    try:
+        TrafficMix.parse(out)
+    except InputError:  # e.g. 'cfm-km-pl' and 'cfm-km-pl@cfm-km-pl-cpu-s1' are the same item
+        raise InputError(f"--traffic {text!r}: names one checkpoint twice (canonical: {out!r})") from None
+    return out
 
 
 def check_oracle(spec: ControllerSpec, traffic: str) -> None:

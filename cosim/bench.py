@@ -105,39 +105,85 @@ def bench_cosim(world, slot: str, vid: int, traffic: str, frames: int) -> dict:
             "outcome": r.outcome, "ms_controller": r.ms_controller}
 
 
-class _Counting(IdmController):
-    """The IDM, counting the agents of each `act` call."""
+class _Counting:
+    """A traffic controller (the IDM by default), counting the agents of each `act` call."""
 
-    def __init__(self):
-        super().__init__()
+    def __init__(self, inner=None):
+        self.inner = inner if inner is not None else IdmController()
         self.sizes: list[int] = []
+        self.ms: list[float] = []
+        """Wall time of each `act` [ms]."""
+
+    def __getattr__(self, name):  # needs_log, horizon, name, ... of the wrapped controller
+        return getattr(self.inner, name)
+
+    def reset(self, *args, **kwargs):
+        return self.inner.reset(*args, **kwargs)
 
     def act(self, obs):
         self.sizes.append(len(obs))
-        return super().act(obs)
+        t0 = time.perf_counter()
+        out = self.inner.act(obs)
+        self.ms.append((time.perf_counter() - t0) * 1e3)
+        return out
 
 
-def bench_agents(world, slot: str, vid: int, frames: int) -> dict:
-    """One co-simulation step with every other vehicle IDM-driven, each observing its own raster."""
+def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm") -> dict:
+    """One co-simulation step with every other vehicle driven by the traffic controller `traffic` (the
+    IDM, a learned policy 'cfm-km-pl', the planner 'dfm-km-mpc', ...), each observing its own raster, all
+    in one `act` per step."""
+    from cosim.controller_factory import build_traffic_controller
+    from cosim.specs import validate_traffic
+
     log = world.log(slot)
     for v in log.tracks:  # the per-vehicle log states are built once per process: not part of a step
         log.agent_log(v)
     start = int(log.track(vid).frames[0])
-    key = EpisodeKey(slot, vid, "idm", "idm", 0, start)
-    traffic = _Counting()
+    name = validate_traffic(traffic)  # canonical (a learned policy: its checkpoint and weights hash)
+    key = EpisodeKey(slot, vid, "idm", name, 0, start)
+    counting = _Counting(None if traffic == "idm" else build_traffic_controller(name, world))
     ep = Episode(world, key, IdmController(), EpisodeConfig(max_steps=frames),
-                 traffic_controllers={"idm": traffic})
+                 traffic_controllers={name: counting})
     r = ep.run()
     tm = ep.timings
     steps = max(tm.steps, 1)
-    agents = float(np.mean(traffic.sizes[-steps:])) + 1.0 if traffic.sizes else 1.0
+    agents = float(np.mean(counting.sizes[-steps:])) + 1.0 if counting.sizes else 1.0
     parts = {k: v / steps for k, v in asdict(tm).items() if k != "steps"}
     parts["ego_controller"] = r.ms_controller
     total = r.ms_per_step
-    return {"ms_per_step": total, "steps_per_s": 1e3 / total, "steps": r.steps, "outcome": r.outcome,
-            "mean_agents": agents, "ms_per_vehicle": total / agents, "ms_parts": parts,
-            "vehicles": r.vehicles, "traffic_collisions": r.traffic_collisions,
-            "traffic_off_road": r.traffic_off_road}
+    if traffic != "idm" and counting.ms:
+        # The episode's own per-step time holds the acts of all its controlled steps but one, and the
+        # first act (a cold policy cache encodes every window in full) falls before them: the step is
+        # its other parts plus the mean of the warm acts (the first one is reported apart).
+        warm = counting.ms[1:] or counting.ms
+        parts["traffic_act"] = float(np.mean(warm))
+        total = sum(parts.values())
+    out = {"traffic": name, "ms_per_step": total, "steps_per_s": 1e3 / total, "steps": r.steps,
+           "outcome": r.outcome, "mean_agents": agents, "ms_per_vehicle": total / agents, "ms_parts": parts,
+           "vehicles": r.vehicles, "traffic_collisions": r.traffic_collisions,
+           "traffic_off_road": r.traffic_off_road, "act_calls": len(counting.sizes),
+           "act_ms_first": counting.ms[0] if counting.ms else 0.0}
+    inner = counting.inner
+    if hasattr(inner, "encoded_frames"):  # a policy: frames its feature cache had to encode
+        out["encoded_frames_per_act"] = inner.encoded_frames / max(len(counting.sizes), 1)
+    t = getattr(inner, "timings", None)
+    if t is not None and getattr(t, "calls", 0):  # a planner: prediction vs optimisation per act
+        out["planner_ms"] = {"predict": t.predict_ms / t.calls, "optimise": t.optimise_ms / t.calls}
+    return out
+
+
+def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
+    """~150 vehicles driven by the CFM-KM PL policy (cpu preset, one batched act) and by DFM-KM MPC
+    (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`)."""
+    torch.set_num_threads(1)
+    vid = _busy_vehicle(world, slot)
+    return {
+        "slot": slot,
+        "torch_threads": torch.get_num_threads(),
+        "idm": bench_agents(world, slot, vid, 5 if quick else 100, "idm"),
+        "cfm_km_pl": bench_agents(world, slot, vid, 5 if quick else 100, "cfm-km-pl"),
+        "dfm_km_mpc": bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc"),
+    }
 
 
 class _Recorder:

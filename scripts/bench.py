@@ -4,6 +4,7 @@
   python scripts/bench.py --json bench.json      # the full set (a few minutes)
   python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
   python scripts/bench.py --suite fm --json fm.json   # forward models (ppuu.models.bench)
+  python scripts/bench.py --suite agents --json a.json # ~150 IDM-, CFM-KM-PL- and DFM-KM-MPC-driven cars
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="short runs (smoke test)")
     p.add_argument("--slot", default="0500-0515")
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
-    p.add_argument("--suite", default="cosim", choices=("cosim", "fm"),
-                   help="cosim: the co-simulation figures; fm: the forward models (ppuu.models.bench)")
+    p.add_argument("--suite", default="cosim", choices=("cosim", "fm", "agents"),
+                   help="cosim: the co-simulation figures; fm: the forward models (ppuu.models.bench); "
+                        "agents: steps with ~150 IDM-, policy- and MPC-driven traffic vehicles")
     p.add_argument("--threads", type=int, default=1, help="torch threads of --suite fm")
     args = p.parse_args(argv)
     if args.suite == "fm":
@@ -36,6 +38,22 @@ def main(argv=None) -> int:
         return 0
     from cosim.bench import run_all
     from cosim.world import get_world
+
+    if args.suite == "agents":
+        from cosim.bench import bench_learned_traffic
+
+        res = bench_learned_traffic(get_world(args.data), args.slot, quick=args.quick)
+        text = json.dumps(res, indent=2)
+        print(text)
+        for k in ("idm", "cfm_km_pl", "dfm_km_mpc"):
+            a = res[k]
+            parts = ", ".join(f"{n} {v:.1f}" for n, v in a["ms_parts"].items())
+            print(f"{a['traffic']}: {a['mean_agents']:.0f} agents, {a['steps']} steps: "
+                  f"{a['steps_per_s']:.2f} steps/s ({a['ms_per_step']:.1f} ms; {parts} ms; first act "
+                  f"{a['act_ms_first']:.0f} ms)")
+        if args.json:
+            Path(args.json).write_text(text + "\n")
+        return 0
 
     res = run_all(get_world(args.data), args.slot, quick=args.quick)
     text = json.dumps(res, indent=2)

@@ -26,3 +26,19 @@ def test_bench_quick_writes_json(slot_dir, tmp_path):
     assert res["replay_floor"]["mean_vehicles"] > 20
     assert res["ratio_cosim_replay_to_floor"] > 0  # a figure, not a timing assertion
     assert res["dfm_km_mpc"]["batch_1"]["optimise_ms"] > 0
+
+
+def test_bench_agents_suite_quick(slot_dir, tmp_path):
+    """`--suite agents --quick`: ~150 IDM-, CFM-KM-PL- and DFM-KM-MPC-driven vehicles, one act each step."""
+    out = tmp_path / "agents.json"
+    cmd = [sys.executable, str(ROOT / "scripts" / "bench.py"), "--suite", "agents", "--quick", "--data",
+           str(slot_dir), "--json", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(out.read_text())
+    assert res["cfm_km_pl"]["traffic"].startswith("cfm-km-pl@cfm-km-pl-cpu-s1#")  # the canonical key
+    for k, prefix in (("idm", "idm="), ("cfm_km_pl", "cfm-km-pl@"), ("dfm_km_mpc", "dfm-km-mpc=")):
+        a = res[k]
+        assert a["vehicles"].startswith(prefix) and a["mean_agents"] > 20 and a["act_calls"] >= 1, a
+        assert a["ms_per_step"] > 0 and "traffic_act" in a["ms_parts"]  # figures, not timing assertions
+    assert set(res["dfm_km_mpc"]["planner_ms"]) == {"predict", "optimise"}

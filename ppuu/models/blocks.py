@@ -142,3 +142,38 @@ def mc_dropout(model: nn.Module, enabled: bool = True) -> Iterator[nn.Module]:
     finally:
         for m, mode in zip(layers, before, strict=True):
             m.train(mode)
+
+
+class NormalisedModule(nn.Module):
+    """A module that z-scores raw states (..., 5) and actions (..., 2) with a `ppuu.batch.Normaliser`.
+
+    The statistics are non-persistent buffers, so `.to(device)` moves them while the state dict stays
+    free of them: the checkpoint's JSON carries the normaliser, one source of truth.  Call
+    `register_normaliser` once in `__init__`.
+    """
+
+    def register_normaliser(self, normaliser) -> None:
+        f32 = torch.float32
+        eps = normaliser.EPS
+        self.register_buffer("state_mean", torch.tensor(normaliser.state_mean, dtype=f32), persistent=False)
+        self.register_buffer("state_std", torch.tensor(normaliser.state_std, dtype=f32) + eps,
+                             persistent=False)
+        self.register_buffer("action_mean", torch.tensor(normaliser.action_mean, dtype=f32), persistent=False)
+        self.register_buffer("action_std", torch.tensor(normaliser.action_std, dtype=f32) + eps,
+                             persistent=False)
+
+    def normalise_states(self, s: torch.Tensor) -> torch.Tensor:
+        """(..., 5) raw -> z-scored."""
+        return (s - self.state_mean) / self.state_std
+
+    def denormalise_states(self, z: torch.Tensor) -> torch.Tensor:
+        """(..., 5) z-scored -> raw (x, y [m], u_x, u_y, v [m/s])."""
+        return z * self.state_std + self.state_mean
+
+    def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
+        """(..., 2) raw -> z-scored."""
+        return (a - self.action_mean) / self.action_std
+
+    def denormalise_actions(self, z: torch.Tensor) -> torch.Tensor:
+        """(..., 2) z-scored -> raw (a0 [m/s^2], a1 [rad/s])."""
+        return z * self.action_std + self.action_mean

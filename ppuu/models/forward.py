@@ -50,6 +50,7 @@ from ppuu.models.blocks import (
     MLP,
     ConvEncoder,
     ImageDecoder,
+    NormalisedModule,
     StateHead,
     UNet,
     mc_dropout,
@@ -108,7 +109,7 @@ class Rollout:
     """(B, T) per-step KL of the posterior (training with targets only)."""
 
 
-class ForwardModel(nn.Module):
+class ForwardModel(NormalisedModule):
     """CFM / CFM-KM / DFM-KM (config.variant).  See the module docstring for inputs, outputs and units."""
 
     def __init__(self, config: ForwardModelConfig, normaliser: Normaliser):
@@ -146,25 +147,7 @@ class ForwardModel(nn.Module):
         # Posterior q(z | h_x, next frame), training only.
         self.y_encoder = ConvEncoder(c.channels, (nf // 4, nf // 2, nf), c.dropout)
         self.z_network = MLP(self.hidden, nf, 2 * c.nz, layers=3, dropout=c.dropout)
-        # Statistics as buffers so that .to(device) moves them; not in the state dict (the checkpoint's
-        # JSON carries the normaliser, one source of truth).
-        f32 = torch.float32
-        self.register_buffer("state_mean", torch.tensor(normaliser.state_mean, dtype=f32), persistent=False)
-        self.register_buffer("state_std", torch.tensor(normaliser.state_std, dtype=f32) + Normaliser.EPS,
-                             persistent=False)
-        self.register_buffer("action_mean", torch.tensor(normaliser.action_mean, dtype=f32), persistent=False)
-        self.register_buffer("action_std", torch.tensor(normaliser.action_std, dtype=f32) + Normaliser.EPS,
-                             persistent=False)
-
-    # -- normalisation -------------------------------------------------------------------------------
-    def normalise_states(self, s: torch.Tensor) -> torch.Tensor:
-        return (s - self.state_mean) / self.state_std
-
-    def denormalise_states(self, z: torch.Tensor) -> torch.Tensor:
-        return z * self.state_std + self.state_mean
-
-    def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
-        return (a - self.action_mean) / self.action_std
+        self.register_normaliser(normaliser)
 
     # -- one step ------------------------------------------------------------------------------------
     def window(self, context_images: torch.Tensor, context_states: torch.Tensor | None = None) -> Window:

@@ -33,7 +33,7 @@ from torch import nn
 
 from ppuu import checkpoints
 from ppuu.batch import Normaliser
-from ppuu.models.blocks import FEATURE_H, FEATURE_W, MLP, ConvEncoder
+from ppuu.models.blocks import FEATURE_H, FEATURE_W, MLP, ConvEncoder, NormalisedModule
 
 KIND = "policy"
 """The checkpoint kind of policies."""
@@ -116,7 +116,7 @@ def policy_config(preset: str, **overrides) -> PolicyConfig:
     return replace(POLICY_PRESETS[preset], **overrides)
 
 
-class PolicyNet(nn.Module):
+class PolicyNet(NormalisedModule):
     """The deterministic policy (module docstring).  Shapes and units in the method docstrings."""
 
     def __init__(self, config: PolicyConfig, normaliser: Normaliser):
@@ -138,23 +138,7 @@ class PolicyNet(nn.Module):
             layers += [nn.ReLU(), nn.Linear(c.hidden, c.hidden)]
         layers += [nn.ReLU(), nn.Linear(c.hidden, c.action_dim)]
         self.fc = nn.Sequential(*layers)
-        f32 = torch.float32
-        # Statistics as non-persistent buffers: the checkpoint's JSON carries the normaliser.
-        self.register_buffer("state_mean", torch.tensor(normaliser.state_mean, dtype=f32), persistent=False)
-        self.register_buffer("state_std", torch.tensor(normaliser.state_std, dtype=f32) + Normaliser.EPS,
-                             persistent=False)
-        self.register_buffer("action_mean", torch.tensor(normaliser.action_mean, dtype=f32), persistent=False)
-        self.register_buffer("action_std", torch.tensor(normaliser.action_std, dtype=f32) + Normaliser.EPS,
-                             persistent=False)
-
-    # -- normalisation ---------------------------------------------------------------------------------
-    def normalise_actions(self, a: torch.Tensor) -> torch.Tensor:
-        """(..., 2) raw -> z-scored."""
-        return (a - self.action_mean) / self.action_std
-
-    def denormalise_actions(self, z: torch.Tensor) -> torch.Tensor:
-        """(..., 2) z-scored -> raw (a0 [m/s^2], a1 [rad/s])."""
-        return z * self.action_std + self.action_mean
+        self.register_normaliser(normaliser)
 
     @property
     def per_frame(self) -> bool:

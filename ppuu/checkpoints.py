@@ -161,3 +161,28 @@ def save_module(path: str | os.PathLike, module: nn.Module, *, kind: str, config
     """`save` of a module's state dict (parameters and persistent buffers)."""
     return save(path, module.state_dict(), kind=kind, config=config, normaliser=normaliser,
                 provenance=provenance, extra=extra)
+
+
+def load_model(path: str | os.PathLike, *, kind: str, config_type, build,
+               device: str | torch.device = "cpu") -> nn.Module:
+    """The model a (config, normaliser) checkpoint describes, weights loaded, in eval mode.
+
+    config_type: a config dataclass with `from_dict`; build(config, normaliser) -> the module.  Raises
+    `CheckpointError` (one line naming the file) on a missing file, a malformed config or normaliser, or
+    weights that do not fit the config.
+    """
+    from ppuu.batch import Normaliser
+
+    tensors, meta = load(path, kind=kind, device=device)
+    _, jpath = paths(path)
+    try:
+        config = config_type.from_dict(meta["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{jpath}: config: {exc}") from exc
+    try:
+        normaliser = Normaliser.from_dict(meta.get("normaliser") or {})
+    except ValueError as exc:
+        raise CheckpointError(f"{jpath}: {exc}") from exc
+    model = build(config, normaliser)
+    load_state(model, tensors, path)
+    return model.to(device).eval()

@@ -18,7 +18,6 @@ from pathlib import Path
 import torch
 
 from ppuu import checkpoints
-from ppuu.batch import Normaliser
 from ppuu.models.blocks import MLP, ConvEncoder, ImageDecoder, StateHead, UNet, mc_dropout
 from ppuu.models.config import (
     PRESETS,
@@ -58,19 +57,8 @@ def load_forward_model(path: str | os.PathLike, device: str | torch.device = "cp
     Raises `ppuu.checkpoints.CheckpointError` (a ValueError, one line naming the file) on a missing file,
     a malformed config or normaliser, or weights that do not fit the config.
     """
-    tensors, meta = checkpoints.load(path, kind=KIND, device=device)
-    _, jpath = checkpoints.paths(path)
-    try:
-        config = ForwardModelConfig.from_dict(meta["config"])
-    except (TypeError, ValueError) as exc:
-        raise checkpoints.CheckpointError(f"{jpath}: config: {exc}") from exc
-    try:
-        normaliser = Normaliser.from_dict(meta.get("normaliser") or {})
-    except ValueError as exc:
-        raise checkpoints.CheckpointError(f"{jpath}: {exc}") from exc
-    model = ForwardModel(config, normaliser)
-    checkpoints.load_state(model, tensors, path)
-    return model.to(device).eval()
+    return checkpoints.load_model(path, kind=KIND, config_type=ForwardModelConfig, build=ForwardModel,
+                                  device=device)
 
 
 def shipped_checkpoint(name: str) -> Path:

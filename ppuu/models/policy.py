@@ -209,19 +209,7 @@ def save_policy(path: str | os.PathLike, model: PolicyNet, provenance: dict | No
 
 def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu") -> PolicyNet:
     """The policy a checkpoint describes, weights loaded, in eval mode (`CheckpointError` on a bad file)."""
-    tensors, meta = checkpoints.load(path, kind=KIND, device=device)
-    _, jpath = checkpoints.paths(path)
-    try:
-        config = PolicyConfig.from_dict(meta["config"])
-    except (TypeError, ValueError) as exc:
-        raise checkpoints.CheckpointError(f"{jpath}: config: {exc}") from exc
-    try:
-        normaliser = Normaliser.from_dict(meta.get("normaliser") or {})
-    except ValueError as exc:
-        raise checkpoints.CheckpointError(f"{jpath}: {exc}") from exc
-    model = PolicyNet(config, normaliser)
-    checkpoints.load_state(model, tensors, path)
-    return model.to(device).eval()
+    return checkpoints.load_model(path, kind=KIND, config_type=PolicyConfig, build=PolicyNet, device=device)
 
 
 def shipped_policy(method: str, seed: int = 1) -> Path:

@@ -94,16 +94,18 @@ def stress_log(cfg: StressConfig) -> LogIndex:
 
 
 def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str = "", seed: int = 0,
-               options: str = "", controller_options: dict | None = None, record_frames: bool = False):
-    """Run one stress setting -> (passed, EpisodeResult, Episode)."""
+               options: str = "", controller_options: dict | None = None, record_frames: bool = False,
+               checkpoint: str = ""):
+    """Run one stress setting -> (passed, EpisodeResult, Episode).  checkpoint: the hash of the
+    controller's checkpoint (`ControllerSpec.checkpoint`), so that records of different weights differ."""
     from cosim.controller_factory import build_controller
 
     log = stress_log(cfg)
     world.add_log(cfg.name, log)
     if predictor == "oracle" and cfg.follower != "replay":
         raise InputError("the oracle predictor needs replayed traffic (use follower='replay')")
-    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, predictor=predictor,
-                     options=options, **world.identity(cfg.name))
+    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, checkpoint=checkpoint,
+                     predictor=predictor, options=options, **world.identity(cfg.name))
     controller = build_controller(key, world, controller_options or {})
     steps = int(round(cfg.duration / DT)) - CONTEXT
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
@@ -163,7 +165,7 @@ def main_stress(args) -> int:
     for i, cfg in enumerate(settings):
         passed, r, ep = run_stress(world, spec.name, cfg, predictor=predictor, seed=args.seed,
                                    options=spec.options, controller_options=dict(spec.factory_options()),
-                                   record_frames=bool(args.video) and i == 0)
+                                   record_frames=bool(args.video) and i == 0, checkpoint=spec.checkpoint)
         n_pass += passed
         any_error |= r.outcome == "error"
         what = "PASS" if passed else "FAIL"

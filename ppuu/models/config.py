@@ -35,6 +35,15 @@ FRAME_ENCODINGS = ("stacked", "per-frame")
 IMAGE_RESIDUALS = ("sigmoid", "logit")
 
 
+def config_from_dict(cls, d: dict, what: str):
+    """`cls(**d)` for a frozen config dataclass, refusing fields it does not have (a checkpoint written by
+    other code) with one line naming them; `what` names the config in that line."""
+    unknown = sorted(set(d) - {f.name for f in fields(cls)})
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {', '.join(unknown)}")
+    return cls(**d)
+
+
 @dataclass(frozen=True)
 class ForwardModelConfig:
     """Architecture of one forward model (everything needed to rebuild it from a checkpoint's JSON)."""
@@ -121,11 +130,7 @@ class ForwardModelConfig:
 
     @staticmethod
     def from_dict(d: dict) -> ForwardModelConfig:
-        known = {f.name for f in fields(ForwardModelConfig)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"forward-model config: unknown field(s) {', '.join(unknown)}")
-        return ForwardModelConfig(**d)
+        return config_from_dict(ForwardModelConfig, d, "forward-model config")
 
 
 @dataclass(frozen=True)
@@ -173,11 +178,7 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(d: dict) -> TrainConfig:
-        known = {f.name for f in fields(TrainConfig)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"training config: unknown field(s) {', '.join(unknown)}")
-        return TrainConfig(**d)
+        return config_from_dict(TrainConfig, d, "training config")
 
 
 @dataclass(frozen=True)

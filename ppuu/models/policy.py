@@ -25,7 +25,7 @@ Presets (`POLICY_PRESETS`):
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -34,6 +34,7 @@ from torch import nn
 from ppuu import checkpoints
 from ppuu.batch import Normaliser
 from ppuu.models.blocks import FEATURE_H, FEATURE_W, MLP, ConvEncoder, NormalisedModule
+from ppuu.models.config import config_from_dict
 
 KIND = "policy"
 """The checkpoint kind of policies."""
@@ -93,11 +94,7 @@ class PolicyConfig:
 
     @staticmethod
     def from_dict(d: dict) -> PolicyConfig:
-        known = {f.name for f in fields(PolicyConfig)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"policy config: unknown field(s) {', '.join(unknown)}")
-        return PolicyConfig(**d)
+        return config_from_dict(PolicyConfig, d, "policy config")
 
 
 POLICY_PRESETS: dict[str, PolicyConfig] = {

@@ -41,7 +41,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -51,6 +51,7 @@ from ppuu import checkpoints, kinematics
 from ppuu.batch import Batch, Normaliser
 from ppuu.costs import KmCostConfig, km_cost, ppuu_cost
 from ppuu.models import ForwardModel
+from ppuu.models.config import config_from_dict
 from ppuu.models.policy import METHODS, PolicyConfig, PolicyNet, load_policy, save_policy
 from ppuu.train.forward import (
     BatchSource,
@@ -140,10 +141,6 @@ class PolicyTrainConfig:
 
     @staticmethod
     def from_dict(d: dict) -> PolicyTrainConfig:
-        known = {f.name for f in fields(PolicyTrainConfig)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"policy training config: unknown field(s) {', '.join(unknown)}")
         d = dict(d)
         for k in ("action_mean", "action_std"):
             if isinstance(d.get(k), list):
@@ -152,7 +149,7 @@ class PolicyTrainConfig:
             raw = dict(d["km_cost"])
             raw.pop("raster", None)  # the default geometry (not an option)
             d["km_cost"] = KmCostConfig(**raw)
-        return PolicyTrainConfig(**d)
+        return config_from_dict(PolicyTrainConfig, d, "policy training config")
 
 
 TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {

@@ -124,7 +124,35 @@ def save_check_batch(dataset, path: str | os.PathLike, n: int = 8, seed: int = 7
     path.parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(path), metadata={"split": split, "seed": str(seed), "n": str(n),
                                             "dataset": str(getattr(dataset, "root", ""))})
+    write_check_batch_json(path, dataset=str(getattr(dataset, "root", "")))
     return path
+
+
+def write_check_batch_json(path: str | os.PathLike, dataset: str = "") -> Path:
+    """The provenance JSON beside a check batch: its embedded metadata (split, seed, n, dataset), the
+    file's sha256, and the sha256 of the dataset's manifest (which names its sources, code version and
+    split) where the dataset is at hand.  -> the JSON path."""
+    import hashlib
+    import json
+
+    from safetensors import safe_open
+
+    path = Path(path)
+    with safe_open(str(path), "pt") as fh:
+        meta = dict(fh.metadata() or {})
+    dataset = dataset or meta.get("dataset", "")
+    manifest = Path(dataset) / "manifest.json" if dataset else None
+    info = {
+        "what": "fixed val-split contexts for the shipped-policy checks (ppuu.policies.save_check_batch)",
+        "split": meta.get("split"), "seed": int(meta.get("seed", -1)), "n": int(meta.get("n", -1)),
+        "dataset": dataset,
+        "dataset_manifest_sha256": (hashlib.sha256(manifest.read_bytes()).hexdigest()
+                                    if manifest is not None and manifest.is_file() else ""),
+        "file_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+    }
+    jpath = path.with_suffix(".json")
+    jpath.write_text(json.dumps(info, indent=2) + "\n")
+    return jpath
 
 
 def load_check_batch(path: str | os.PathLike = CHECK_BATCH) -> Batch:

@@ -53,3 +53,12 @@ def test_the_seeds_differ():
     for method in METHODS:
         shas = {checkpoints.read_meta(shipped_policy(method, s))["weights_sha256"] for s in SEEDS}
         assert len(shas) == len(SEEDS)
+
+
+def test_the_check_batch_has_its_provenance_beside_it():
+    import hashlib
+    import json
+
+    info = json.loads(CHECK_BATCH.with_suffix(".json").read_text())
+    assert info["file_sha256"] == hashlib.sha256(CHECK_BATCH.read_bytes()).hexdigest()
+    assert (info["split"], info["n"]) == ("val", len(load_check_batch()))

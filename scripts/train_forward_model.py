@@ -48,25 +48,22 @@ def main(argv=None) -> int:
 
     import dataclasses
 
-    import torch
-
     from cosim.errors import EXIT_BAD_INPUT, InputError
     from cosim.results import code_version
     from ppuu.checkpoints import CheckpointError
     from ppuu.models import model_config, train_config
-    from ppuu.train.forward import DatasetSource, SyntheticSource, target_frames_for, train_forward_model
+    from ppuu.train.common import FlagError, training_device
+    from ppuu.train.forward import (
+        SyntheticSource,
+        open_dataset_source,
+        target_frames_for,
+        train_forward_model,
+    )
 
     try:
         if args.overfit and not args.synthetic:
             raise InputError("--overfit: only with --synthetic")
-        if args.minutes is not None and not args.minutes > 0:
-            raise InputError(f"--minutes: must be > 0, got {args.minutes}")
-        if args.threads < 1:
-            raise InputError(f"--threads: must be >= 1, got {args.threads}")
-        device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise InputError(f"--device {device}: CUDA is not available")
-        torch.set_num_threads(args.threads)
+        device = training_device(args.device, args.threads, args.minutes)
         mcfg = model_config(args.preset, args.model)
         tcfg = train_config(args.preset)
         if args.steps is not None:
@@ -89,13 +86,7 @@ def main(argv=None) -> int:
         if args.synthetic:
             source = SyntheticSource(args.seed, frames, overfit=args.overfit)
         else:
-            if not (Path(args.data) / "manifest.json").is_file():
-                raise InputError(f"--data {args.data}: no manifest.json (build the dataset with "
-                                 f"`scripts/make_dataset.py episodes`)")
-            try:
-                source = DatasetSource(args.data, frames, seed=args.seed)
-            except (OSError, ValueError) as exc:
-                raise InputError(f"--data {args.data}: {exc}") from exc
+            source = open_dataset_source(args.data, frames, args.seed)
         from ppuu.models import ForwardModel
 
         counts = ForwardModel(mcfg, source.normaliser).parameter_counts()
@@ -108,7 +99,7 @@ def main(argv=None) -> int:
         res = train_forward_model(mcfg, tcfg, source, args.out, seed=args.seed, minutes=args.minutes,
                                   device=device, resume=not args.no_resume, progress=not args.quiet,
                                   provenance=provenance, stop_after=args.stop_after)
-    except (InputError, CheckpointError) as exc:
+    except (InputError, CheckpointError, FlagError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     v = res.val

@@ -59,18 +59,12 @@ def main(argv=None) -> int:
     from ppuu.models import load_forward_model
     from ppuu.models.policy import policy_config
     from ppuu.policies import check_metrics, load_check_batch, resolve_fm
-    from ppuu.train.forward import DatasetSource, SyntheticSource
+    from ppuu.train.common import FlagError, training_device
+    from ppuu.train.forward import SyntheticSource, open_dataset_source
     from ppuu.train.policy import FM_VARIANT, train_config, train_policy
 
     try:
-        if args.minutes is not None and not args.minutes > 0:
-            raise InputError(f"--minutes: must be > 0, got {args.minutes}")
-        if args.threads < 1:
-            raise InputError(f"--threads: must be >= 1, got {args.threads}")
-        device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise InputError(f"--device {device}: CUDA is not available")
-        torch.set_num_threads(args.threads)
+        device = training_device(args.device, args.threads, args.minutes)
         fm_path = resolve_fm(args.fm)
         fm = load_forward_model(fm_path, device=device)
         if fm.config.variant != FM_VARIANT[args.method]:
@@ -89,13 +83,7 @@ def main(argv=None) -> int:
             if source.normaliser != fm.normaliser:
                 print("note: --synthetic with a forward model trained on other statistics", file=sys.stderr)
         else:
-            if not (Path(args.data) / "manifest.json").is_file():
-                raise InputError(f"--data {args.data}: no manifest.json (build the dataset with "
-                                 f"`scripts/make_dataset.py episodes`)")
-            try:
-                source = DatasetSource(args.data, "actual", seed=args.seed)
-            except (OSError, ValueError) as exc:
-                raise InputError(f"--data {args.data}: {exc}") from exc
+            source = open_dataset_source(args.data, "actual", args.seed)
         check = load_check_batch(args.check_batch) if args.check_batch else None
         fm_meta = checkpoints.read_meta(fm_path)
         provenance = {
@@ -120,7 +108,7 @@ def main(argv=None) -> int:
                              **metrics}
             save_policy(res.model_path, policy, provenance=prov)
             print("check batch:", json.dumps(metrics))
-    except (InputError, CheckpointError) as exc:
+    except (InputError, CheckpointError, FlagError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     v = res.val

@@ -20,7 +20,6 @@ uninterrupted run does from there.  Output directory:
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -38,6 +37,16 @@ from ppuu import checkpoints
 from ppuu.batch import Batch, Normaliser
 from ppuu.models import ForwardModel, ForwardModelConfig, TrainConfig, load_forward_model, save_forward_model
 from ppuu.raster_spec import CH_VEHICLES
+from ppuu.train.common import (
+    FlagError,
+    csv_append,
+    end_run,
+    optimizer_tensors,
+    prepare_logs,
+    restore_optimizer,
+    step_seed,
+    stop_reason,
+)
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
 STATE_KIND = "train-state"
@@ -60,11 +69,6 @@ class BatchSource(Protocol):
 def target_frames_for(variant: str) -> str:
     """Which target frames a variant trains on: DFM-KM's follow the zero-action reference trajectory."""
     return "reference" if variant == "dfm-km" else "actual"
-
-
-def step_seed(seed: int, step: int) -> int:
-    """The seed of training step `step` (batch, latent noise, dropout)."""
-    return (seed * 1_000_003 + step * 7919 + 12345) % (2**62)
 
 
 class SyntheticSource:
@@ -121,6 +125,17 @@ class DatasetSource:
 
     def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
         return self.dataset.fixed_batch("val", n, self.val_seed, n_cond, n_pred, self.target_frames)
+
+
+def open_dataset_source(root: str | os.PathLike, target_frames: str, seed: int) -> DatasetSource:
+    """`DatasetSource` for the training scripts' --data flag; an unusable directory is a `FlagError`."""
+    if not (Path(root) / "manifest.json").is_file():
+        raise FlagError(f"--data {root}: no manifest.json (build the dataset with "
+                        f"`scripts/make_dataset.py episodes`)")
+    try:
+        return DatasetSource(root, target_frames, seed=seed)
+    except (OSError, ValueError) as exc:
+        raise FlagError(f"--data {root}: {exc}") from exc
 
 
 def _conditions(model: ForwardModel, batch: Batch, horizon: int) -> dict:
@@ -229,23 +244,6 @@ def _write_strip(path: Path, model: ForwardModel, batch: Batch) -> None:
     iio.imwrite(path, strip_image(model, batch))
 
 
-def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
-    sd = opt.state_dict()
-    tensors = {}
-    for idx, st in sd["state"].items():
-        for key, val in st.items():
-            tensors[f"{idx}.{key}"] = val if isinstance(val, torch.Tensor) else torch.tensor(val)
-    return tensors, sd["param_groups"]
-
-
-def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list) -> None:
-    state: dict[int, dict] = {}
-    for name, val in tensors.items():
-        idx, key = name.split(".", 1)
-        state.setdefault(int(idx), {})[key] = val
-    opt.load_state_dict({"state": state, "param_groups": groups})
-
-
 @dataclass(frozen=True)
 class TrainResult:
     """What a training run ended with."""
@@ -260,28 +258,6 @@ class TrainResult:
     """Metrics of the last validation (see `evaluate`)."""
     model_path: Path
     """The final checkpoint (model.safetensors)."""
-
-
-def _csv_append(path: Path, header: list[str], row: list) -> None:
-    new = not path.exists()
-    with open(path, "a", newline="") as f:
-        w = csv.writer(f)
-        if new:
-            w.writerow(header)
-        w.writerow(row)
-
-
-def _csv_truncate(path: Path, max_step: int) -> None:
-    """Drop rows after `max_step` (written after the checkpoint a resume starts from)."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return
-    keep = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
 
 
 LOG_HEADER = ["step", "phase", "loss", "image_mse", "state_mse", "kl", "grad_norm", "seconds"]
@@ -313,15 +289,13 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
                 f"schedule, seed, budget or data); use another --out")
         loaded = load_forward_model(out / "last", device=device)
         model.load_state_dict(loaded.state_dict())
-        _restore_optimizer(opt, {k.removeprefix("opt."): v.to(device) for k, v in tensors.items()},
-                           meta["param_groups"])
+        restore_optimizer(opt, {k.removeprefix("opt."): v.to(device) for k, v in tensors.items()},
+                          meta["param_groups"])
         step, latent_start, elapsed = meta["step"], meta["latent_start_step"], meta["seconds"]
         last_val = meta.get("val")
-        for name in ("log.csv", "val.csv"):
-            _csv_truncate(out / name, step - 1 if name == "log.csv" else step)
+        prepare_logs(out, step)
     else:
-        for name in ("log.csv", "val.csv"):
-            (out / name).unlink(missing_ok=True)
+        prepare_logs(out, None)
     budget = None if minutes is None else minutes * 60.0
     switch_time = None if budget is None else budget * (1.0 - train_cfg.minutes_latent_fraction)
     total = train_cfg.total_steps
@@ -335,7 +309,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         if val_header is None:
             val_header = ["step", "phase", "image_mse", "vehicle_mse", "copy_last_vehicle_mse",
                           "position_error_m"] + [f"vehicle_mse_t{t + 1}" for t in range(len(per))]
-        _csv_append(out / "val.csv", val_header,
+        csv_append(out / "val.csv", val_header,
                     [step, "latent" if latent_start is not None else "deterministic",
                      f"{metrics['image_mse_mean']:.6g}", f"{metrics['vehicle_mse_mean']:.6g}",
                      f"{metrics['copy_last_vehicle_mse_mean']:.6g}",
@@ -343,7 +317,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         info = {**(provenance or {}), "run": run_info, "steps": step, "latent_start_step": latent_start,
                 "training_seconds": round(elapsed, 1), "device": str(device), "val": metrics}
         save_forward_model(out / "last", model, provenance=info)
-        opt_t, groups = _optimizer_tensors(opt)
+        opt_t, groups = optimizer_tensors(opt)
         checkpoints.save(state_path, {f"opt.{k}": v for k, v in opt_t.items()}, kind=STATE_KIND,
                          config=run_info, extra={"step": step, "latent_start_step": latent_start,
                                                  "seconds": elapsed, "param_groups": groups, "val": metrics})
@@ -355,13 +329,10 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
     bar = tqdm(total=total, initial=step, disable=not progress, mininterval=5.0, desc=model_cfg.variant)
     model.train()
     batches = source.train_batches(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred)
-    stopped_by_time = False
-    first_step = step
+    first_step, reason = step, None
     while step < total:
-        if stop_after is not None and step - first_step >= stop_after:
-            break
-        if budget is not None and elapsed >= budget:
-            stopped_by_time = True
+        reason = stop_reason(step, first_step, stop_after, elapsed, budget)
+        if reason is not None:
             break
         if latent_start is None and (step >= train_cfg.deterministic_steps
                                      or (switch_time is not None and elapsed >= switch_time)):
@@ -383,7 +354,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
             opt.step()
         elapsed += time.perf_counter() - t0
         val = {k: float(v.detach()) for k, v in parts.items()}
-        _csv_append(out / "log.csv", LOG_HEADER,
+        csv_append(out / "log.csv", LOG_HEADER,
                     [step, "latent" if latent_start is not None else "deterministic", f"{val['loss']:.6g}",
                      f"{val['image']:.6g}", f"{val.get('state', math.nan):.6g}",
                      f"{val.get('kl', math.nan):.6g}", f"{grad_norm:.4g}", f"{elapsed:.2f}"])
@@ -395,15 +366,8 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
             last_val = validate_and_save(final=False)
             elapsed += time.perf_counter() - t1
     bar.close()
-    close = getattr(batches, "close", None)
-    if close is not None:
-        close()
-    if stop_after is not None and step < total and not stopped_by_time:
-        last_val = validate_and_save(final=False)
-        return TrainResult(step, latent_start, elapsed, last_val, checkpoints.paths(out / "last")[0])
-    last_val = validate_and_save(final=True)
-    info = {"stopped_by": "time budget" if stopped_by_time else "steps"}
-    (out / "summary.json").write_text(json.dumps({"steps": step, "latent_start_step": latent_start,
-                                                  "training_seconds": round(elapsed, 1), **info,
-                                                  "val": last_val}, indent=2) + "\n")
-    return TrainResult(step, latent_start, elapsed, last_val, checkpoints.paths(out / "model")[0])
+    last_val = end_run(batches, out, reason, validate_and_save,
+                       {"steps": step, "latent_start_step": latent_start,
+                        "training_seconds": round(elapsed, 1)})
+    final = "last" if reason == "paused" else "model"
+    return TrainResult(step, latent_start, elapsed, last_val, checkpoints.paths(out / final)[0])

@@ -53,14 +53,16 @@ from ppuu.costs import KmCostConfig, km_cost, ppuu_cost
 from ppuu.models import ForwardModel
 from ppuu.models.config import config_from_dict
 from ppuu.models.policy import METHODS, PolicyConfig, PolicyNet, load_policy, save_policy
-from ppuu.train.forward import (
-    BatchSource,
-    _csv_append,
-    _csv_truncate,
-    _optimizer_tensors,
-    _restore_optimizer,
+from ppuu.train.common import (
+    csv_append,
+    end_run,
+    optimizer_tensors,
+    prepare_logs,
+    restore_optimizer,
     step_seed,
+    stop_reason,
 )
+from ppuu.train.forward import BatchSource
 
 STATE_KIND = "policy-train-state"
 
@@ -453,14 +455,12 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
                 f"model, schedule, seed, budget, data or forward model); use another --out")
         policy.load_state_dict(load_policy(out / "last", device=device).state_dict())
         opt_t = {k.removeprefix("opt."): v for k, v in tensors.items() if k.startswith("opt.")}
-        _restore_optimizer(opt, opt_t, meta["param_groups"])
+        restore_optimizer(opt, opt_t, meta["param_groups"])
         u_stats = {k.removeprefix("u."): v for k, v in tensors.items() if k.startswith("u.")} or None
         step, elapsed, decayed, last_val = meta["step"], meta["seconds"], meta["decayed"], meta.get("val")
-        for name in ("log.csv", "val.csv"):
-            _csv_truncate(out / name, step - 1 if name == "log.csv" else step)
+        prepare_logs(out, step)
     else:
-        for name in ("log.csv", "val.csv"):
-            (out / name).unlink(missing_ok=True)
+        prepare_logs(out, None)
     T = train_cfg.n_pred
     val_batch = source.val_batch(train_cfg.val_samples, policy_cfg.n_cond, T).to(device)
     if use_u and u_stats is None:
@@ -492,13 +492,13 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         metrics = evaluate_policy(method, policy, fm, val_batch, train_cfg)
         if callback is not None:
             metrics.update(callback(step, policy))
-        _csv_append(out / "val.csv", val_header,
+        csv_append(out / "val.csv", val_header,
                     [step] + [f"{metrics.get(k, math.nan):.6g}" for k in val_header[1:-1]] +
                     [json.dumps({k: v for k, v in metrics.items() if k not in val_header})])
         info = {**(provenance or {}), "run": run_info, "steps": step, "training_seconds": round(elapsed, 1),
                 "device": str(device), "val": metrics}
         save_policy(out / "last", policy, provenance=info)
-        opt_t, groups = _optimizer_tensors(opt)
+        opt_t, groups = optimizer_tensors(opt)
         tensors = {f"opt.{k}": v for k, v in opt_t.items()}
         tensors.update({f"u.{k}": v for k, v in (u_stats or {}).items()})
         checkpoints.save(state_path, tensors, kind=STATE_KIND, config=run_info,
@@ -511,12 +511,10 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     bar = tqdm(total=train_cfg.steps, initial=step, disable=not progress, mininterval=5.0, desc=method)
     policy.train()
     batches = source.train_batches(step, train_cfg.batch_size, policy_cfg.n_cond, T)
-    stopped_by_time, first_step = False, step
+    first_step, reason = step, None
     while step < train_cfg.steps:
-        if stop_after is not None and step - first_step >= stop_after:
-            break
-        if budget is not None and elapsed >= budget:
-            stopped_by_time = True
+        reason = stop_reason(step, first_step, stop_after, elapsed, budget)
+        if reason is not None:
             break
         set_lr()
         t0 = time.perf_counter()
@@ -544,7 +542,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         elapsed += time.perf_counter() - t0
         vals = [float(v.detach()) for v in (loss, terms["cost"], terms["proximity"], terms["lane"],
                                             terms["offroad"], unc, clip)]
-        _csv_append(out / "log.csv", LOG_HEADER, [step, f"{opt.param_groups[0]['lr']:.3g}"] +
+        csv_append(out / "log.csv", LOG_HEADER, [step, f"{opt.param_groups[0]['lr']:.3g}"] +
                     [f"{v:.6g}" for v in vals] + [f"{grad_norm:.4g}", f"{elapsed:.2f}"])
         step += 1
         bar.update(1)
@@ -554,14 +552,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
             last_val = validate_and_save(final=False)
             elapsed += time.perf_counter() - t1
     bar.close()
-    close = getattr(batches, "close", None)
-    if close is not None:
-        close()
-    if stop_after is not None and step < train_cfg.steps and not stopped_by_time:
-        last_val = validate_and_save(final=False)
-        return PolicyTrainResult(step, elapsed, last_val, checkpoints.paths(out / "last")[0])
-    last_val = validate_and_save(final=True)
-    (out / "summary.json").write_text(json.dumps({
-        "method": method, "steps": step, "training_seconds": round(elapsed, 1),
-        "stopped_by": "time budget" if stopped_by_time else "steps", "val": last_val}, indent=2) + "\n")
-    return PolicyTrainResult(step, elapsed, last_val, checkpoints.paths(out / "model")[0])
+    last_val = end_run(batches, out, reason, validate_and_save,
+                       {"method": method, "steps": step, "training_seconds": round(elapsed, 1)})
+    final = "last" if reason == "paused" else "model"
+    return PolicyTrainResult(step, elapsed, last_val, checkpoints.paths(out / final)[0])

@@ -9,23 +9,17 @@
 evaluate.py's own table groups episodes by controller name, so the three seeds of a method would be
 pooled; here the records are split by their checkpoint hash (cosim.specs.file_hash of the file), one
 failure rate per seed, then the mean and (sample) standard deviation over the seeds per method and
-traffic.  Failure = any outcome but success (collision, off-road, timeout / end of log), the paper's
-"episode failure rate".
+traffic (cosim.tables, shared with scripts/table1.py).  Failure = any outcome but success (collision,
+off-road, timeout / end of log), the paper's "episode failure rate".
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-PAPER_REPLAY = {"cfm-pl": "25.2 ± 3.0", "cfm-km-pl": "15.1 ± 1.9", "cfm-km-mpc": "25.4 ± 1.4",
-                "dfm-km-mpc": "13.2 ± 1.2"}
-"""The paper's Table 1 failure rates [%] in replay traffic (3 seeds)."""
 
 
 def main(argv=None) -> int:
@@ -38,6 +32,7 @@ def main(argv=None) -> int:
 
     from cosim.results import read_results
     from cosim.specs import file_hash
+    from cosim.tables import group, markdown_table, summarise
     from ppuu.models.policy import ASSETS
 
     pdir = Path(args.policies) if args.policies else ASSETS
@@ -45,28 +40,14 @@ def main(argv=None) -> int:
     for f in sorted(pdir.glob("*-cpu-s*.safetensors")):
         method, _, seed = f.stem.rpartition("-cpu-s")
         seed_of[(method, file_hash(f))] = int(seed)
-    groups: dict[tuple, dict[int, list]] = defaultdict(lambda: defaultdict(list))
-    for path in args.records:
-        for r in read_results(path):
-            seed = seed_of.get((r.controller, r.checkpoint))
-            if seed is not None:
-                groups[(r.controller, r.traffic)][seed].append(r)
-    lines = ["| method | traffic | seeds | episodes per seed | failure % (mean ± std over seeds) | "
-             "collision % | off-road % | timeout % | paper, replay failure % |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---|"]
-    for (method, traffic), seeds in sorted(groups.items()):
-        def rate(pred, seeds=seeds):
-            vals = [100.0 * sum(pred(r) for r in rs) / len(rs) for rs in seeds.values()]
-            sd = statistics.stdev(vals) if len(vals) > 1 else 0.0
-            return f"{statistics.mean(vals):.1f} ± {sd:.1f}"
 
-        n = sorted({len(rs) for rs in seeds.values()})
-        lines.append(f"| {method} | {traffic} | {len(seeds)} | {'/'.join(map(str, n))} | "
-                     f"{rate(lambda r: not r.success)} | {rate(lambda r: r.outcome == 'collision')} | "
-                     f"{rate(lambda r: r.outcome == 'off_road')} | "
-                     f"{rate(lambda r: r.outcome in ('timeout', 'log_exhausted'))} | "
-                     f"{PAPER_REPLAY.get(method, '-') if traffic == 'replay' else '-'} |")
-    text = "\n".join(lines) + "\n"
+    def cell(r):
+        seed = seed_of.get((r.controller, r.checkpoint))
+        return None if seed is None else (r.controller, r.traffic, seed)
+
+    records = [r for path in args.records for r in read_results(path)]
+    groups = group(records, cell)
+    text = markdown_table([summarise(m, t, seeds) for (m, t), seeds in sorted(groups.items())])
     print(text)
     if args.table:
         Path(args.table).parent.mkdir(parents=True, exist_ok=True)

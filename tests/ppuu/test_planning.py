@@ -82,3 +82,111 @@ def test_mpc_is_deterministic(road):
     a = DfmKmMpcController(ConstantVelocityPredictor(road)).act(_obs(lead_gap=25.0, lead_speed=5.0))
     b = DfmKmMpcController(ConstantVelocityPredictor(road)).act(_obs(lead_gap=25.0, lead_speed=5.0))
     assert np.array_equal(a, b)
+
+
+# -- schedules (opt-in: re-plan / re-predict every k steps) ------------------------------------------
+
+
+class _Recording:
+    """A predictor that records the batch size and horizon of each call."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+        self.label, self.needs_oracle = inner.label, False
+
+    def predict(self, obs, horizon):
+        self.calls.append((len(obs), horizon, obs.agent_ids()))
+        return self.inner.predict(obs, horizon)
+
+
+def _many(n, step=0):
+    """n agents in the middle lane, 30 m apart, a stopped car 40 m ahead of each; `step` moves them."""
+    parts = [_obs(speed=12.0 + i, lead_gap=40.0 - 2 * step, lead_speed=0.0) for i in range(n)]
+    st = np.concatenate([p.states for p in parts])
+    st[:, :, 0] += 30.0 * np.arange(n)[:, None] + 1.5 * step
+    centre = np.concatenate([p.neighbours.centre for p in parts])
+    centre[..., 0] += 30.0 * np.arange(n)[:, None]
+    nbs = Neighbours(centre, *(np.concatenate([getattr(p.neighbours, f) for p in parts])
+                               for f in ("heading", "speed", "length", "width", "valid")))
+    return Observation(np.zeros((n, 20, 4, 117, 24), np.uint8), st, np.full(n, 4.5), np.full(n, 1.8),
+                       np.zeros(n), np.tile([1.0, 0.0], (n, 1)), nbs, ids=tuple(f"v{i}" for i in range(n)))
+
+
+def test_stagger_spreads_new_agents_over_the_phases_and_keeps_them():
+    from ppuu.planning import _Stagger
+
+    s = _Stagger(4)
+    ids = tuple(range(8))
+    rows, old = s.due(ids)
+    assert rows == list(range(8)) and old == {}
+    due_at = {i: [0] for i in ids}
+    for call in range(1, 13):
+        rows, old = s.due(ids)
+        assert len(rows) == 2  # 8 agents over 4 phases
+        assert all(old[i] == call - due_at[i][-1] - 1 for i in rows)
+        for i in rows:
+            due_at[i].append(call)
+    for i in ids:  # after its first, shortened period, every agent is due every 4th call
+        assert np.all(np.diff(due_at[i][1:]) == 4) and due_at[i][1] <= 4
+    s.forget([3])
+    rows, _ = s.due(ids[:6])  # 3 is new again, 6 and 7 left
+    assert 3 in rows and 6 not in s.age and 7 not in s.age
+
+
+def test_replan_every_executes_the_stored_plan_between_plans(road):
+    from ppuu.planning import PlanSchedule, take
+
+    pred = _Recording(ConstantVelocityPredictor(road))
+    ctl = DfmKmMpcController(pred, schedule=PlanSchedule(replan_every=3))
+    ref_ctl = DfmKmMpcController(ConstantVelocityPredictor(road))
+    plans = {}
+    for step in range(7):
+        obs = _many(5, step)
+        out = ctl.act(obs)
+        due = [r for r, i in enumerate(obs.ids) if ctl._stagger.age[i] == 0]
+        assert pred.calls[-1][2] == tuple(obs.ids[r] for r in due) and pred.calls[-1][1] == 30
+        for r in due:  # a due agent's action is the default planner's on the same observation
+            assert np.array_equal(out[r], ref_ctl.act(take(obs, [r]))[0])
+            plans[obs.ids[r]] = ctl._plans[obs.ids[r]].clone()
+        for r, i in enumerate(obs.ids):  # everyone executes its plan at its age
+            assert np.array_equal(out[r], plans[i][ctl._stagger.age[i]].double().numpy())
+    sizes = [c[0] for c in pred.calls]
+    assert sizes[0] == 5 and all(s <= 2 for s in sizes[1:])  # 5 agents over 3 phases
+    a = DfmKmMpcController(ConstantVelocityPredictor(road), schedule=PlanSchedule(replan_every=3))
+    b = DfmKmMpcController(ConstantVelocityPredictor(road), schedule=PlanSchedule(replan_every=3))
+    for step in range(4):
+        assert np.array_equal(a.act(_many(5, step)), b.act(_many(5, step)))
+
+
+def test_predict_every_optimises_every_step_on_the_shifted_prediction(road):
+    from ppuu.planning import PlanSchedule
+
+    pred = _Recording(ConstantVelocityPredictor(road))
+    ctl = DfmKmMpcController(pred, schedule=PlanSchedule(predict_every=3))
+    first = _obs(lead_gap=30.0, lead_speed=5.0)
+    ref, frames = ConstantVelocityPredictor(road).predict(first, 32)
+    for a in range(3):
+        obs = replace(first, states=first.states + np.float32(a * 1.9) * np.eye(5, dtype=np.float32)[0])
+        out = ctl.act(obs)
+        expect = ctl.mpc.plan(torch.from_numpy(obs.state.astype(np.float32)), ref[:, a: a + 30].float(),
+                              frames[:, a: a + 30], torch.tensor([4.5]), torch.tensor([1.8])).first
+        assert np.array_equal(out, expect.double().numpy())
+    ctl.act(first)
+    assert [c[:2] for c in pred.calls] == [(1, 32), (1, 32)]  # predicted at steps 0 and 3 only
+    assert ctl.timings.calls == 4
+    with pytest.raises(ValueError, match="at most one"):
+        PlanSchedule(replan_every=2, predict_every=2)
+
+
+def test_default_schedule_is_the_paper_s(road):
+    from ppuu.planning import PlanSchedule, make_dfm_km_mpc
+
+    obs = _many(3, 1)
+    a = DfmKmMpcController(ConstantVelocityPredictor(road)).act(obs)
+    b = DfmKmMpcController(ConstantVelocityPredictor(road), schedule=PlanSchedule()).act(obs)
+    assert np.array_equal(a, b)
+    fast = make_dfm_km_mpc(road, schedule=PlanSchedule(replan_every=4))
+    assert fast.schedule.replan_every == 4
+    from ppuu.controllers import make_controller
+
+    assert make_controller("dfm-km-mpc-fast", static_map=road).schedule.replan_every == 4

@@ -26,7 +26,6 @@ directory the slots are our SUMO recordings, recorded in full (15 minutes) on fi
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -46,6 +45,7 @@ from cosim.network import STUDY_AREA_X
 from cosim.results import code_version
 from ppuu import kinematics
 from ppuu.batch import Normaliser
+from ppuu.checkpoints import sha256_file
 from ppuu.dataset import (
     FORMAT,
     FORMAT_VERSION,
@@ -107,14 +107,6 @@ class _Episode:
     length: float
     width: float
     drift: np.ndarray  # (n,) float32 [m]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def track_speeds(v_target: np.ndarray, bound: float = kinematics.ACCEL_BOUND,
@@ -191,7 +183,7 @@ def add_drift(root: str | Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for src in ds.manifest["sources"]:
             path = Path(src["path"])
-            if _sha256(path) != src["sha256"]:
+            if sha256_file(path) != src["sha256"]:
                 raise InputError(f"{path}: sha256 differs from the dataset's manifest ({root})")
             (Path(tmp) / f"trajectories-{src['slot']}.txt").symlink_to(path)
         world = World(tmp)
@@ -368,7 +360,7 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
         episodes += eps
         tables[slot] = slot_vehicles(log)
         src = next(x for x in sources if x["slot"] == slot)
-        src["sha256"] = _sha256(Path(src["path"]))
+        src["sha256"] = sha256_file(Path(src["path"]))
         src["bytes"] = Path(src["path"]).stat().st_size
     if not episodes:
         raise InputError(f"slots {','.join(config.slots)}: no vehicle has {config.min_frames} valid frames")
@@ -466,7 +458,7 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
         "raster_spec": dataclasses.asdict(spec),
         "static_map": {"origin": list(smap.origin), "cell": smap.cell,
                        "config": dataclasses.asdict(smap.config), "net_file": str(world.net_file),
-                       "net_sha256": _sha256(world.net_file)},
+                       "net_sha256": sha256_file(world.net_file)},
         "valid_centre_x": list(VALID_X),
         "smoothing_window": 15,
         "states": "cosim.ego.log_states(track.rear, track.heading); speed steps clipped to ACCEL_BOUND "

@@ -48,6 +48,7 @@ from cosim.network import DEFAULT_NET, RAMP_LANE, RoadMap
 from cosim.ngsim import NGSIM_DTYPE, write_ngsim
 from cosim.results import code_version
 from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
+from ppuu.checkpoints import sha256_file
 
 FT = 0.3048
 """Metres per foot."""
@@ -317,18 +318,10 @@ class Recording:
     """Provenance and summary (JSON-serialisable)."""
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 @functools.lru_cache(maxsize=64)
 def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
     del size, mtime_ns  # part of the cache key only: a changed file is hashed again
-    return _sha256_file(Path(path))
+    return sha256_file(Path(path))
 
 
 def file_sha256(path: str | Path) -> str:
@@ -498,7 +491,7 @@ def record(
         demand = Path(tmp) / f"{spec.name}.rou.xml"
         hov_lane = any(lane.allow_hov_only for lane in roadmap.lanes)
         demand.write_text(demand_xml(spec, end_s, seed, hov_lane=hov_lane))
-        demand_sha = _sha256_file(demand)
+        demand_sha = sha256_file(demand)
         session = SumoSession(net_file, config=SumoConfig(seed=seed), route_files=[demand])
         with session:
             sim = session.sim
@@ -612,7 +605,7 @@ def record(
         "global_time_start_ms": spec.start_epoch_ms(),
         "sumo_version": version,
         "sumo_options": options,
-        "network": {"file": net_file.name, "sha256": _sha256_file(net_file)},
+        "network": {"file": net_file.name, "sha256": sha256_file(net_file)},
         "demand_sha256": demand_sha,
         "noise": dataclasses.asdict(noise) if noise is not None else None,
         "frame_conventions": {
@@ -696,7 +689,7 @@ def write_recording(rec: Recording, out_dir: str | Path, stem: str | None = None
     stem = stem or f"trajectories-{rec.meta['slot']}"
     txt, sidecar = out_dir / f"{stem}.txt", out_dir / f"{stem}.json"
     write_ngsim(txt, rec.rows)
-    meta = dict(rec.meta, trajectories_sha256=_sha256_file(txt))
+    meta = dict(rec.meta, trajectories_sha256=sha256_file(txt))
     fd, tmp = tempfile.mkstemp(prefix=sidecar.name + ".", suffix=".tmp", dir=out_dir)
     with os.fdopen(fd, "w") as f:
         json.dump(meta, f, indent=2, sort_keys=True)
@@ -724,7 +717,7 @@ def _recording_key(spec: SlotSpec, minutes: float, seed: int, net_file: Path) ->
     h = hashlib.sha256()
     h.update(json.dumps(dataclasses.asdict(spec), sort_keys=True).encode())
     h.update(f"{minutes!r}|{seed}".encode())
-    h.update(_sha256_file(net_file).encode())
+    h.update(sha256_file(net_file).encode())
     h.update(Path(__file__).read_bytes())
     ngsim_src = Path(__file__).with_name("ngsim.py")
     if ngsim_src.is_file():  # the writer's formatting decides the bytes too

@@ -42,7 +42,8 @@ def paths(path: str | os.PathLike) -> tuple[Path, Path]:
     return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: str | os.PathLike) -> str:
+    """sha256 (hex) of a file's bytes, read in 1 MiB blocks (checkpoints, recordings, datasets, nets)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -74,7 +75,7 @@ def save(path: str | os.PathLike, tensors: dict[str, torch.Tensor], *, kind: str
         "provenance": provenance or {},
         **(extra or {}),
         "tensors": {k: {"shape": list(v.shape), "dtype": _dtype_name(v)} for k, v in flat.items()},
-        "weights_sha256": _sha256(tmp_w),
+        "weights_sha256": sha256_file(tmp_w),
     }
     tmp_j = jpath.with_name(jpath.name + ".tmp")
     tmp_j.write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n")
@@ -110,7 +111,7 @@ def load(path: str | os.PathLike, kind: str | None = None,
     meta = read_meta(path, kind)
     if not wpath.exists():
         raise CheckpointError(f"{wpath}: weights file not found (described by {jpath.name})")
-    digest = _sha256(wpath)
+    digest = sha256_file(wpath)
     if digest != meta["weights_sha256"]:
         raise CheckpointError(f"{wpath}: sha256 {digest[:12]}... does not match weights_sha256 "
                               f"{str(meta['weights_sha256'])[:12]}... in {jpath.name} (weights and "

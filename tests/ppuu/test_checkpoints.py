@@ -82,7 +82,7 @@ def test_a_pickle_is_never_loaded(saved):
     wpath = stem.with_name("fm.safetensors")
     wpath.write_bytes(pickle.dumps({"w": torch.zeros(2)}))
     meta = json.loads(jpath.read_text())
-    meta["weights_sha256"] = checkpoints._sha256(wpath)
+    meta["weights_sha256"] = checkpoints.sha256_file(wpath)
     jpath.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="unreadable safetensors"):
         load_forward_model(stem)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import inspect
 
 from cosim.errors import InputError
-from ppuu.controllers import CONTROLLERS, configure, make_controller, takes_checkpoint
+from ppuu.controllers import all_controllers, configure, make_controller, takes_checkpoint
 
 
 def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
@@ -31,18 +31,11 @@ def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
     return out
 
 
-def _registry() -> dict:
-    import ppuu.coupled_mpc  # noqa: F401  (registers cfm-pl, cfm-km-pl, dfm-km-pl, cfm-km-mpc)
-    import ppuu.planning  # noqa: F401  (registers the planners)
-
-    return CONTROLLERS
-
-
 def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "",
                       checkpoint: str = "") -> dict:
     """Keyword arguments of controller `name`'s factory: its configs with `options` applied, the world's
     static map, the predictor and the checkpoint path where the factory takes them."""
-    registry = _registry()
+    registry = all_controllers()
     if name not in registry:
         raise InputError(f"unknown controller {name!r}; available: {', '.join(sorted(registry))}")
     try:

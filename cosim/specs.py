@@ -17,7 +17,6 @@ The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env
 
 from __future__ import annotations
 
-import hashlib
 import os
 import tempfile
 from dataclasses import dataclass
@@ -47,20 +46,11 @@ class ControllerSpec:
         return (("checkpoint", self.checkpoint_path),) if self.checkpoint_path else ()
 
 
-def _registry() -> dict:
-    import ppuu.coupled_mpc  # noqa: F401  (registers cfm-pl, cfm-km-pl, dfm-km-pl, cfm-km-mpc)
-    import ppuu.planning  # noqa: F401  (registers the planners)
-    from ppuu.controllers import CONTROLLERS
-
-    return CONTROLLERS
-
-
 def file_hash(path: str | Path, digits: int = 16) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:digits]
+    """The first `digits` hex digits of the file's sha256."""
+    from ppuu.checkpoints import sha256_file
+
+    return sha256_file(path)[:digits]
 
 
 def validate_controller(spec: str, options: str = "", predictor: str = "", flag: str = "--controller"
@@ -70,9 +60,9 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     import inspect
 
     from cosim.controller_factory import parse_options
-    from ppuu.controllers import configure, takes_checkpoint
+    from ppuu.controllers import all_controllers, configure, takes_checkpoint
 
-    registry = _registry()
+    registry = all_controllers()
     name, at, path = spec.strip().partition("@")
     if name not in registry:
         raise InputError(f"{flag} {spec!r}: unknown controller; available: {', '.join(sorted(registry))}")

@@ -180,10 +180,20 @@ def register(name: str, factory: Callable[..., Controller]) -> None:
     CONTROLLERS[name] = factory
 
 
+def all_controllers() -> dict[str, Callable[..., Controller]]:
+    """Every registered controller: the baselines here plus those the planner and learned-method
+    modules register when imported (imported here, late, because they import this module)."""
+    import ppuu.coupled_mpc  # noqa: F401  (cfm-pl, cfm-km-pl, dfm-km-pl, cfm-km-mpc)
+    import ppuu.planning  # noqa: F401  (the DFM-KM MPC planners)
+
+    return CONTROLLERS
+
+
 def make_controller(name: str, **kwargs) -> Controller:
-    if name not in CONTROLLERS:
-        raise KeyError(f"unknown controller {name!r}; available: {', '.join(sorted(CONTROLLERS))}")
-    return CONTROLLERS[name](**kwargs)
+    registry = all_controllers()
+    if name not in registry:
+        raise KeyError(f"unknown controller {name!r}; available: {', '.join(sorted(registry))}")
+    return registry[name](**kwargs)
 
 
 # -- options ------------------------------------------------------------------------------------------
@@ -216,7 +226,7 @@ def _config_type(param: inspect.Parameter, hints: dict) -> type | None:
 
 def config_kwargs(name: str) -> dict[str, type]:
     """The factory keyword arguments of controller `name` that take config dataclasses -> their types."""
-    factory = CONTROLLERS[name]
+    factory = all_controllers()[name]
     target = factory.__init__ if isinstance(factory, type) else factory
     try:
         hints = typing.get_type_hints(target)
@@ -232,7 +242,7 @@ def config_kwargs(name: str) -> dict[str, type]:
 
 def takes_checkpoint(name: str) -> bool:
     """Whether controller `name`'s factory takes a `checkpoint` (path) argument."""
-    return "checkpoint" in inspect.signature(CONTROLLERS[name]).parameters
+    return "checkpoint" in inspect.signature(all_controllers()[name]).parameters
 
 
 def _fields_of(cls: type, default, kwarg: str, prefix: tuple) -> list[ConfigField]:

@@ -89,9 +89,9 @@ class TrafficMix:
         """Grammar `NAME[:SHARE],...`: NAME is replay, sumo or a controller name (optionally
         name@checkpoint); SHARE a non-negative number (default 1); shares are normalised.  One clear
         `InputError` for anything else."""
-        from cosim.controller_factory import _registry
+        from ppuu.controllers import all_controllers
 
-        CONTROLLERS = _registry()  # every registered controller: baselines, planners, policies
+        CONTROLLERS = all_controllers()  # every registered controller: baselines, planners, policies
 
         parts: list[tuple[str, float]] = []
         for item in text.split(","):

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.errors import InputError
+from ppuu.raster_spec import LANE_WIDTH
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 I80_DIR = REPO_ROOT / "sumo_nets" / "i80"
@@ -41,8 +42,6 @@ DEFAULT_NET = I80_DIR / "i80.net.xml"
 HOV_NET = I80_DIR / "i80_hov.net.xml"
 """The HOV variant: NGSIM lane 1 restricted to hov/bus/coach/motorcycle/emergency/authority."""
 
-LANE_WIDTH = 3.7
-"""Lane width [m] (12 ft; PPUU's 24 px)."""
 STUDY_AREA_X = (0.0, 503.0)
 """x extent of the NGSIM study area [m] (1650 ft), the nodes n_entry and n_exit."""
 RAMP_LANE = 7

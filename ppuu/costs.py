@@ -84,10 +84,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC, RasterSpec
-
-LANE_WIDTH = 3.7
-"""Lane width [m] of I-80 (and of the SUMO network)."""
+from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC, LANE_WIDTH, RasterSpec
 
 PPUU_SAFE_TIME = 1.5
 """PPUU's safe time headway [s]: safe distance = 1.5 s * v + 1 m."""

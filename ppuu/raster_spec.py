@@ -21,6 +21,10 @@ CH_VEHICLES = 1
 CH_OFFROAD = 2
 CH_EGO = 3
 
+LANE_WIDTH = 3.7
+"""Lane width [m] of I-80 and of the SUMO network (12 ft; PPUU's 24 px at its 0.154 m scale); the one
+definition, used by the network, the costs and the synthetic training data."""
+
 
 @dataclass(frozen=True)
 class RasterSpec:

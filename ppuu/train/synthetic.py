@@ -13,10 +13,8 @@ import torch
 
 from ppuu import kinematics
 from ppuu.batch import Batch, Normaliser
-from ppuu.raster_spec import DEFAULT_SPEC
+from ppuu.raster_spec import DEFAULT_SPEC, LANE_WIDTH
 
-LANE_WIDTH = 3.7
-"""[m]."""
 NORMALISER = Normaliser(state_mean=(150.0, 0.0, 1.0, 0.0, 12.0), state_std=(90.0, 3.0, 0.05, 0.05, 4.0),
                         action_mean=(0.0, 0.0), action_std=(0.5, 0.02))
 """Statistics that fit the synthetic states and actions."""

@@ -9,8 +9,12 @@ Each method is a controller name, optionally with ':predictor' and then ':option
 joined by '+', e.g. dfm-km-mpc:constant-velocity:offroad_weight=28.8); the oracle and the
 expert only run in replay traffic (they need the log).  Traffic modes are comma-separated (replay,sumo,idm);
 to include mixes, which contain commas themselves, separate the modes with ';'
-(--traffic 'replay;replay:0.5,idm:0.5').  Records are appended to --out as they finish; a rerun resumes
-(and retries error records).  The table (Markdown) groups by controller, predictor and traffic.
+(--traffic 'replay;replay:0.5,idm:0.5').  Egos: --egos spread (default) takes --episodes vehicles per
+slot spread evenly over the slot's log; --egos test takes them from the learning dataset's test split
+(cosim/data/test-egos.json, `cosim.test_egos`: --episodes per slot, spread evenly over the list, on the
+15-minute recordings the dataset was built from; --slots defaults to the list's).  Records are appended
+to --out as they finish; a rerun resumes (and retries error records).  The table (Markdown) groups by
+controller, predictor and traffic.
 Exit status: 0 ok, 1 an episode failed, 2 bad input (one line, before anything runs).
 """
 
@@ -31,9 +35,13 @@ from cosim.results import EpisodeKey  # noqa: E402
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--slots", default="0500-0515", help="comma-separated slot names")
+    p.add_argument("--slots", default=None, help="comma-separated slot names (default: 0500-0515; with "
+                   "--egos test, the list's slots)")
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
-    p.add_argument("--episodes", type=int, default=10, help="episodes per slot")
+    p.add_argument("--episodes", type=int, default=10, help="episodes (egos) per slot")
+    p.add_argument("--egos", default="spread", choices=["spread", "test"],
+                   help="spread: over the slot's log; test: the dataset's test split (cosim.test_egos)")
+    p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
     p.add_argument("--methods", default="expert,keep-lane,idm,dfm-km-mpc:constant-velocity")
     p.add_argument("--traffic", default="replay,sumo", help="comma-separated traffic modes")
     p.add_argument("--seed", type=int, default=0)
@@ -85,16 +93,12 @@ def prepare(args) -> list[Task]:
         methods.append(specs.validate_controller(controller, options.replace("+", ","), predictor))
     modes = args.traffic.split(";") if ";" in args.traffic else args.traffic.split(",")
     modes = [specs.validate_traffic(m) for m in modes if m.strip()]
-    world = get_world(args.data)
-    slots = [s for s in args.slots.split(",") if s]
-    for slot in slots:
-        specs.check_slot(world, slot)
+    slots, data, egos = ego_grid(args)
+    world = get_world(data)
     tasks = []
     for slot in slots:
-        log = world.log(slot)
         identity = world.identity(slot)
-        for vid in world.pick_vehicles(slot, args.episodes):
-            start = int(log.track(vid).frames[0])
+        for vid, start in egos(world, slot):
             for spec in methods:
                 for traffic in modes:
                     if (spec.name == "expert" or spec.predictor == "oracle") and traffic != "replay":
@@ -102,9 +106,31 @@ def prepare(args) -> list[Task]:
                     key = EpisodeKey(slot, vid, spec.name, traffic, args.seed, start,
                                      checkpoint=spec.checkpoint, predictor=spec.predictor,
                                      options=spec.options, sumo=args.sumo, **identity)
-                    tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), args.data,
+                    tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), data,
                                       spec.factory_options()))
     return tasks
+
+
+def ego_grid(args):
+    """(slots, data directory, egos(world, slot) -> [(vehicle id, start frame), ...]) of --egos."""
+    from cosim import specs
+    from cosim.world import get_world
+
+    if args.egos == "test":
+        from cosim.test_egos import test_egos_grid
+
+        data, chosen = test_egos_grid(args.episodes, args.slots, args.egos_file, args.data)
+        return list(chosen), data, lambda world, slot: chosen[slot]
+    slots = [s for s in (args.slots or "0500-0515").split(",") if s]
+    world = get_world(args.data)
+    for slot in slots:
+        specs.check_slot(world, slot)
+
+    def egos(world, slot):
+        log = world.log(slot)
+        return [(vid, int(log.track(vid).frames[0])) for vid in world.pick_vehicles(slot, args.episodes)]
+
+    return slots, args.data, egos
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Examples:
   python scripts/make_dataset.py check data/trajectories-0500-0515.txt  # exit 0, or 2 + file:line error
   python scripts/make_dataset.py build-net                              # rebuild sumo_nets/i80/*.net.xml
   python scripts/make_dataset.py episodes --out /work/data/i80-episodes  # learning episodes (3 slots)
+  python scripts/make_dataset.py test-egos --dataset /work/data/i80-episodes  # cosim/data/test-egos.json
 """
 
 from __future__ import annotations
@@ -70,6 +71,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="do not store rendered frames (the loader renders them on the fly)")
     e.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    t = sub.add_parser("test-egos", help="the co-simulation egos of a dataset's test split, as a small JSON "
+                       "list (cosim.test_egos; evaluate.py --egos test)")
+    t.add_argument("--dataset", required=True, help="dataset directory (make_dataset.py episodes)")
+    t.add_argument("--data", default=None, help="its trajectories directory, if it was built from --data")
+    t.add_argument("--out", default=None, help="output JSON (default: cosim/data/test-egos.json)")
 
     b = sub.add_parser("build-net", help="rebuild the I-80 nets from sumo_nets/i80/*.xml with netconvert")
     b.add_argument("--sources", default=str(I80_DIR), help="directory of the plain-XML sources")
@@ -165,6 +172,20 @@ def cmd_episodes(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_test_egos(args: argparse.Namespace) -> int:
+    import shlex
+
+    from cosim.test_egos import DEFAULT_PATH, write_test_egos
+
+    out = Path(args.out) if args.out else DEFAULT_PATH
+    command = "python scripts/make_dataset.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    doc = write_test_egos(args.dataset, out, data_dir=args.data, command=command)
+    counts = ", ".join(f"{slot} {len(rows)}" for slot, rows in doc["egos"].items())
+    print(f"{out}: test egos {counts} (of {doc['dataset']['test_episodes']} test episodes; manifest "
+          f"{doc['dataset']['manifest_sha256'][:12]})")
+    return 0
+
+
 def main(argv=None) -> int:
     """Run a subcommand; bad input (`InputError`, NGSIM format errors included) is one line on stderr and
     exit status 2."""
@@ -178,7 +199,7 @@ def main(argv=None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     return {"record": cmd_record, "check": cmd_check, "build-net": cmd_build_net,
-            "episodes": cmd_episodes}[args.command](args)
+            "episodes": cmd_episodes, "test-egos": cmd_test_egos}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,228 @@
+"""The egos of the learning dataset's test split: the episodes the policies and forward models never saw.
+
+`write_test_egos` reads a dataset directory (ppuu.dataset: manifest.json, episodes.npy, split.npy) and
+writes a small JSON list, committed as `DEFAULT_PATH`, so that evaluation never needs the dataset:
+
+    {"format": "i80-cosim-test-egos", "version": 1,
+     "dataset": {"manifest_sha256": ..., "built_utc": ..., "code_version": ..., "split": {...}, ...},
+     "sources": {slot: {"sha256": <trajectories file>, "minutes": 15.0, "seed": 1}, ...},
+     "egos": {slot: [[vehicle_id, start_frame], ...] sorted by start frame}, "skipped": {...}}
+
+An ego is listed when its dataset episode is in the test split and the co-simulation can run it as an
+episode (`cosim.world.World.episode_vehicles`: it enters the study area, is logged past the success line,
+has the context plus 5 s of frames); start_frame is its first logged frame, the one `scripts/evaluate.py`
+starts every episode from.  The episodes run on the dataset's sources, not on the 2-minute default
+recordings (vehicle ids are ids of one log): `EgoList.data_dir` gives a directory of them (recorded into
+the cache on first use, like every recording) and refuses files whose sha256 is not the list's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import InputError
+
+FORMAT = "i80-cosim-test-egos"
+VERSION = 1
+DEFAULT_PATH = Path(__file__).resolve().parent / "data" / "test-egos.json"
+"""The committed list (written by `python scripts/make_dataset.py test-egos`)."""
+
+
+@dataclass(frozen=True)
+class TestEgo:
+    """One test-split ego: the key fields an episode of it needs."""
+
+    __test__ = False  # not a pytest class
+
+    slot: str
+    vehicle_id: int
+    start_frame: int
+    """Its first logged frame (the episode's start_frame)."""
+
+
+@dataclass(frozen=True)
+class EgoList:
+    """A loaded test-ego list."""
+
+    __test__ = False
+
+    path: Path
+    egos: dict[str, tuple[TestEgo, ...]]
+    """Per slot, sorted by start frame (then id)."""
+    sources: dict[str, dict]
+    """Per slot: sha256 of the trajectories file, and the recording's minutes and seed (or None for a
+    user's file)."""
+    manifest_sha256: str
+
+    @classmethod
+    def load(cls, path: str | Path = DEFAULT_PATH) -> EgoList:
+        """Read a list; an unreadable or foreign file is an `InputError` (one line)."""
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError(f"--egos-file {p}: no such file (write it: python scripts/make_dataset.py "
+                             "test-egos --dataset DIR)") from None
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise InputError(f"--egos-file {p}: unreadable ({type(exc).__name__})") from None
+        if not isinstance(d, dict) or d.get("format") != FORMAT or d.get("version") != VERSION:
+            raise InputError(f"--egos-file {p}: not a test-ego list (format {FORMAT!r} version {VERSION})")
+        egos = {slot: tuple(TestEgo(slot, int(v), int(f)) for v, f in rows)
+                for slot, rows in d["egos"].items()}
+        return cls(p, egos, dict(d["sources"]), str(d["dataset"]["manifest_sha256"]))
+
+    @property
+    def slots(self) -> tuple[str, ...]:
+        return tuple(self.egos)
+
+    def select(self, slot: str, n: int) -> list[TestEgo]:
+        """n egos of a slot spread evenly over its list (deterministic; all of them when n >= len), in
+        start order, as `World.pick_vehicles` spreads its picks."""
+        if slot not in self.egos:
+            raise InputError(f"--slots {slot}: not in the test-ego list {self.path} (slots: "
+                             f"{', '.join(self.slots)})")
+        egos = self.egos[slot]
+        if n >= len(egos):
+            return list(egos)
+        return [egos[i] for i in np.linspace(0, len(egos) - 1, n).round().astype(int)]
+
+    def data_dir(self, slots) -> Path:
+        """A directory of trajectories-<slot>.txt for `slots`: symlinks to the recordings the list was
+        written from (`cosim.record.default_slot_path` with the list's minutes and seed, recorded on
+        first use), their sha256 checked against the list's."""
+        from cosim.record import cache_dir, default_slot_path, sidecar_of, verified_sha256
+
+        out = cache_dir() / f"test-egos-{self.manifest_sha256[:12]}"
+        out.mkdir(parents=True, exist_ok=True)
+        for slot in slots:
+            src = self.sources[slot]
+            if src.get("minutes") is None:
+                raise InputError(f"--egos test: slot {slot} of {self.path} came from a user's file, not a "
+                                 "recording; pass that directory as --data")
+            path = default_slot_path(slot, minutes=float(src["minutes"]), seed=int(src["seed"]))
+            for target, link in ((path, out / f"trajectories-{slot}.txt"),
+                                 (sidecar_of(path), out / f"trajectories-{slot}.json")):
+                if target.is_file() and not (link.is_symlink() and os.readlink(link) == str(target)):
+                    tmp = link.with_name(f".{link.name}.{os.getpid()}")
+                    tmp.unlink(missing_ok=True)
+                    tmp.symlink_to(target)
+                    os.replace(tmp, link)  # atomic: parallel callers never see a missing link
+            self.check_source(slot, verified_sha256(path))
+        return out
+
+    def check_source(self, slot: str, sha256: str) -> None:
+        """The slot's trajectories must be the file the list was written from."""
+        want = self.sources[slot]["sha256"]
+        if sha256 != want:
+            raise InputError(f"--egos test: slot {slot}'s trajectories (sha256 {sha256[:12]}) are not the "
+                             f"ones {self.path} was written from ({want[:12]}): other data or a "
+                             "re-recorded slot; rewrite the list (make_dataset.py test-egos)")
+
+
+def test_egos_grid(episodes: int, slots: str | None = None, egos_file: str | Path | None = None,
+                   data: str | Path | None = None) -> tuple[str, dict[str, list[tuple[int, int]]]]:
+    """The egos of `evaluate.py --egos test`: (data directory, {slot: [(vehicle id, start frame), ...]})
+    with `episodes` egos per slot (`EgoList.select`).  slots: comma-separated (None: the list's); data: the
+    directory of the list's trajectories files (None: the recordings, `EgoList.data_dir`), checked."""
+    from cosim import specs
+    from cosim.world import get_world
+
+    ego_list = EgoList.load(egos_file or DEFAULT_PATH)
+    names = [s for s in slots.split(",") if s] if slots else list(ego_list.slots)
+    chosen = {slot: [(e.vehicle_id, e.start_frame) for e in ego_list.select(slot, episodes)]
+              for slot in names}
+    if data is None:
+        data = ego_list.data_dir(names)
+    else:
+        world = get_world(data)
+        for slot in names:
+            specs.check_slot(world, slot)
+            ego_list.check_source(slot, world.slot_sha256(slot))
+    return str(data), chosen
+
+
+test_egos_grid.__test__ = False  # not a pytest test
+
+
+def write_test_egos(dataset: str | Path, out: str | Path = DEFAULT_PATH, data_dir: str | Path | None = None,
+                    command: str = "") -> dict:
+    """Write the test-ego list of a dataset directory to `out`; returns the JSON object written.
+
+    data_dir: the directory of the dataset's trajectories files where they were a user's (--data of the
+    build); None for our recordings (re-recorded from the manifest's minutes and seed if not cached).
+    command: the command line that wrote it (provenance).
+    """
+    from cosim.record import default_slot_path
+    from cosim.world import World
+    from ppuu.dataset import EPISODE_COLUMNS, SPLITS
+
+    root = Path(dataset)
+    mpath = root / "manifest.json"
+    if not mpath.is_file():
+        raise InputError(f"--dataset {root}: no manifest.json (not a dataset directory)")
+    raw = mpath.read_bytes()
+    manifest = json.loads(raw)
+    episodes = np.load(root / "episodes.npy", allow_pickle=False)
+    split = np.load(root / "split.npy", allow_pickle=False)
+    test = episodes[split == SPLITS.index("test")]
+    col = {name: i for i, name in enumerate(EPISODE_COLUMNS)}
+
+    links = Path(tempfile.mkdtemp(prefix="test-egos-sources-"))
+    sources, egos, skipped = {}, {}, {}
+    try:
+        for src in manifest["sources"]:
+            slot = src["slot"]
+            if data_dir is not None:
+                path, minutes, seed = Path(data_dir) / f"trajectories-{slot}.txt", None, None
+            elif src.get("minutes") is not None:
+                minutes, seed = float(src["minutes"]), int(src["seed"])
+                path = default_slot_path(slot, minutes=minutes, seed=seed)
+            else:
+                raise InputError(f"{mpath}: slot {slot} came from {src['path']}; pass its directory as "
+                                 "--data")
+            (links / f"trajectories-{slot}.txt").symlink_to(Path(path).resolve())
+        world = World(links)
+        for src in manifest["sources"]:
+            slot = src["slot"]
+            sha = world.slot_sha256(slot)
+            sources[slot] = {"sha256": sha, "minutes": None, "seed": None} if data_dir is not None else {
+                "sha256": sha, "minutes": float(src["minutes"]), "seed": int(src["seed"])}
+            slot_index = manifest["slots"].index(slot)
+            ids = sorted({int(v) for v in test[test[:, col["slot"]] == slot_index, col["vehicle_id"]]})
+            eligible = set(world.episode_vehicles(slot).tolist())
+            log = world.log(slot)
+            rows = sorted((int(log.track(v).frames[0]), v) for v in ids if v in eligible)
+            egos[slot] = [[v, f] for f, v in rows]
+            skipped[slot] = len(ids) - len(rows)
+    finally:
+        for p in links.iterdir():
+            p.unlink()
+        links.rmdir()
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "written_by": command,
+        "dataset": {"root": str(root.resolve()), "manifest_sha256": hashlib.sha256(raw).hexdigest(),
+                    "built_utc": manifest.get("built_utc"), "code_version": manifest.get("code_version"),
+                    "split": manifest.get("split"),
+                    "test_episodes": int(len(test))},
+        "criterion": "test-split episode (split.npy == 2) whose vehicle World.episode_vehicles accepts; "
+                     "start_frame = the vehicle's first logged frame",
+        "sources": sources,
+        "skipped": skipped,
+        "egos": egos,
+    }
+    # One line per ego: the list stays readable and its diffs small.
+    head = json.dumps({k: v for k, v in doc.items() if k != "egos"}, indent=1)[:-2]
+    body = ",\n".join(f'  {json.dumps(slot)}: [\n' + ",\n".join(f"   {json.dumps(r)}" for r in rows) + "\n  ]"
+                      for slot, rows in egos.items())
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(f'{head},\n "egos": {{\n{body}\n }}\n}}\n')
+    return json.loads(Path(out).read_text())

@@ -1,0 +1,332 @@
+#!/usr/bin/env python3
+"""The paper's Table 1 by one command: every ego method x traffic on the test egos, over the policy seeds.
+
+  python scripts/table1.py --out docs/data/table1/records.jsonl --workers 2 \\
+      --table docs/data/table1/table1.md --plot docs/table1-failures.png
+  python scripts/table1.py --quick --out runs/t1.jsonl          # a minute-scale smoke run
+  python scripts/table1.py ... --report                         # the table and plot only, nothing runs
+
+Egos: --episodes per slot from the learning dataset's test split (cosim/data/test-egos.json, as
+`evaluate.py --egos test`), on the recordings the dataset was built from.  Ego methods (--methods):
+cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3), dfm-km-mpc (constant-velocity
+predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu), expert (replay only),
+idm; cfm-km-mpc only when asked (about 1 s per step).  Traffic (--traffic): replay, sumo, cfm-km-pl,
+cfm-pl (every other car driven by the shipped policy), dfm-km-mpc (every other car planned by DFM-KM MPC,
+constant-velocity predictor, in one batched optimisation).
+
+Seeds (--seeds 1,2,3) pair as follows: run s uses the ego policy of seed s (METHOD-cpu-sS), the traffic
+policy of seed s (cfm-km-pl@cfm-km-pl-cpu-sS) and episode seed s (SUMO's seed, the traffic assignment).
+A cell in which nothing depends on the seed (a non-learned ego in replay or in DFM-KM-MPC traffic: both
+deterministic) runs once, as seed 1, and reports one seed.  Each record names its ego checkpoint (hash)
+and its canonical traffic (METHOD@REF#HASH12), so the policy seeds are part of every episode key.
+
+Scale: --scale TRAFFIC=EPISODES[:MAX_STEPS] gives one traffic column fewer egos per seed (the first
+EPISODES of the egos taken in turn from each slot) and a step cap (DFM-KM-MPC traffic takes ~1.7 s a
+step).  A cell capped below 1500 steps (150 s, the default; by --max-steps or --scale) counts collisions
+and off-road as failures, not the episodes cut at the cap.
+--quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps.
+
+Records are appended to --out as they finish; a rerun resumes (runs only what is missing, retries error
+records).  The table and plot count only the records of the grid asked for.  Exit status: 0 ok, 1 an
+episode failed, 2 bad input (one line, before anything runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
+
+POLICIES = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
+"""Learned ego methods with shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
+LEARNED_PREDICTOR = "dfm-km@dfm-km-cpu"
+METHODS = {
+    # option name: (table label, controller, predictor)
+    "cfm-pl": ("cfm-pl", "cfm-pl", ""),
+    "cfm-km-pl": ("cfm-km-pl", "cfm-km-pl", ""),
+    "dfm-km-pl": ("dfm-km-pl", "dfm-km-pl", ""),
+    "cfm-km-mpc": ("cfm-km-mpc", "cfm-km-mpc", ""),
+    "dfm-km-mpc": ("dfm-km-mpc (cv)", "dfm-km-mpc", "constant-velocity"),
+    "dfm-km-mpc:dfm-km": ("dfm-km-mpc (dfm-km)", "dfm-km-mpc", LEARNED_PREDICTOR),
+    "expert": ("expert", "expert", ""),
+    "idm": ("idm", "idm", ""),
+}
+"""Ego methods: --methods name -> (label in the table, controller, predictor)."""
+DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
+TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc")
+"""Traffic columns, in table order."""
+SEEDED_TRAFFIC = ("sumo", "cfm-km-pl", "cfm-pl")
+"""Traffic whose episodes depend on the seed (SUMO's seed, the traffic policy's seed)."""
+FULL_STEPS = 1500
+"""EpisodeConfig's default max_steps (150 s): an episode that long has not been cut short."""
+QUICK = {"episodes": 1, "seeds": "1", "max_steps": 60, "scale": ("dfm-km-mpc=1:20",)}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One grid point: ego method x traffic x seed x ego."""
+
+    method: str
+    """--methods name."""
+    traffic: str
+    """Traffic column name."""
+    seed: int
+    slot: str
+    vehicle_id: int
+    start_frame: int
+    max_steps: int
+    capped: bool
+    """max_steps is below FULL_STEPS (--max-steps or the column's --scale cap): a timeout there is an
+    episode cut short, not a failure."""
+
+
+def parse_scale(items, traffic: list[str]) -> dict[str, tuple[int, int | None]]:
+    """--scale TRAFFIC=EPISODES[:MAX_STEPS] -> {traffic: (episodes per seed, max steps or None)}."""
+    from cosim import specs
+
+    out = {}
+    for item in items:
+        name, eq, rest = item.partition("=")
+        n, _, cap = rest.partition(":")
+        try:
+            value = (int(n), int(cap) if cap else None)
+        except ValueError:
+            raise InputError(f"--scale {item!r}: expected TRAFFIC=EPISODES[:MAX_STEPS]") from None
+        if not eq or name not in TRAFFIC:
+            raise InputError(f"--scale {item!r}: traffic must be one of {', '.join(TRAFFIC)}")
+        if name not in traffic:
+            raise InputError(f"--scale {item!r}: {name} is not in --traffic")
+        specs.check_count("--scale episodes", value[0])
+        if value[1] is not None:
+            specs.check_count("--scale max steps", value[1])
+        out[name] = value
+    return out
+
+
+def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[str, list[tuple[int, int]]],
+         max_steps: int, scale: dict[str, tuple[int, int | None]]) -> list[Run]:
+    """Every run of the table, cheap columns first (traffic in TRAFFIC order, then seed, ego, method).
+
+    egos: per slot, (vehicle id, start frame) in list order; a column of --scale takes the first EPISODES
+    of them in turn from each slot (slot 1's first, slot 2's first, ..., slot 1's second, ...)."""
+    interleaved = []
+    for i in range(max(map(len, egos.values()), default=0)):
+        interleaved += [(slot, *es[i]) for slot, es in egos.items() if i < len(es)]
+    runs = []
+    for t in [t for t in TRAFFIC if t in traffic]:
+        n, cap = scale.get(t, (len(interleaved), None))
+        steps = min(cap, max_steps) if cap is not None else max_steps
+        for seed in seeds:
+            for slot, vid, start in interleaved[:n]:
+                for m in methods:
+                    if m == "expert" and t != "replay":
+                        continue  # the expert needs the log
+                    if m not in POLICIES and t not in SEEDED_TRAFFIC and seed != seeds[0]:
+                        continue  # deterministic: the same episode for every seed
+                    runs.append(Run(m, t, seed, slot, vid, start, steps, steps < FULL_STEPS))
+    return runs
+
+
+def build_tasks(runs: list[Run], data: str | None):
+    """(tasks, cell of a key id -> (label, traffic, seed, capped)) of the runs (specs validated once)."""
+    from cosim import specs
+    from cosim.episode import EpisodeConfig
+    from cosim.evaluate import Task
+    from cosim.results import EpisodeKey
+    from cosim.world import get_world
+    from ppuu.models.policy import ASSETS
+
+    world = get_world(data)
+    cache: dict = {}
+
+    def controller(m: str, seed: int):
+        key = (m, seed if m in POLICIES else 0)
+        if key not in cache:
+            _, name, predictor = METHODS[m]
+            spec = f"{name}@{ASSETS / f'{name}-cpu-s{seed}.safetensors'}" if m in POLICIES else name
+            cache[key] = specs.validate_controller(spec, "", predictor)
+        return cache[key]
+
+    def traffic_spec(t: str, seed: int) -> str:
+        key = ("traffic", t, seed if t in POLICIES else 0)
+        if key not in cache:
+            cache[key] = specs.validate_traffic(f"{t}@{t}-cpu-s{seed}" if t in POLICIES else t)
+        return cache[key]
+
+    tasks, cells = [], {}
+    identity = {}
+    for r in runs:
+        spec = controller(r.method, r.seed)
+        if r.slot not in identity:
+            identity[r.slot] = world.identity(r.slot)
+        key = EpisodeKey(r.slot, r.vehicle_id, spec.name, traffic_spec(r.traffic, r.seed), r.seed,
+                         r.start_frame, checkpoint=spec.checkpoint, predictor=spec.predictor,
+                         options=spec.options, **identity[r.slot])
+        tasks.append(Task(key, EpisodeConfig(max_steps=r.max_steps), data, spec.factory_options()))
+        cells[key.id()] = (METHODS[r.method][0], r.traffic, r.seed, r.max_steps if r.capped else None)
+    return tasks, cells
+
+
+def report(records, cells: dict, methods: list[str], traffic: list[str]):
+    """The cell summaries of the grid's records, in table order (methods as given, then traffic)."""
+    from cosim.tables import group, summarise
+
+    groups = group(records, lambda r: cells[r.key_id()][:3] if r.key_id() in cells else None)
+    caps = {(c[0], c[1]): c[3] for c in cells.values()}
+    out = []
+    for m in methods:
+        label = METHODS[m][0]
+        for t in [t for t in TRAFFIC if t in traffic]:
+            if (label, t) in groups:
+                out.append(summarise(label, t, groups[(label, t)], caps[(label, t)]))
+    return out
+
+
+def plot(cells, path: str | Path, title: str = "") -> None:
+    """Grouped bars of the failure rate per ego method (groups) and traffic (bars), error bars = std over
+    seeds (none for a one-seed cell); capped cells hatched."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    methods = list(dict.fromkeys(c.method for c in cells))
+    traffic = [t for t in TRAFFIC if any(c.traffic == t for c in cells)]
+    by = {(c.method, c.traffic): c for c in cells}
+    width = 0.8 / max(len(traffic), 1)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(methods) + 2), 4.2))
+    for j, t in enumerate(traffic):
+        xs, ys, es, hatch = [], [], [], []
+        for i, m in enumerate(methods):
+            c = by.get((m, t))
+            if c is not None:
+                xs.append(i + (j - (len(traffic) - 1) / 2) * width)
+                ys.append(c.failure.mean)
+                es.append(c.failure.std if c.failure.seeds > 1 else 0.0)
+                hatch.append(c.capped is not None)
+        bars = ax.bar(xs, ys, width, yerr=es, capsize=2, label=t)
+        for b, h in zip(bars, hatch, strict=True):
+            if h:
+                b.set_hatch("//")
+    ax.set_xticks(np.arange(len(methods)), methods, rotation=20, ha="right")
+    ax.set_ylabel("episode failure rate [%]")
+    ax.set_ylim(0, 105)
+    ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 5), loc="upper center",
+              bbox_to_anchor=(0.5, -0.28))
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--methods", default=DEFAULT_METHODS, help=f"ego methods, of {', '.join(METHODS)}")
+    p.add_argument("--traffic", default=",".join(TRAFFIC), help="traffic columns")
+    p.add_argument("--seeds", default="1,2,3", help="policy / episode seeds (shipped: 1,2,3)")
+    p.add_argument("--episodes", type=int, default=17, help="test egos per slot")
+    p.add_argument("--slots", default=None, help="slots (default: the test-ego list's)")
+    p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
+    p.add_argument("--data", default=None, help="the list's trajectories directory (default: recordings)")
+    p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode")
+    p.add_argument("--scale", action="append", default=[], metavar="TRAFFIC=EPISODES[:MAX_STEPS]",
+                   help="fewer egos per seed and a step cap for one traffic column (repeatable)")
+    p.add_argument("--quick", action="store_true", help="smoke scale (overrides the scale options)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--out", required=True, help="JSONL records (appended; a rerun resumes)")
+    p.add_argument("--table", default=None, help="write the Markdown table here")
+    p.add_argument("--plot", default=None, help="write the PNG plot here")
+    p.add_argument("--report", action="store_true", help="only the table and plot from --out's records")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.episodes, args.seeds = QUICK["episodes"], QUICK["seeds"]
+        args.max_steps, args.scale = QUICK["max_steps"], list(QUICK["scale"])
+    return args
+
+
+def prepare(args):
+    """Validate the input; -> (tasks, cells, methods, traffic).  InputError before anything runs."""
+    from cosim import specs
+    from cosim.test_egos import test_egos_grid
+
+    specs.check_count("--episodes", args.episodes)
+    specs.check_count("--workers", args.workers)
+    specs.check_count("--max-steps", args.max_steps)
+    specs.check_out(args.out)
+    for flag, path in (("--table", args.table), ("--plot", args.plot)):
+        if path:
+            specs.check_out(path, flag)
+    specs.check_data_dir(args.data)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise InputError(f"--methods {m!r}: unknown; available: {', '.join(METHODS)}")
+    traffic = [t.strip() for t in args.traffic.split(",") if t.strip()]
+    for t in traffic:
+        if t not in TRAFFIC:
+            raise InputError(f"--traffic {t!r}: unknown; available: {', '.join(TRAFFIC)}")
+    if not methods or not traffic:
+        raise InputError("--methods and --traffic must each name at least one")
+    try:
+        seeds = sorted({int(s) for s in args.seeds.split(",") if s.strip()})
+    except ValueError:
+        raise InputError(f"--seeds {args.seeds!r}: expected comma-separated integers") from None
+    if not seeds or min(seeds) < 1:
+        raise InputError(f"--seeds {args.seeds!r}: need seeds >= 1 (shipped policies: 1, 2, 3)")
+    scale = parse_scale(args.scale, traffic)
+    data, egos = test_egos_grid(args.episodes, args.slots, args.egos_file, args.data)
+    runs = grid(methods, traffic, seeds, egos, args.max_steps, scale)
+    tasks, cells = build_tasks(runs, data)
+    return tasks, cells, methods, traffic
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        tasks, cells, methods, traffic = prepare(args)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from cosim.evaluate import latest_results, run_batch
+    from cosim.tables import markdown_table
+
+    errors = 0
+    if not args.report:
+        done = {k for k, r in latest_results(args.out).items() if r.outcome != "error"}
+        todo = sum(t.key.id() not in done for t in tasks)
+        print(f"{len(tasks)} episodes in the grid, {todo} to run")
+        backend = args.backend or ("process" if args.workers > 1 else "sequential")
+        results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
+                            ray_address=args.ray_address, progress=not args.no_progress)
+        errors = sum(r.outcome == "error" for r in results)
+    records = list(latest_results(args.out).values())
+    summaries = report(records, cells, methods, traffic)
+    missing = len(cells) - sum(1 for r in records if r.key_id() in cells and r.outcome != "error")
+    text = markdown_table(summaries, traffic_columns=True)
+    if missing:
+        text += f"\n{missing} of the grid's {len(cells)} episodes have no record yet (or an error record).\n"
+    print(text)
+    if args.table:
+        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.table).write_text(text)
+    if args.plot and summaries:
+        plot(summaries, args.plot, f"failure rate per ego method and traffic (test egos, seeds {args.seeds})")
+    if errors:
+        print(f"{errors} episodes failed with an error (records in {args.out}; a rerun retries them)",
+              file=sys.stderr)
+    return EXIT_EPISODE_FAILED if errors else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -113,6 +113,12 @@ class DfmKmMpcConfig:
     on a CPU one ego at a time is fastest (measured: 9.1 / 9.6 / 11.2 ms per ego at B = 150 for
     1 / 2 / 4), since its lists stay in cache and need no padding to other egos' lengths.  Results
     do not depend on it beyond float rounding."""
+    min_pixel: float = 0.0
+    """Opt-in approximation: frame values <= min_pixel count as 0.  0 (the default): the exact C^km.
+    A learned model's frames are dense (its sigmoid never gives an exact 0, so every pixel of every
+    channel is an entry of the sparse backend: ~5,600 per step against ~1,300 for a rendered frame);
+    at 0.01 about a third of them remain, and a dropped pixel would have added at most
+    0.01^p = 1e-4 of a full pixel's cost (p = 2)."""
 
     def __post_init__(self):
         if self.horizon < 2 or self.iterations < 0:
@@ -127,6 +133,8 @@ class DfmKmMpcConfig:
                 f"DfmKmMpcConfig.action_mean/std: expected two values, std > 0, got "
                 f"{self.action_mean}, {self.action_std}"
             )
+        if not 0.0 <= self.min_pixel < 1.0:
+            raise ValueError(f"DfmKmMpcConfig.min_pixel must be in [0, 1), got {self.min_pixel}")
         if self.chunk_egos < 1:
             raise ValueError(f"DfmKmMpcConfig.chunk_egos must be >= 1, got {self.chunk_egos}")
         if self.backend not in ("sparse", "autograd"):
@@ -625,6 +633,8 @@ class DfmKmMpc:
             )
             prev_plan = None if prev_plan is None else prev_plan.cpu()
         with torch.no_grad():
+            if self.config.min_pixel > 0:
+                frames = torch.where(frames > self.config.min_pixel, frames, 0.0)
             z0 = self.initial_plan(ego_states, prev_plan)
             if self.config.backend == "autograd":
                 z, terms = self._optimise_autograd(ego_states, ref_states, frames, lengths, widths, z0)

@@ -21,6 +21,12 @@ they are not measured (reported as null).
 
 --bench adds the speed targets of issue 9 (JSON): a cpu-preset policy step at batch 1 and 150 (warm
 cache and cold), and the DFM-KM / CFM-KM MPC time ratio with the same forward model.
+
+*Re-predicting every k steps* (--predict-every K, default 4; 1 leaves the rows out): the DFM-KM MPC
+rows once more with `PlanSchedule(predict_every=K)` (ppuu.planning: the plan is optimised every step,
+the environment predicted every K-th step, T + K - 1 frames ahead, and shifted in between).  The paper
+re-predicts every step; this is an opt-in setting.  Its time per step is the mean over a whole number
+of K-step cycles (a median would pick a step without a prediction).
 """
 
 from __future__ import annotations
@@ -52,8 +58,8 @@ def time_controller(ctl, obs_list) -> dict:
         ctl.act(obs)
         times.append((time.perf_counter() - t0) * 1e3)
     rest = times[1:] or times
-    return {"first_ms": times[0], "ms": statistics.median(rest), "ms_min": min(rest),
-            "ms_std": statistics.pstdev(rest), "steps": len(rest)}
+    return {"first_ms": times[0], "ms": statistics.median(rest), "ms_mean": statistics.fmean(rest),
+            "ms_min": min(rest), "ms_std": statistics.pstdev(rest), "steps": len(rest)}
 
 
 def action_spread(policies, examples, batch_size: int = 100) -> dict:
@@ -92,6 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=2, help="episodes the steps are taken from (default 2)")
     p.add_argument("--examples", type=int, default=1000, help="dataset examples of the spread (default 1000)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--predict-every", type=int, default=4,
+                   help="also time DFM-KM MPC re-predicting every K steps (default 4; 1: not)")
     p.add_argument("--bench", action="store_true",
                    help="also the speed targets (policy b1 / b150, MPC ratio)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
@@ -106,7 +114,7 @@ def main(argv=None) -> int:
     from ppuu.dataset import open_dataset
     from ppuu.models.policy import ASSETS, load_policy
     from ppuu.models.predictor import learned_predictor
-    from ppuu.planning import DfmKmMpcController
+    from ppuu.planning import DfmKmMpcController, PlanSchedule
     from ppuu.policies import PolicyController, observations_from_batch, resolve_fm
 
     torch.set_num_threads(args.threads)
@@ -137,10 +145,23 @@ def main(argv=None) -> int:
         controllers["dfm-km-mpc"] = lambda: DfmKmMpcController(learned_predictor(str(dfm_km)))
         controllers["dfm-km-mpc (cfm-km fm, zero actions)"] = lambda: DfmKmMpcController(
             ZeroActionPredictor(cfm_km))
+        kp = args.predict_every
+        if kp > 1:
+            every = PlanSchedule(predict_every=kp)
+            controllers[f"dfm-km-mpc, predict every {kp}"] = lambda: DfmKmMpcController(
+                learned_predictor(str(dfm_km)), schedule=every)
+            controllers[f"dfm-km-mpc (cfm-km fm, zero actions), predict every {kp}"] = lambda: \
+                DfmKmMpcController(ZeroActionPredictor(cfm_km), schedule=every)
         timing = {}
         for name, make in controllers.items():
             n_steps = args.mpc_steps if "mpc" in name else args.steps
+            cycles = "predict every" in name
+            if cycles:  # whole cycles: the first call predicts, then every kp-th after kp - 1 without
+                n_steps = kp * -(-n_steps // kp)
             runs = [time_controller(make(), obs[: n_steps + 1]) for obs in singles]
+            if cycles:
+                for r in runs:
+                    r["ms"] = r["ms_mean"]
             timing[name] = {"ms": statistics.median(r["ms"] for r in runs),
                             "ms_std": statistics.median(r["ms_std"] for r in runs),
                             "first_ms": statistics.median(r["first_ms"] for r in runs),
@@ -154,7 +175,8 @@ def main(argv=None) -> int:
             spread[m] = action_spread([load_policy(ckpt(m, s)) for s in seeds], ex)
             print(f"spread {m:12s} accel {spread[m]['accel']:.3f}  turn {spread[m]['turn']:.3f}  "
                   f"avg {spread[m]['avg']:.3f}", flush=True)
-        result = {"threads": args.threads, "timing_ms_per_step": timing, "spread": spread, "paper": PAPER,
+        result = {"threads": args.threads, "predict_every": kp, "timing_ms_per_step": timing,
+                  "spread": spread, "paper": PAPER,
                   "policies": str(pdir), "seeds": seeds, "fm": {"cfm-km": str(cfm_km), "dfm-km": str(dfm_km)},
                   "episodes": [ds.episode(int(e)) for e in index.episodes]}
         if args.bench:
@@ -165,6 +187,12 @@ def main(argv=None) -> int:
             same = timing["dfm-km-mpc (cfm-km fm, zero actions)"]["ms"] / timing["cfm-km-mpc"]["ms"]
             b["dfm_over_cfm_km_mpc_same_fm"] = same
             b["dfm_over_cfm_km_mpc"] = timing["dfm-km-mpc"]["ms"] / timing["cfm-km-mpc"]["ms"]
+            if kp > 1:
+                cfm_ms = timing["cfm-km-mpc"]["ms"]
+                b[f"dfm_over_cfm_km_mpc_same_fm_predict_every_{kp}"] = timing[
+                    f"dfm-km-mpc (cfm-km fm, zero actions), predict every {kp}"]["ms"] / cfm_ms
+                b[f"dfm_over_cfm_km_mpc_predict_every_{kp}"] = timing[
+                    f"dfm-km-mpc, predict every {kp}"]["ms"] / cfm_ms
             result["bench"] = b
             print(json.dumps(b, indent=1))
     except (InputError, CheckpointError) as exc:
@@ -175,6 +203,7 @@ def main(argv=None) -> int:
           "| average (paper) |")
     print("|---|---:|---:|---:|---:|")
     rows = list(METHODS) + ["cfm-km-mpc", "dfm-km-mpc", "dfm-km-mpc (cfm-km fm, zero actions)"]
+    rows += [m for m in timing if "predict every" in m]
     for m in rows:
         pp = PAPER.get(m, {})
         s = spread.get(m)

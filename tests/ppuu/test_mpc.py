@@ -209,3 +209,20 @@ def test_bench_mpc_reports_timings():
     assert out["batch"] == 2 and out["ms_per_step"] > 0
     assert out["ms_per_ego"] == pytest.approx(out["ms_per_step"] / 2)
     assert out["pixels_per_frame"] > 100
+
+
+def test_min_pixel_drops_faint_pixels_and_barely_changes_the_plan():
+    # A learned model's frames are dense: a faint haze everywhere, here 0.004 on every channel.
+    ego, refs, frames, lengths, widths = _road(15.0, cars=[(100.0 + L + 25.0, -1.5 * LANE)])
+    hazy = frames.clamp_min(0.004)
+    approx = DfmKmMpc(DfmKmMpcConfig(min_pixel=0.01)).plan(ego, refs, hazy, lengths, widths)
+    exact = DfmKmMpc(DfmKmMpcConfig())
+    # Exactly the exact planner on the frames with the faint pixels zeroed ...
+    cleared = exact.plan(ego, refs, torch.where(hazy > 0.01, hazy, 0.0), lengths, widths)
+    assert torch.equal(approx.actions, cleared.actions)
+    # ... and close to it on the hazy frames, which differ from the clean ones only by the haze.
+    dense = exact.plan(ego, refs, hazy, lengths, widths)
+    assert torch.allclose(approx.actions, dense.actions, atol=1e-3)  # measured: 1.5e-5 m/s^2
+    assert not torch.equal(approx.actions, dense.actions)
+    with pytest.raises(ValueError, match="min_pixel"):
+        DfmKmMpcConfig(min_pixel=1.0)

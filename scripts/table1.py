@@ -20,10 +20,10 @@ A cell in which nothing depends on the seed (a non-learned ego in replay or in D
 deterministic) runs once, as seed 1, and reports one seed.  Each record names its ego checkpoint (hash)
 and its canonical traffic (METHOD@REF#HASH12), so the policy seeds are part of every episode key.
 
-Scale: --scale TRAFFIC=EPISODES[:MAX_STEPS] gives one traffic column fewer egos per seed (the first
-EPISODES of the egos taken in turn from each slot) and a step cap (DFM-KM-MPC traffic takes ~1.7 s a
-step).  A cell capped below 1500 steps (150 s, the default; by --max-steps or --scale) counts collisions
-and off-road as failures, not the episodes cut at the cap.
+Scale: --scale NAME=EPISODES[:MAX_STEPS] gives a traffic column, an ego method or one METHOD/TRAFFIC
+cell fewer egos per seed (the first EPISODES of the egos taken in turn from each slot) and a step cap
+(DFM-KM-MPC traffic takes ~1.7 s a step).  A cell capped below 1500 steps (150 s, the default; by
+--max-steps or --scale) counts collisions and off-road as failures, not the episodes cut at the cap.
 --quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps.
 
 Records are appended to --out as they finish; a rerun resumes (runs only what is missing, retries error
@@ -85,8 +85,9 @@ class Run:
     episode cut short, not a failure."""
 
 
-def parse_scale(items, traffic: list[str]) -> dict[str, tuple[int, int | None]]:
-    """--scale TRAFFIC=EPISODES[:MAX_STEPS] -> {traffic: (episodes per seed, max steps or None)}."""
+def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, tuple[int, int | None]]:
+    """--scale NAME=EPISODES[:MAX_STEPS], NAME a traffic column, an ego method or METHOD/TRAFFIC ->
+    {name: (episodes per seed, max steps or None)}."""
     from cosim import specs
 
     out = {}
@@ -96,11 +97,14 @@ def parse_scale(items, traffic: list[str]) -> dict[str, tuple[int, int | None]]:
         try:
             value = (int(n), int(cap) if cap else None)
         except ValueError:
-            raise InputError(f"--scale {item!r}: expected TRAFFIC=EPISODES[:MAX_STEPS]") from None
-        if not eq or name not in TRAFFIC:
-            raise InputError(f"--scale {item!r}: traffic must be one of {', '.join(TRAFFIC)}")
-        if name not in traffic:
-            raise InputError(f"--scale {item!r}: {name} is not in --traffic")
+            raise InputError(f"--scale {item!r}: expected NAME=EPISODES[:MAX_STEPS]") from None
+        m, slash, t = name.partition("/")
+        names = [m, t] if slash else [name]
+        if not eq or any(x not in TRAFFIC and x not in METHODS for x in names):
+            raise InputError(f"--scale {item!r}: NAME must be a traffic ({', '.join(TRAFFIC)}), a method "
+                             f"({', '.join(METHODS)}) or METHOD/TRAFFIC")
+        if any(x not in traffic and x not in methods for x in names):
+            raise InputError(f"--scale {item!r}: {name} is not in --methods / --traffic")
         specs.check_count("--scale episodes", value[0])
         if value[1] is not None:
             specs.check_count("--scale max steps", value[1])
@@ -112,18 +116,26 @@ def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[st
          max_steps: int, scale: dict[str, tuple[int, int | None]]) -> list[Run]:
     """Every run of the table, cheap columns first (traffic in TRAFFIC order, then seed, ego, method).
 
-    egos: per slot, (vehicle id, start frame) in list order; a column of --scale takes the first EPISODES
-    of them in turn from each slot (slot 1's first, slot 2's first, ..., slot 1's second, ...)."""
+    egos: per slot, (vehicle id, start frame) in list order.  A cell limited by --scale (its traffic, its
+    method or METHOD/TRAFFIC; the smallest limits that apply) takes the first EPISODES of the egos taken in
+    turn from each slot (slot 1's first, slot 2's first, ..., slot 1's second, ...)."""
     interleaved = []
     for i in range(max(map(len, egos.values()), default=0)):
         interleaved += [(slot, *es[i]) for slot, es in egos.items() if i < len(es)]
+
+    def limits(m: str, t: str) -> tuple[int, int]:
+        applied = [scale[k] for k in (t, m, f"{m}/{t}") if k in scale]
+        n = min([len(interleaved), *(a[0] for a in applied)])
+        return n, min([max_steps, *(a[1] for a in applied if a[1] is not None)])
+
     runs = []
     for t in [t for t in TRAFFIC if t in traffic]:
-        n, cap = scale.get(t, (len(interleaved), None))
-        steps = min(cap, max_steps) if cap is not None else max_steps
         for seed in seeds:
-            for slot, vid, start in interleaved[:n]:
+            for i, (slot, vid, start) in enumerate(interleaved):
                 for m in methods:
+                    n, steps = limits(m, t)
+                    if i >= n:
+                        continue
                     if m == "expert" and t != "replay":
                         continue  # the expert needs the log
                     if m not in POLICIES and t not in SEEDED_TRAFFIC and seed != seeds[0]:
@@ -237,8 +249,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
     p.add_argument("--data", default=None, help="the list's trajectories directory (default: recordings)")
     p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode")
-    p.add_argument("--scale", action="append", default=[], metavar="TRAFFIC=EPISODES[:MAX_STEPS]",
-                   help="fewer egos per seed and a step cap for one traffic column (repeatable)")
+    p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS]",
+                   help="fewer egos per seed and a step cap for a traffic column, a method or METHOD/TRAFFIC "
+                        "(repeatable)")
     p.add_argument("--quick", action="store_true", help="smoke scale (overrides the scale options)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
@@ -284,7 +297,7 @@ def prepare(args):
         raise InputError(f"--seeds {args.seeds!r}: expected comma-separated integers") from None
     if not seeds or min(seeds) < 1:
         raise InputError(f"--seeds {args.seeds!r}: need seeds >= 1 (shipped policies: 1, 2, 3)")
-    scale = parse_scale(args.scale, traffic)
+    scale = parse_scale(args.scale, methods, traffic)
     data, egos = test_egos_grid(args.episodes, args.slots, args.egos_file, args.data)
     runs = grid(methods, traffic, seeds, egos, args.max_steps, scale)
     tasks, cells = build_tasks(runs, data)

@@ -60,6 +60,12 @@ def test_grid_pairs_seeds_and_skips_what_does_not_depend_on_them():
     assert [(r.slot, r.vehicle_id, r.max_steps, r.capped) for r in mpc] == [
         ("a", 1, 7, True), ("b", 3, 7, True)]
     assert all(r.max_steps == 1500 and not r.capped for r in runs if r.traffic != "dfm-km-mpc")
+    # Method and cell limits: the smallest that apply.
+    lim = table1.grid(["idm", "expert"], ["replay", "sumo"], [1], egos, 1500,
+                      {"idm": (2, None), "idm/sumo": (1, 50), "sumo": (3, 80)})
+    assert [(r.method, r.traffic, r.vehicle_id, r.max_steps) for r in lim] == [
+        ("idm", "replay", 1, 1500), ("expert", "replay", 1, 1500), ("idm", "replay", 3, 1500),
+        ("expert", "replay", 3, 1500), ("expert", "replay", 2, 1500), ("idm", "sumo", 1, 50)]
     short = table1.grid(["idm"], ["replay", "dfm-km-mpc"], [1], egos, 10, {"dfm-km-mpc": (1, 70)})
     assert [(r.traffic, r.max_steps, r.capped) for r in short] == [("replay", 10, True)] * 3 + [
         ("dfm-km-mpc", 10, True)]
@@ -158,9 +164,10 @@ def test_table_and_plot_from_synthetic_records(tmp_path):
     (["--traffic", "idm"], "--traffic 'idm': unknown"),
     (["--seeds", "0"], "--seeds '0'"),
     (["--seeds", "a"], "integers"),
-    (["--scale", "dfm-km-mpc=x"], "TRAFFIC=EPISODES"),
+    (["--scale", "dfm-km-mpc=x"], "NAME=EPISODES"),
     (["--scale", "sumo=0"], "must be >= 1"),
-    (["--traffic", "replay", "--scale", "sumo=1"], "not in --traffic"),
+    (["--scale", "idm/nope=1"], "NAME must be"),
+    (["--traffic", "replay", "--scale", "sumo=1"], "not in --methods / --traffic"),
     (["--episodes", "0"], "--episodes 0"),
     (["--slots", "0400-0415"], "not in the test-ego list"),
 ])

@@ -83,13 +83,37 @@ class EpisodeConfig:
     """Keep every step's raster and the vehicle boxes (for videos); costs memory."""
 
 
+LOG_CONTEXT = " (log context)"
+"""Suffix of a controlled traffic vehicle's label while it still follows its log (its first CONTEXT
+frames, before its controller takes over)."""
+
+
 @dataclass
 class EpisodeTrace:
     """What a video needs: per step, the ego raster and every vehicle's box."""
 
     rasters: list = field(default_factory=list)
     boxes: list = field(default_factory=list)
+    """Per step (centre (n, 2) [m], unit heading (n, 2), length (n,) [m], width (n,) [m]) of everyone
+    but the ego."""
     ego_boxes: list = field(default_factory=list)
+    labels: list = field(default_factory=list)
+    """Per step, a tuple of n labels aligned with `boxes`: what drove each vehicle at that step (the
+    provider name 'replay' / 'sumo', a traffic controller's name, or that name + LOG_CONTEXT)."""
+
+
+def controller_labels(others: VehicleStates, providers: list, parts: list[VehicleStates],
+                      groups: list[AgentGroup]) -> tuple[str, ...]:
+    """What drove each vehicle of `others` at this step (EpisodeTrace.labels).  A group's row drove
+    itself from its log until it had CONTEXT frames; it moves under its controller's action from the step
+    after it joined, when its age (frames recorded, this step's included) first exceeds CONTEXT."""
+    label: dict[str, str] = {}
+    for p, part in zip(providers, parts, strict=True):
+        label.update(dict.fromkeys(part.ids, p.name))
+    for g in groups:
+        for r in range(g.n):
+            label[g.ids[r]] = g.name if g.age[r] > CONTEXT else g.name + LOG_CONTEXT
+    return tuple(label.get(i, "?") for i in others.ids)
 
 
 def merge_states(parts: list[VehicleStates]) -> VehicleStates:
@@ -337,6 +361,7 @@ class Episode:
                     self.trace.boxes.append((others.centre, others.heading, others.length, others.width))
                     self.trace.ego_boxes.append((self._ego_centre(ego), ego.state[0, 2:4].copy(),
                                                  float(ego.length[0]), float(ego.width[0])))
+                    self.trace.labels.append(controller_labels(others, providers, parts, groups))
                 ego_front_x = float(shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)[0])
                 if controlled:
                     self._steps += 1

@@ -9,6 +9,7 @@ Examples:
   python scripts/run_cosim.py --traffic replay:0.5,idm:0.5      # half replayed, half IDM-driven
   python scripts/run_cosim.py --scenario stress --controller dfm-km-mpc
   python scripts/run_cosim.py --vehicle 123 --video episode.gif
+  python scripts/run_cosim.py --episodes 1 --traffic cfm-km-pl --video learned.gif --video-every 2
 
 Exit status: 0 every episode ran; 1 at least one episode failed (its record carries the error);
 2 bad input (one line on stderr; checked before anything runs, nothing written).
@@ -64,7 +65,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="default: process when --workers > 1, else sequential")
     p.add_argument("--ray-address", default=None, help="Ray cluster address for --backend ray")
     p.add_argument("--gui", action="store_true", help="watch in sumo-gui (traci; sequential)")
-    p.add_argument("--video", default=None, help="write the first episode as a GIF or MP4")
+    p.add_argument("--video", default=None, help="write the first episode as a GIF or MP4: its raster "
+                   "beside the road, every car coloured by what drives it (ego, learned policy, planner, "
+                   "replay, SUMO; cosim.video)")
+    p.add_argument("--video-every", type=int, default=1, metavar="N",
+                   help="--video: draw every N-th step (smaller files; plays in real time)")
     p.add_argument("--scenario", default=None, choices=["stress"], help="run a scripted scenario instead")
     p.add_argument("--stress-speed", default=None, help="stress test: cruise speeds [m/s], comma-separated")
     p.add_argument("--stress-gap", default=None, help="stress test: gaps to the leader [m], comma-separated")
@@ -85,6 +90,7 @@ def prepare(args) -> tuple:
     specs.check_count("--workers", args.workers)
     specs.check_count("--max-steps", args.max_steps)
     specs.check_count("--seed", args.seed, 0)
+    specs.check_count("--video-every", args.video_every)
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
     traffic = specs.validate_traffic(args.traffic)
     specs.check_oracle(spec, traffic)
@@ -158,7 +164,9 @@ def main(argv=None) -> int:
             if cfg.record_frames:
                 from cosim.video import write_episode_video
 
-                write_episode_video(ep.trace, world, args.video, title=t.key.id())
+                title = (f"{t.key.slot} vehicle {t.key.vehicle_id}: {t.key.controller} | traffic "
+                         f"{t.key.traffic}")
+                write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every)
                 print(f"  video: {args.video}")
     else:
         backend = args.backend or ("process" if args.workers > 1 else "sequential")

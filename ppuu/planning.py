@@ -157,12 +157,14 @@ class PlanSchedule:
 
 @dataclass(frozen=True)
 class TrafficSchedule(PlanSchedule):
-    """The schedule of `dfm-km-mpc-fast` (MPC-driven traffic): re-plan every 4th step.  Measured with
-    ~150 constant-velocity-predictor agents (docs/performance.md, "MPC"): the batched plan of all agents
-    costs ~1.7 s, so every step would give ~0.6 steps/s; a quarter of them per step gives ~2.3."""
+    """The schedule of `dfm-km-mpc-fast` (MPC-driven traffic): re-plan every 5th step.  With ~150
+    constant-velocity-predictor agents the batched plan of all of them costs ~1.7 s (0.58 steps/s when
+    every agent plans every step); a fifth of them per step gives ~4.5x that (measured 3.7x at every
+    4th step, docs/performance.md "MPC").  On the crash-table egos (replay traffic) every 4th and
+    every 5th step gave the same outcomes as every step (docs/performance.md)."""
 
-    replan_every: int = 4
-    """k: each agent re-plans every 4th step."""
+    replan_every: int = 5
+    """k: each agent re-plans every 5th step (open loop for the 4 steps in between, 0.4 s)."""
 
 
 class _Stagger:
@@ -388,7 +390,7 @@ def make_dfm_km_mpc(static_map: StaticMap, predictor: str = "constant-velocity",
 def make_dfm_km_mpc_fast(static_map: StaticMap, predictor: str = "constant-velocity",
                          config: DfmKmMpcConfig | None = None,
                          schedule: TrafficSchedule = TrafficSchedule()) -> DfmKmMpcController:
-    """`dfm-km-mpc-fast`: DFM-KM MPC with `TrafficSchedule` (each agent re-plans every 4th step), the
+    """`dfm-km-mpc-fast`: DFM-KM MPC with `TrafficSchedule` (each agent re-plans every 5th step), the
     setting for MPC-driven traffic (`--traffic dfm-km-mpc-fast`); `--options replan_every=K` changes K."""
     ctl = make_dfm_km_mpc(static_map, predictor, config, schedule)
     ctl.name = "dfm-km-mpc-fast"

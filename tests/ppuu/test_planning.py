@@ -188,5 +188,7 @@ def test_default_schedule_is_the_paper_s(road):
     fast = make_dfm_km_mpc(road, schedule=PlanSchedule(replan_every=4))
     assert fast.schedule.replan_every == 4
     from ppuu.controllers import make_controller
+    from ppuu.planning import TrafficSchedule
 
-    assert make_controller("dfm-km-mpc-fast", static_map=road).schedule.replan_every == 4
+    fast = make_controller("dfm-km-mpc-fast", static_map=road)
+    assert fast.schedule.replan_every == TrafficSchedule().replan_every > 1 and fast.name == "dfm-km-mpc-fast"

@@ -12,7 +12,8 @@ cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3), dfm-km-mpc (c
 predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu), expert (replay only),
 idm; cfm-km-mpc only when asked (about 1 s per step).  Traffic (--traffic): replay, sumo, cfm-km-pl,
 cfm-pl (every other car driven by the shipped policy), dfm-km-mpc (every other car planned by DFM-KM MPC,
-constant-velocity predictor, in one batched optimisation).
+constant-velocity predictor, in one batched optimisation; dfm-km-mpc-fast: the same, each car re-planning
+every 5th step, ~4x faster).
 
 Seeds (--seeds 1,2,3) pair as follows: run s uses the ego policy of seed s (METHOD-cpu-sS), the traffic
 policy of seed s (cfm-km-pl@cfm-km-pl-cpu-sS) and episode seed s (SUMO's seed, the traffic assignment).
@@ -24,7 +25,8 @@ Scale: --scale NAME=EPISODES[:MAX_STEPS] gives a traffic column, an ego method o
 cell fewer egos per seed (the first EPISODES of the egos taken in turn from each slot) and a step cap
 (DFM-KM-MPC traffic takes ~1.7 s a step).  A cell capped below 1500 steps (150 s, the default; by
 --max-steps or --scale) counts collisions and off-road as failures, not the episodes cut at the cap.
---quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps.
+--quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps (overrides --episodes,
+--seeds, --max-steps and --scale).
 
 Records are appended to --out as they finish; a rerun resumes (runs only what is missing, retries error
 records).  The table and plot count only the records of the grid asked for.  Exit status: 0 ok, 1 an
@@ -58,13 +60,14 @@ METHODS = {
 }
 """Ego methods: --methods name -> (label in the table, controller, predictor)."""
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
-TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc")
-"""Traffic columns, in table order."""
+TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
+"""Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step, ppuu.planning)."""
+DEFAULT_TRAFFIC = "replay,sumo,cfm-km-pl,cfm-pl,dfm-km-mpc"
 SEEDED_TRAFFIC = ("sumo", "cfm-km-pl", "cfm-pl")
 """Traffic whose episodes depend on the seed (SUMO's seed, the traffic policy's seed)."""
 FULL_STEPS = 1500
 """EpisodeConfig's default max_steps (150 s): an episode that long has not been cut short."""
-QUICK = {"episodes": 1, "seeds": "1", "max_steps": 60, "scale": ("dfm-km-mpc=1:20",)}
+QUICK = {"episodes": 1, "seeds": "1", "max_steps": 60, "mpc_traffic": "1:20"}
 
 
 @dataclass(frozen=True)
@@ -242,7 +245,7 @@ def plot(cells, path: str | Path, title: str = "") -> None:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"ego methods, of {', '.join(METHODS)}")
-    p.add_argument("--traffic", default=",".join(TRAFFIC), help="traffic columns")
+    p.add_argument("--traffic", default=DEFAULT_TRAFFIC, help=f"traffic columns, of {', '.join(TRAFFIC)}")
     p.add_argument("--seeds", default="1,2,3", help="policy / episode seeds (shipped: 1,2,3)")
     p.add_argument("--episodes", type=int, default=17, help="test egos per slot")
     p.add_argument("--slots", default=None, help="slots (default: the test-ego list's)")
@@ -264,7 +267,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.seeds = QUICK["episodes"], QUICK["seeds"]
-        args.max_steps, args.scale = QUICK["max_steps"], list(QUICK["scale"])
+        args.max_steps = QUICK["max_steps"]
+        args.scale = [f"{t}={QUICK['mpc_traffic']}" for t in ("dfm-km-mpc", "dfm-km-mpc-fast")
+                      if t in args.traffic.split(",")]
     return args
 
 

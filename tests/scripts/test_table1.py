@@ -159,6 +159,12 @@ def test_table_and_plot_from_synthetic_records(tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_quick_overrides_the_scale_of_the_columns_asked_for():
+    a = table1.parse_args(["--quick", "--out", "x", "--episodes", "9", "--traffic", "replay,dfm-km-mpc-fast"])
+    assert (a.episodes, a.seeds, a.max_steps, a.scale) == (1, "1", 60, ["dfm-km-mpc-fast=1:20"])
+    assert table1.parse_args(["--quick", "--out", "x", "--traffic", "replay"]).scale == []
+
+
 @pytest.mark.parametrize("extra,match", [
     (["--methods", "nope"], "--methods 'nope': unknown"),
     (["--traffic", "idm"], "--traffic 'idm': unknown"),

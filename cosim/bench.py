@@ -21,6 +21,7 @@ from __future__ import annotations
 import statistics
 import time
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -128,10 +129,11 @@ class _Counting:
         return out
 
 
-def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm") -> dict:
+def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm", controller=None) -> dict:
     """One co-simulation step with every other vehicle driven by the traffic controller `traffic` (the
     IDM, a learned policy 'cfm-km-pl', the planner 'dfm-km-mpc', ...), each observing its own raster, all
-    in one `act` per step."""
+    in one `act` per step.  `controller`: that controller, built by the caller (non-default options);
+    default: built from `traffic`."""
     from cosim.controller_factory import build_traffic_controller
     from cosim.specs import validate_traffic
 
@@ -141,7 +143,9 @@ def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm") 
     start = int(log.track(vid).frames[0])
     name = validate_traffic(traffic)  # canonical (a learned policy: its checkpoint and weights hash)
     key = EpisodeKey(slot, vid, "idm", name, 0, start)
-    counting = _Counting(None if traffic == "idm" else build_traffic_controller(name, world))
+    if controller is None and traffic != "idm":
+        controller = build_traffic_controller(name, world)
+    counting = _Counting(controller)
     ep = Episode(world, key, IdmController(), EpisodeConfig(max_steps=frames),
                  traffic_controllers={name: counting})
     r = ep.run()
@@ -172,18 +176,103 @@ def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm") 
     return out
 
 
+PAPER_POLICY_SEED = 0
+"""torch seed of the paper-preset policy's random initialisation (`paper_policy_checkpoint`)."""
+
+
+def paper_policy_checkpoint(directory, seed: int = PAPER_POLICY_SEED) -> str:
+    """A CFM-KM PL policy of the `paper` preset (reference sizes: 80 stacked channels, nf 256, hidden 256,
+    6.5 M parameters) with a fixed-seed random initialisation and the shipped policy's normaliser, saved
+    in `directory`: for timing only (no policy of that size is trained here; the cost of a forward pass
+    does not depend on the weights' values).  -> its path."""
+    from ppuu.models.policy import PolicyNet, load_policy, policy_config, save_policy, shipped_policy
+
+    shipped = load_policy(shipped_policy("cfm-km-pl", 1))
+    torch.manual_seed(seed)
+    net = PolicyNet(policy_config("paper"), shipped.normaliser).eval()
+    path = save_policy(Path(directory) / f"cfm-km-pl-paper-random-s{seed}", net,
+                       provenance={"method": "cfm-km-pl", "preset": "paper",
+                                   "weights": f"random initialisation, torch seed {seed} (timing only)"})
+    return str(path.with_suffix(""))
+
+
+def bench_policy_profiles(quick: bool = False) -> dict:
+    """Where a batched policy pass of 150 vehicles spends its time (`ppuu.policies.profile_policy`): the
+    shipped cpu-preset policy (warm feature cache: one new frame per vehicle) and the paper preset (every
+    window's 20 frames), fp32 with 1 and 2 intra-op threads; and the paper preset under bf16 autocast
+    beside fp32 at a small batch (bf16 is emulated on a CPU without AVX512-BF16 / AMX: measured, not
+    assumed), with the largest action difference bf16 makes."""
+    from ppuu.models.policy import PolicyNet, load_policy, policy_config, shipped_policy
+    from ppuu.policies import profile_policy
+
+    cpu = load_policy(shipped_policy("cfm-km-pl", 1))
+    torch.manual_seed(PAPER_POLICY_SEED)
+    paper = PolicyNet(policy_config("paper"), cpu.normaliser).eval()
+    b, reps = (16, 1) if quick else (150, 3)
+    out = {"cpu_1thread": profile_policy(cpu, b, 1, reps), "paper_1thread": profile_policy(paper, b, 1, reps)}
+    out["cpu_2threads"] = profile_policy(cpu, b, 2, reps)
+    out["paper_2threads"] = profile_policy(paper, b, 2, reps)
+    small = 4 if quick else 16
+    out["paper_fp32_small"] = profile_policy(paper, small, 1, 1)
+    out["paper_bf16_small"] = profile_policy(paper, small, 1, 1, autocast_bf16=True)
+    g = torch.Generator().manual_seed(1)
+    frames = (torch.rand(small, 20, 4, 117, 24, generator=g) < 0.15).float()
+    states = torch.randn(small, 20, 5, generator=g) * 3 + torch.tensor([300.0, 20.0, 1.0, 0.0, 10.0])
+    with torch.inference_mode():
+        a32 = paper.clamp_and_denormalise(paper(frames, states))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            a16 = paper.clamp_and_denormalise(paper(frames, states).float())
+    out["paper_bf16_max_action_diff"] = [float(v) for v in (a16 - a32).abs().amax(0)]
+    out["paper_max_action_abs"] = [float(v) for v in a32.abs().amax(0)]
+    out["paper_channels_last_1thread"] = profile_policy(paper, b, 1, reps, channels_last=True)  # converts it
+    with torch.inference_mode():  # the input as PolicyController(channels_last=True) lays it out
+        x = frames.flatten(1, 2).contiguous(memory_format=torch.channels_last).unflatten(1, (20, 4))
+        acl = paper.clamp_and_denormalise(paper(x, states))
+    out["paper_channels_last_max_action_diff"] = [float(v) for v in (acl - a32).abs().amax(0)]
+    return out
+
+
 def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
-    """~150 vehicles driven by the CFM-KM PL policy (cpu preset, one batched act) and by DFM-KM MPC
-    (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`)."""
+    """~150 vehicles driven by the CFM-KM PL policy (cpu preset, one batched act; and the paper preset
+    with a fixed-seed random initialisation, `paper_policy_checkpoint`) and by DFM-KM MPC
+    (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`);
+    the policies' profiles (`bench_policy_profiles`)."""
+    import tempfile
+
     torch.set_num_threads(1)
     vid = _busy_vehicle(world, slot)
-    return {
+    out = {
         "slot": slot,
         "torch_threads": torch.get_num_threads(),
         "idm": bench_agents(world, slot, vid, 5 if quick else 100, "idm"),
         "cfm_km_pl": bench_agents(world, slot, vid, 5 if quick else 100, "cfm-km-pl"),
-        "dfm_km_mpc": bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc"),
     }
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = paper_policy_checkpoint(tmp)
+        paper = bench_agents(world, slot, vid, 2 if quick else 20, f"cfm-km-pl@{ckpt}")
+        paper["preset"] = "paper"
+        paper["weights"] = f"random initialisation, torch seed {PAPER_POLICY_SEED} (timing only, untrained)"
+        paper["traffic"] = paper["traffic"].replace(str(Path(tmp)), "TMP")
+        out["cfm_km_pl_paper"] = paper
+        from ppuu.policies import PolicyController
+
+        fast = PolicyController("cfm-km-pl", ckpt, channels_last=True)
+        cl = bench_agents(world, slot, vid, 2 if quick else 20, f"cfm-km-pl@{ckpt}", controller=fast)
+        cl["traffic"] = cl["traffic"].replace(str(Path(tmp)), "TMP")
+        cl["channels_last"] = True
+        out["cfm_km_pl_paper_channels_last"] = cl
+        if not quick:  # the same with two intra-op threads (the machine's two cores, shared with SUMO)
+            torch.set_num_threads(2)
+            try:
+                two = bench_agents(world, slot, vid, 20, f"cfm-km-pl@{ckpt}")
+            finally:
+                torch.set_num_threads(1)
+            two["traffic"] = two["traffic"].replace(str(Path(tmp)), "TMP")
+            two["torch_threads"] = 2
+            out["cfm_km_pl_paper_2threads"] = two
+    out["dfm_km_mpc"] = bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc")
+    out["policy_profiles"] = bench_policy_profiles(quick)
+    return out
 
 
 class _Recorder:

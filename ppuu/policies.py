@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+from torch import nn
 
 from ppuu import checkpoints
 from ppuu.batch import Batch
@@ -196,10 +197,18 @@ def check_metrics(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch
 class PolicyController:
     """A learned policy driving n agents (module docstring: batched, with a per-agent feature cache)."""
 
-    def __init__(self, method: str, checkpoint: str | os.PathLike = "", device: str = "cpu") -> None:
+    def __init__(self, method: str, checkpoint: str | os.PathLike = "", device: str = "cpu",
+                 channels_last: bool = False) -> None:
         self.name = method
         self.checkpoint = Path(checkpoint) if checkpoint else shipped_policy(method, 1)
         self.policy = load_policy(self.checkpoint, device=device)
+        self.channels_last = bool(channels_last) and not self.policy.per_frame
+        """Opt-in, stacked (paper-preset) policies only: the 80 stacked channels go to the encoder in
+        channels-last memory (oneDNN's faster convolution kernels, ~1.7x on the encoder at 150 agents
+        here; docs/performance.md).  The actions change at float-rounding level (summation order; the
+        bench measures it), so it is off by default."""
+        if self.channels_last:
+            self.policy = self.policy.to(memory_format=torch.channels_last)
         meta = checkpoints.read_meta(self.checkpoint)
         trained = meta.get("provenance", {}).get("method")
         if trained is not None and trained != method:
@@ -212,6 +221,7 @@ class PolicyController:
         self._last: torch.Tensor | None = None
         """(n_prev, 4, 117, 24) uint8: the newest frame of each cached agent's last window."""
         self._buf: torch.Tensor | None = None
+        self._buf_cl: torch.Tensor | None = None
         self.encoded_frames = 0
         """Frames encoded so far (a full window counts n_cond): how well the cache works."""
 
@@ -228,6 +238,17 @@ class PolicyController:
         if self._buf is None or self._buf.numel() < n:
             self._buf = torch.empty(n, dtype=torch.float32, device=self.device)
         return self._buf[:n].view(u8.shape).copy_(u8).div_(255.0)
+
+    def _float_channels_last(self, u8: torch.Tensor) -> torch.Tensor:
+        """(n, n_cond, 4, H, W) uint8 -> the same as float32 / 255, laid out channels-last over the
+        n_cond * 4 stacked channels (one transposing copy into a reused buffer)."""
+        n, nc, ch, hh, ww = u8.shape
+        size = u8.numel()
+        if self._buf_cl is None or self._buf_cl.numel() < size:
+            self._buf_cl = torch.empty(size, dtype=torch.float32, device=self.device)
+        out = self._buf_cl[:size].view(n, hh, ww, nc * ch).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
+        out.copy_(u8.reshape(n, nc * ch, hh, ww)).div_(255.0)
+        return out.unflatten(1, (nc, ch))
 
     def _features(self, rasters: np.ndarray, ids: tuple) -> torch.Tensor:
         """Features (n, n_cond, c_f, 14, 3) of the windows rasters (n, n_cond, 4, H, W) uint8 (NumPy: the
@@ -264,7 +285,7 @@ class PolicyController:
         self._row = {i: k for k, i in enumerate(ids)}
         return feats
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: Observation) -> np.ndarray:
         ids = obs.agent_ids()
         states = torch.from_numpy(np.ascontiguousarray(obs.states, dtype=np.float32)).to(self.device)
@@ -272,8 +293,12 @@ class PolicyController:
         if pol.per_frame:
             a_n = pol.from_inputs(self._features(obs.rasters, ids), states)
         else:
-            rasters = torch.from_numpy(np.ascontiguousarray(obs.rasters))
-            a_n = pol(rasters.to(self.device, torch.float32) / 255.0, states)
+            # A stacked (paper-preset) policy re-encodes every window in full: the float copy of 150
+            # windows is 135 MB, so it goes through the reused buffer (same values as .float() / 255),
+            # read straight from the ring-buffer view (a uint8 copy first would be 34 MB more).
+            rasters = _strided_tensor(obs.rasters)
+            frames = self._float_channels_last(rasters) if self.channels_last else self._float(rasters)
+            a_n = pol(frames, states)
         return pol.clamp_and_denormalise(a_n).to("cpu", torch.float64).numpy()
 
 
@@ -327,6 +352,88 @@ def bench_policy(checkpoint: str | os.PathLike, batch: int = 1, steps: int = 20,
     return {"batch": batch, "threads": threads, "steps": steps, "ms_per_step": statistics.median(times[1:]),
             "ms_min": min(times[1:]), "ms_first": times[0],
             "preset_parameters": ctl.policy.parameter_counts()["total"]}
+
+
+def profile_policy(policy: PolicyNet, batch: int = 150, threads: int = 1, repeats: int = 3,
+                   autocast_bf16: bool = False, channels_last: bool = False, seed: int = 0) -> dict:
+    """Where one batched forward pass of a policy spends its time: median wall time [ms] of each part
+    on `batch` synthetic windows (uint8 rasters, the co-simulation's), `threads` intra-op threads
+    (restored after), and the multiply-accumulates of each part (`PolicyNet.macs_per_sample`).
+
+    Parts: 'to_float' (uint8 -> float32 / 255 of what the encoder reads: every window's n_cond frames
+    for a stacked policy, the newest frame for a per-frame one with a warm cache), each encoder
+    convolution with its activation ('encoder.net.0', ...; per-frame: 'frame_encoder.net.0', ... on one
+    frame per agent, and 'mixer'), 'state_encoder', 'proj', 'fc' (the heads), 'clamp'.
+    `autocast_bf16`: the same under CPU bf16 autocast (numerics change); `channels_last`: a stacked
+    policy's input and convolutions in channels-last memory (`PolicyController.channels_last`; the
+    policy's weights are converted in place).  -> {"batch", "threads",
+    "ms": {part: ms}, "ms_total", "macs_per_vehicle": {...}, "gflop_per_s" (achieved, whole pass)}."""
+    import contextlib
+    import statistics
+    import time
+
+    c = policy.config
+    g = torch.Generator().manual_seed(seed)
+    frames = 1 if policy.per_frame else c.n_cond
+    u8 = (torch.rand(batch, frames, c.channels, 117, 24, generator=g) < 0.15).to(torch.uint8) * 255
+    states = torch.randn(batch, c.n_cond, c.state_dim, generator=g)
+    if channels_last and policy.per_frame:
+        raise ValueError("profile_policy: channels_last is for stacked policies")
+    if channels_last:
+        policy.to(memory_format=torch.channels_last)
+    enc = policy.frame_encoder.net if policy.per_frame else policy.encoder.net
+    prefix = "frame_encoder.net" if policy.per_frame else "encoder.net"
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if autocast_bf16 else contextlib.nullcontext
+    passes: list[dict[str, float]] = []
+    flat = u8.flatten(0, 1) if policy.per_frame else u8.flatten(1, 2)  # what the first convolution reads
+    if channels_last:
+        buf = torch.empty(batch, 117, 24, flat.shape[1]).permute(0, 3, 1, 2)  # NCHW view of NHWC memory
+    else:
+        buf = torch.empty(flat.shape)
+
+    def timed(name, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        passes[-1][name] = passes[-1].get(name, 0.0) + (time.perf_counter() - t0) * 1e3
+        return out
+
+    try:
+        with torch.inference_mode(), ctx():
+            for _ in range(repeats + 1):  # the first pass creates the kernels' primitives: not timed
+                passes.append({})
+                # Into a reused buffer, as PolicyController converts.
+                h = timed("to_float", lambda: buf.copy_(flat).div_(255.0))
+                name = None
+                for i, m in enumerate(enc):
+                    if isinstance(m, nn.Conv2d):
+                        name = f"{prefix}.{i}"
+                    h = timed(name, m, h)
+                if policy.per_frame:  # the cached n_cond - 1 frames' features join the new one
+                    h = h.view(batch, -1, *h.shape[1:]).expand(batch, c.n_cond, *h.shape[1:])
+                    h = timed("mixer", policy.mixer, h.flatten(1, 2))
+                zs = (states - policy.state_mean) / policy.state_std
+                s = timed("state_encoder", policy.state_encoder, zs.flatten(1))
+                p = timed("proj", policy.proj, h.flatten(1) + s)
+                a = timed("fc", policy.fc, p)
+                timed("clamp", policy.clamp_and_denormalise, a.float())
+    finally:
+        torch.set_num_threads(old)
+    ms = {k: statistics.median(p[k] for p in passes[1:]) for k in passes[0]}
+    macs = policy.macs_per_sample(new_frames_only=policy.per_frame)
+    total = sum(ms.values())
+    return {"batch": batch, "threads": threads, "autocast_bf16": autocast_bf16,
+            "channels_last": channels_last, "ms": ms, "ms_total": total,
+            "macs_per_vehicle": macs, "gflop_per_s": 2 * macs["total"] * batch / (total * 1e-3) / 1e9}
+
+
+def _strided_tensor(a: np.ndarray) -> torch.Tensor:
+    """A tensor sharing `a`'s memory, strides included (a copy only where torch cannot view it)."""
+    try:
+        return torch.from_numpy(a)
+    except ValueError:  # negative strides
+        return torch.from_numpy(np.ascontiguousarray(a))
 
 
 def _words(frames: torch.Tensor) -> torch.Tensor:

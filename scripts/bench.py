@@ -4,7 +4,8 @@
   python scripts/bench.py --json bench.json      # the full set (a few minutes)
   python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
   python scripts/bench.py --suite fm --json fm.json   # forward models (ppuu.models.bench)
-  python scripts/bench.py --suite agents --json a.json # ~150 IDM-, CFM-KM-PL- and DFM-KM-MPC-driven cars
+  python scripts/bench.py --suite agents --json a.json # ~150 IDM-, CFM-KM-PL- (cpu and paper presets) and
+                                                       # DFM-KM-MPC-driven cars; the policies' profiles
 """
 
 from __future__ import annotations
@@ -45,12 +46,21 @@ def main(argv=None) -> int:
         res = bench_learned_traffic(get_world(args.data), args.slot, quick=args.quick)
         text = json.dumps(res, indent=2)
         print(text)
-        for k in ("idm", "cfm_km_pl", "dfm_km_mpc"):
+        for k in ("idm", "cfm_km_pl", "cfm_km_pl_paper", "cfm_km_pl_paper_channels_last",
+                  "cfm_km_pl_paper_2threads", "dfm_km_mpc"):
+            if k not in res:
+                continue
             a = res[k]
             parts = ", ".join(f"{n} {v:.1f}" for n, v in a["ms_parts"].items())
-            print(f"{a['traffic']}: {a['mean_agents']:.0f} agents, {a['steps']} steps: "
+            print(f"{k} ({a['traffic']}): {a['mean_agents']:.0f} agents, {a['steps']} steps: "
                   f"{a['steps_per_s']:.2f} steps/s ({a['ms_per_step']:.1f} ms; {parts} ms; first act "
                   f"{a['act_ms_first']:.0f} ms)")
+        for k, p in res["policy_profiles"].items():
+            if isinstance(p, dict):
+                parts = ", ".join(f"{n} {v:.1f}" for n, v in p["ms"].items())
+                print(f"policy {k}: batch {p['batch']}, {p['ms_total']:.1f} ms ({parts} ms), "
+                      f"{p['macs_per_vehicle']['total'] / 1e6:.1f} M MAC per vehicle, "
+                      f"{p['gflop_per_s']:.1f} GFLOP/s")
         if args.json:
             Path(args.json).write_text(text + "\n")
         return 0

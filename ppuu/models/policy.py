@@ -191,6 +191,37 @@ class PolicyNet(NormalisedModule):
         """Physical actions (B, 2) (a0 [m/s^2], a1 [rad/s]): forward, clamp to +-3 std, un-normalise."""
         return self.clamp_and_denormalise(self(frames, states))
 
+    def macs_per_sample(self, new_frames_only: bool = False) -> dict[str, int]:
+        """Multiply-accumulates of one `forward` per sample, by part: the encoder's convolutions
+        ('encoder.net.0', ...; per-frame: 'frame_encoder.net.0' ... times the frames encoded, and
+        'mixer'), 'state_encoder', 'proj', 'fc', and 'total'.  `new_frames_only`: a per-frame policy
+        with a warm feature cache encodes one frame per step, not n_cond (`PolicyController`)."""
+        c = self.config
+        out: dict[str, int] = {}
+        frames = 1 if (self.per_frame and new_frames_only) else c.n_cond
+        hooks = []
+
+        def count(name, m, _inp, res):
+            if isinstance(m, nn.Conv2d):
+                k = m.kernel_size[0] * m.kernel_size[1] * m.in_channels // m.groups
+                n = res.shape[1] * res.shape[2] * res.shape[3] * k  # per image (a frame, per-frame)
+                out[name] = out.get(name, 0) + n * (frames if name.startswith("frame_encoder") else 1)
+            elif isinstance(m, nn.Linear):
+                part = name.split(".")[0]
+                out[part] = out.get(part, 0) + m.in_features * m.out_features
+
+        for name, m in self.named_modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                hooks.append(m.register_forward_hook(lambda m, i, r, name=name: count(name, m, i, r)))
+        try:
+            with torch.no_grad():
+                self(torch.zeros(1, c.n_cond, c.channels, 117, 24), torch.zeros(1, c.n_cond, c.state_dim))
+        finally:
+            for h in hooks:
+                h.remove()
+        out["total"] = sum(out.values())
+        return out
+
     def parameter_counts(self) -> dict[str, int]:
         parts = {name: sum(p.numel() for p in child.parameters()) for name, child in self.named_children()}
         parts["total"] = sum(parts.values())

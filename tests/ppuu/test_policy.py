@@ -137,3 +137,28 @@ def test_check_batch_round_trip(tmp_path):
     ref = FakeDataset().context_examples("val", 3, 4)
     assert torch.allclose(batch.context_images, ref.context_images, atol=1e-7)
     assert torch.equal(batch.context_states, ref.context_states) and len(batch) == 3
+
+
+def test_stacked_controller_reads_ring_views_exactly_and_channels_last_is_close(tmp_path):
+    """A stacked (paper-layout) policy's controller: the actions of a strided ring-buffer view equal
+    the plain forward pass bit for bit (the reused float buffer changes nothing); the opt-in
+    channels-last layout differs only at float-rounding level."""
+    torch.manual_seed(3)
+    pol = PolicyNet(policy_config("tiny", frame_encoding="stacked"), NORMALISER).eval()
+    save_policy(tmp_path / "s", pol, provenance={"method": "cfm-km-pl"})
+    frames, states = _frames(3, T=20, seed=4)
+    u8 = (frames * 255).round().to(torch.uint8).numpy()
+    ring = np.concatenate([u8, u8], axis=1)  # 2 x CONTEXT slots, as the co-simulation's ring buffers
+    view = ring[:, 5:25]
+    assert not view.flags["C_CONTIGUOUS"]
+    obs = _obs(torch.from_numpy(np.ascontiguousarray(view)).float() / 255, states, ("a", "b", "c"))
+    obs = Observation(view, obs.states, obs.length, obs.width, obs.lane_offset, obs.lane_heading,
+                      obs.neighbours, ids=obs.ids)
+    ctl = PolicyController("cfm-km-pl", tmp_path / "s")
+    want = pol.act(torch.from_numpy(np.ascontiguousarray(view)).float() / 255.0, states).double().numpy()
+    np.testing.assert_array_equal(ctl.act(obs), want)
+    np.testing.assert_array_equal(ctl.act(obs), want)  # the buffer, reused
+    fast = PolicyController("cfm-km-pl", tmp_path / "s", channels_last=True)
+    assert fast.channels_last
+    np.testing.assert_allclose(fast.act(obs), want, atol=1e-5)
+    assert not PolicyController("dfm-km-pl", "", channels_last=True).channels_last  # per-frame: ignored

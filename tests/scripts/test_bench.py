@@ -29,7 +29,8 @@ def test_bench_quick_writes_json(slot_dir, tmp_path):
 
 
 def test_bench_agents_suite_quick(slot_dir, tmp_path):
-    """`--suite agents --quick`: ~150 IDM-, CFM-KM-PL- and DFM-KM-MPC-driven vehicles, one act each step."""
+    """`--suite agents --quick`: ~150 IDM-, CFM-KM-PL- (cpu and paper presets) and DFM-KM-MPC-driven
+    vehicles, one act each step; the policies' profiles (structure only, no timed assertion)."""
     out = tmp_path / "agents.json"
     cmd = [sys.executable, str(ROOT / "scripts" / "bench.py"), "--suite", "agents", "--quick", "--data",
            str(slot_dir), "--json", str(out)]
@@ -42,3 +43,17 @@ def test_bench_agents_suite_quick(slot_dir, tmp_path):
         assert a["vehicles"].startswith(prefix) and a["mean_agents"] > 20 and a["act_calls"] >= 1, a
         assert a["ms_per_step"] > 0 and "traffic_act" in a["ms_parts"]  # figures, not timing assertions
     assert set(res["dfm_km_mpc"]["planner_ms"]) == {"predict", "optimise"}
+    # The paper-preset policy (random initialisation, said so), default and channels-last layouts.
+    for k in ("cfm_km_pl_paper", "cfm_km_pl_paper_channels_last"):
+        a = res[k]
+        assert a["traffic"].startswith("cfm-km-pl@TMP/cfm-km-pl-paper-random-s0#"), a["traffic"]
+        assert a["mean_agents"] > 20 and a["act_calls"] >= 1 and "traffic_act" in a["ms_parts"]
+    assert res["cfm_km_pl_paper"]["preset"] == "paper" and "random" in res["cfm_km_pl_paper"]["weights"]
+    prof = res["policy_profiles"]
+    paper = prof["paper_1thread"]
+    assert paper["macs_per_vehicle"]["total"] > 100e6 > 10 * prof["cpu_1thread"]["macs_per_vehicle"]["total"]
+    assert {"to_float", "encoder.net.0", "encoder.net.3", "encoder.net.6", "state_encoder", "proj",
+            "fc"} <= set(paper["ms"])
+    assert prof["paper_bf16_small"]["autocast_bf16"] and prof["paper_channels_last_1thread"]["channels_last"]
+    assert max(prof["paper_channels_last_max_action_diff"]) < 1e-4  # rounding only
+    assert max(prof["paper_bf16_max_action_diff"]) < 0.5  # measured, reported: bf16 is opt-in

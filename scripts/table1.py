@@ -21,10 +21,11 @@ A cell in which nothing depends on the seed (a non-learned ego in replay or in D
 deterministic) runs once, as seed 1, and reports one seed.  Each record names its ego checkpoint (hash)
 and its canonical traffic (METHOD@REF#HASH12), so the policy seeds are part of every episode key.
 
-Scale: --scale NAME=EPISODES[:MAX_STEPS] gives a traffic column, an ego method or one METHOD/TRAFFIC
-cell fewer egos per seed (the first EPISODES of the egos taken in turn from each slot) and a step cap
-(DFM-KM-MPC traffic takes ~1.7 s a step).  A cell capped below 1500 steps (150 s, the default; by
---max-steps or --scale) counts collisions and off-road as failures, not the episodes cut at the cap.
+Scale: --scale NAME=EPISODES[:MAX_STEPS] gives a traffic column (NAME = TRAFFIC), an ego method
+(METHOD/*) or one cell (METHOD/TRAFFIC) fewer egos per seed (the first EPISODES of the egos taken in turn
+from each slot) and a step cap (DFM-KM-MPC traffic takes ~1.7 s a step).  A cell capped below 1500
+steps (150 s, the default; by --max-steps or --scale) counts collisions and off-road as failures, not
+the episodes cut at the cap.
 --quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps (overrides --episodes,
 --seeds, --max-steps and --scale).
 
@@ -89,8 +90,8 @@ class Run:
 
 
 def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, tuple[int, int | None]]:
-    """--scale NAME=EPISODES[:MAX_STEPS], NAME a traffic column, an ego method or METHOD/TRAFFIC ->
-    {name: (episodes per seed, max steps or None)}."""
+    """--scale NAME=EPISODES[:MAX_STEPS], NAME a traffic column (TRAFFIC), an ego method in every traffic
+    (METHOD/*) or one cell (METHOD/TRAFFIC) -> {name: (episodes per seed, max steps or None)}."""
     from cosim import specs
 
     out = {}
@@ -102,16 +103,17 @@ def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, tupl
         except ValueError:
             raise InputError(f"--scale {item!r}: expected NAME=EPISODES[:MAX_STEPS]") from None
         m, slash, t = name.partition("/")
-        names = [m, t] if slash else [name]
-        if not eq or any(x not in TRAFFIC and x not in METHODS for x in names):
-            raise InputError(f"--scale {item!r}: NAME must be a traffic ({', '.join(TRAFFIC)}), a method "
-                             f"({', '.join(METHODS)}) or METHOD/TRAFFIC")
-        if any(x not in traffic and x not in methods for x in names):
+        if not slash:
+            m, t = "*", name
+        if not eq or m not in (*METHODS, "*") or t not in (*TRAFFIC, "*") or m == t == "*":
+            raise InputError(f"--scale {item!r}: NAME must be TRAFFIC ({', '.join(TRAFFIC)}), METHOD/* or "
+                             f"METHOD/TRAFFIC (methods: {', '.join(METHODS)})")
+        if m not in (*methods, "*") or t not in (*traffic, "*"):
             raise InputError(f"--scale {item!r}: {name} is not in --methods / --traffic")
         specs.check_count("--scale episodes", value[0])
         if value[1] is not None:
             specs.check_count("--scale max steps", value[1])
-        out[name] = value
+        out[f"{m}/{t}"] = value
     return out
 
 
@@ -119,15 +121,16 @@ def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[st
          max_steps: int, scale: dict[str, tuple[int, int | None]]) -> list[Run]:
     """Every run of the table, cheap columns first (traffic in TRAFFIC order, then seed, ego, method).
 
-    egos: per slot, (vehicle id, start frame) in list order.  A cell limited by --scale (its traffic, its
-    method or METHOD/TRAFFIC; the smallest limits that apply) takes the first EPISODES of the egos taken in
-    turn from each slot (slot 1's first, slot 2's first, ..., slot 1's second, ...)."""
+    egos: per slot, (vehicle id, start frame) in list order.  scale: `parse_scale`'s, keys '*/TRAFFIC',
+    'METHOD/*', 'METHOD/TRAFFIC'.  A cell limited by it (the smallest limits that apply) takes the first
+    EPISODES of the egos taken in turn from each slot (slot 1's first, slot 2's first, ..., slot 1's
+    second, ...)."""
     interleaved = []
     for i in range(max(map(len, egos.values()), default=0)):
         interleaved += [(slot, *es[i]) for slot, es in egos.items() if i < len(es)]
 
     def limits(m: str, t: str) -> tuple[int, int]:
-        applied = [scale[k] for k in (t, m, f"{m}/{t}") if k in scale]
+        applied = [scale[k] for k in (f"*/{t}", f"{m}/*", f"{m}/{t}") if k in scale]
         n = min([len(interleaved), *(a[0] for a in applied)])
         return n, min([max_steps, *(a[1] for a in applied if a[1] is not None)])
 
@@ -253,8 +256,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--data", default=None, help="the list's trajectories directory (default: recordings)")
     p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode")
     p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS]",
-                   help="fewer egos per seed and a step cap for a traffic column, a method or METHOD/TRAFFIC "
-                        "(repeatable)")
+                   help="fewer egos per seed and a step cap for a traffic column (TRAFFIC), a method "
+                        "(METHOD/*) or a cell (METHOD/TRAFFIC); repeatable")
     p.add_argument("--quick", action="store_true", help="smoke scale (overrides the scale options)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])

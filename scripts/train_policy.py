@@ -37,6 +37,8 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, default=None, help="training time budget [min]")
     p.add_argument("--steps", type=int, default=None, help="override the preset's steps")
     p.add_argument("--val-every", type=int, default=None, help="override the preset's validation interval")
+    p.add_argument("--imitation-steps", type=int, default=None,
+                   help="behaviour-cloning steps before MPUR (override the preset's; 0: none, as PPUU)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on CPU (default 1)")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
@@ -78,6 +80,10 @@ def main(argv=None) -> int:
                 if value < 1:
                     raise InputError(f"--{flag.replace('_', '-')}: must be >= 1, got {value}")
                 tcfg = dataclasses.replace(tcfg, **{name: value})
+        if args.imitation_steps is not None:
+            if args.imitation_steps < 0:
+                raise InputError(f"--imitation-steps: must be >= 0, got {args.imitation_steps}")
+            tcfg = dataclasses.replace(tcfg, imitation_steps=args.imitation_steps)
         if args.synthetic:
             source = SyntheticSource(args.seed)
             if source.normaliser != fm.normaliser:

@@ -26,6 +26,13 @@ times with dropout on (MC dropout, the same z); the per-step variances across th
 are z-scored per time step against statistics measured first on expert (logged) actions, and
 U = sum over terms of mean(relu(z - hinge)), hinge 0.5, weight u_reg 0.05.
 
+*Imitation warm start* (opt-in, `imitation_steps`; a deviation from PPUU, which starts MPUR from random
+weights): the first k steps minimise instead the squared error between the policy's normalised action
+on the context and the logged action of the context's last frame, normalised the same way (clamped to
++-action_clip), i.e. behaviour cloning; MPUR then starts from a policy that drives roughly as the log
+does.  The cpu preset's few hundred MPUR steps cannot move a randomly initialised policy far
+(docs/policies.md).
+
 Schedule: Adam, lr dropped by lr_decay after lr_decay_at of the run (paper: 1e-4, /10 after 70 %),
 gradient-norm clip.  Determinism and resume as the forward models' loop (ppuu.train.forward): batch,
 latent noise and dropout of step k come from seeds of (seed, k) alone.  Output directory:
@@ -120,8 +127,13 @@ class PolicyTrainConfig:
     steps: an ego accelerated out of the raster has no mask over any obstacle)."""
     km_cost: KmCostConfig = field(default_factory=KmCostConfig)
     """C^km of dfm-km-pl (the DFM-KM MPC's weights 91.2 / 2.88 / 3.06 / 0.1 / 0.001)."""
+    imitation_steps: int = 0
+    """Steps of behaviour cloning before MPUR (module docstring; 0: none, as PPUU).  They count in
+    `steps` and in the time budget."""
 
     def __post_init__(self):
+        if self.imitation_steps < 0:
+            raise ValueError("PolicyTrainConfig: imitation_steps must be >= 0")
         if min(self.batch_size, self.n_pred, self.steps, self.val_every, self.val_samples) < 1:
             raise ValueError("PolicyTrainConfig: batch_size, n_pred, steps, val_every and val_samples must "
                              "be >= 1")
@@ -405,6 +417,18 @@ LOG_HEADER = ["step", "lr", "loss", "cost", "proximity", "lane", "offroad", "unc
               "grad_norm", "seconds"]
 
 
+def imitation_loss(policy: PolicyNet, batch: Batch) -> torch.Tensor:
+    """Behaviour cloning: mean squared error between the policy's normalised action on the batch's
+    context (its last n_cond frames with the ego footprint, and states) and the logged action of the
+    last context frame (`batch.actions[:, 0]`), normalised by the policy's action scale and clamped to
+    +-action_clip (what the policy could execute)."""
+    nc, clip = policy.config.n_cond, policy.config.action_clip
+    frames = with_ego(batch.context_images[:, -nc:], batch.ego_images)
+    a_n = policy(frames, batch.context_states[:, -nc:])
+    target = policy.normalise_actions(batch.actions[:, 0]).clamp(-clip, clip)
+    return (a_n - target).pow(2).sum(-1).mean()
+
+
 def policy_normaliser(fm: ForwardModel, cfg: PolicyTrainConfig) -> Normaliser:
     """The policy's statistics: the forward model's states, the configured action scale (or the model's)."""
     if not cfg.action_std:
@@ -523,15 +547,20 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         gen = torch.Generator(device=device).manual_seed(s)
         batch = next(batches).to(device)
         z = torch.randn(len(batch), T, fm.config.nz, generator=gen, device=device)
-        u = policy_unroll(method, policy, fm, batch, T, z)
-        terms = method_cost(method, u, batch, train_cfg)
-        clip = clip_penalty(u)
-        loss = terms["cost"] + train_cfg.clip_weight * clip
         unc = torch.zeros(())
-        if use_u:
-            var = dropout_variances(method, fm, batch, u.actions, z, train_cfg.n_models, train_cfg)
-            unc = uncertainty_cost(var, u_stats, train_cfg.u_hinge)
-            loss = loss + train_cfg.u_reg * unc
+        if step < train_cfg.imitation_steps:
+            loss = imitation_loss(policy, batch)
+            nan = torch.tensor(math.nan)
+            terms, clip = {"cost": nan, "proximity": nan, "lane": nan, "offroad": nan}, nan
+        else:
+            u = policy_unroll(method, policy, fm, batch, T, z)
+            terms = method_cost(method, u, batch, train_cfg)
+            clip = clip_penalty(u)
+            loss = terms["cost"] + train_cfg.clip_weight * clip
+            if use_u:
+                var = dropout_variances(method, fm, batch, u.actions, z, train_cfg.n_models, train_cfg)
+                unc = uncertainty_cost(var, u_stats, train_cfg.u_hinge)
+                loss = loss + train_cfg.u_reg * unc
         opt.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
             loss.backward()

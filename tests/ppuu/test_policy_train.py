@@ -167,3 +167,18 @@ def test_dfm_km_policy_learns_on_a_fixed_batch(tmp_path):
     costs = [float(r["cost"]) for r in csv.DictReader(open(tmp_path / "log.csv"))]
     assert sum(costs[-5:]) / 5 < 0.97 * sum(costs[:5]) / 5, costs
     assert res.steps == 40 and res.val["cost"] < costs[0]
+
+
+def test_imitation_warm_start_fits_the_logged_actions_then_hands_over_to_mpur(fms, tmp_path):
+    # One synthetic batch every step: the behaviour-cloning loss on its logged actions must fall, and the
+    # steps after the warm start are MPUR steps (the cost terms are logged again).
+    cfg = train_config("tiny", steps=30, val_every=30, lr=1e-2, imitation_steps=25)
+    src = SyntheticSource(1, overfit=True)
+    train_policy("cfm-km-pl", policy_config("tiny"), cfg, fms["cfm-km"], src, tmp_path, seed=0,
+                 progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    bc = [float(r["loss"]) for r in rows[:25]]
+    assert all(r["cost"] == "nan" for r in rows[:25]) and all(r["cost"] != "nan" for r in rows[25:])
+    assert sum(bc[-5:]) / 5 < 0.5 * sum(bc[:5]) / 5, bc
+    with pytest.raises(ValueError, match="imitation_steps"):
+        train_config("tiny", imitation_steps=-1)

@@ -81,6 +81,15 @@ def _short(label: str) -> str:
     return base.partition("#")[0].rsplit("/", 1)[-1]
 
 
+def _y_window(y: float, lo: float, hi: float, half: float, margin: float = 2.0) -> tuple[float, float]:
+    """The y range [m] of the top-down view: 2 * half wide around the ego's y, shifted to stay within the
+    road's extent [lo, hi] (plus a margin) where it can, so that an ego near the edge keeps the road in
+    view."""
+    top = min(y + half, hi + margin)
+    bottom = min(max(top - 2 * half, lo - margin), y - 3.0)  # the ego stays 3 m inside the view
+    return bottom, bottom + 2 * half
+
+
 def render_frames(trace, world, title: str = "", every: int = 1, half_width: float = 60.0,
                   dpi: int = 80) -> list[np.ndarray]:
     """The video's frames: (H, W, 3) uint8 RGB images of every `every`-th recorded step of an episode
@@ -124,6 +133,9 @@ def render_frames(trace, world, title: str = "", every: int = 1, half_width: flo
                      else f"{KIND_NAMES[k]}: {', '.join(sorted(kinds_seen[k]))}") for k in order]
     legend = fig.legend(handles=handles, loc="lower left", bbox_to_anchor=(0.17, 0.0), ncol=3, fontsize=6.5,
                         frameon=False, handlelength=1.2, columnspacing=1.0)
+    y_lo = min(float(p[:, 1].min()) for p in world.roadmap.drivable)
+    y_hi = max(float(p[:, 1].max()) for p in world.roadmap.drivable)
+    half_height = 18.0  # [m]: with +-half_width along x, what the axes' box holds at equal aspect
     frames = []
     for k in range(0, len(trace.rasters), max(1, every)):
         centre, heading, length, width = trace.boxes[k]
@@ -134,7 +146,7 @@ def render_frames(trace, world, title: str = "", every: int = 1, half_width: flo
         ec, eh, el, ew = trace.ego_boxes[k]
         ego.set_verts(list(box_corners(ec[None], eh[None], el, ew)))
         ax_t.set_xlim(ec[0] - half_width, ec[0] + half_width)
-        ax_t.set_ylim(ec[1] - 14, ec[1] + 14)
+        ax_t.set_ylim(*_y_window(float(ec[1]), y_lo, y_hi, half_height))
         img.set_data(raster_to_rgb(trace.rasters[k], 1))
         count = Counter(kinds)
         counts = ", ".join(f"{COUNT_NAMES[c]} {count[c]}" for c in order if count.get(c))

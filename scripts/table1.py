@@ -190,6 +190,23 @@ def build_tasks(runs: list[Run], data: str | None):
     return tasks, cells
 
 
+def fits(r, max_steps: int) -> bool:
+    """Whether a record is an episode run with at most `max_steps` steps: it ended (not a timeout) within
+    them, or timed out exactly there.  The step cap is not part of the episode key, so a record of a run
+    with another --max-steps / --scale cap must not stand in for this one."""
+    return r.steps <= max_steps and (r.outcome != "timeout" or r.steps == max_steps)
+
+
+def usable(latest: dict, tasks) -> dict:
+    """The records (by key id) of `latest` that are results of `tasks`: not errors, and `fits` their cap."""
+    out = {}
+    for t in tasks:
+        r = latest.get(t.key.id())
+        if r is not None and r.outcome != "error" and fits(r, t.config.max_steps):
+            out[t.key.id()] = r
+    return out
+
+
 def report(records, cells: dict, methods: list[str], traffic: list[str]):
     """The cell summaries of the grid's records, in table order (methods as given, then traffic)."""
     from cosim.tables import group, summarise
@@ -324,16 +341,17 @@ def main(argv=None) -> int:
 
     errors = 0
     if not args.report:
-        done = {k for k, r in latest_results(args.out).items() if r.outcome != "error"}
-        todo = sum(t.key.id() not in done for t in tasks)
-        print(f"{len(tasks)} episodes in the grid, {todo} to run")
+        todo = [t for t in tasks if t.key.id() not in usable(latest_results(args.out), tasks)]
+        print(f"{len(tasks)} episodes in the grid, {len(todo)} to run")
         backend = args.backend or ("process" if args.workers > 1 else "sequential")
-        results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
+        # resume=False: `todo` already leaves out what is done, and a record of another step cap with the
+        # same key must be rerun (the newer record wins in latest_results).
+        results = run_batch(todo, backend=backend, workers=args.workers, out=args.out, resume=False,
                             ray_address=args.ray_address, progress=not args.no_progress)
         errors = sum(r.outcome == "error" for r in results)
-    records = list(latest_results(args.out).values())
+    records = list(usable(latest_results(args.out), tasks).values())
     summaries = report(records, cells, methods, traffic)
-    missing = len(cells) - sum(1 for r in records if r.key_id() in cells and r.outcome != "error")
+    missing = len(tasks) - len(records)
     text = markdown_table(summaries, traffic_columns=True)
     if missing:
         text += f"\n{missing} of the grid's {len(cells)} episodes have no record yet (or an error record).\n"

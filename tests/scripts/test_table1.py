@@ -105,6 +105,10 @@ def test_a_rerun_runs_nothing_new_and_the_table_counts_only_the_grid(ego_list, s
     printed = capsys.readouterr().out
     assert "6 episodes in the grid, 0 to run" in printed
     assert "| cfm-km-pl | replay | 2 | 2 | ≤ 3 |" in printed
+    # Another step cap: the records that timed out at 3 steps do not stand in for 4-step runs.
+    steps4 = [a if a != "3" else "4" for a in args]
+    assert table1.main(steps4 + ["--report"]) == 0
+    assert "6 of the grid's 6 episodes have no record yet" in capsys.readouterr().out
     # A smaller grid on the same file: its table holds only its own records.
     assert table1.main(args[:5] + ["1"] + args[6:] + ["--report"]) == 0
     rows = [line for line in table.read_text().splitlines() if line.startswith("| idm") or

@@ -299,6 +299,7 @@ class PolicyController:
             rasters = _strided_tensor(obs.rasters)
             frames = self._float_channels_last(rasters) if self.channels_last else self._float(rasters)
             a_n = pol(frames, states)
+            self.encoded_frames += rasters.shape[0] * rasters.shape[1]
         return pol.clamp_and_denormalise(a_n).to("cpu", torch.float64).numpy()
 
 

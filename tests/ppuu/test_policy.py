@@ -158,6 +158,7 @@ def test_stacked_controller_reads_ring_views_exactly_and_channels_last_is_close(
     want = pol.act(torch.from_numpy(np.ascontiguousarray(view)).float() / 255.0, states).double().numpy()
     np.testing.assert_array_equal(ctl.act(obs), want)
     np.testing.assert_array_equal(ctl.act(obs), want)  # the buffer, reused
+    assert ctl.encoded_frames == 2 * 3 * 20  # nothing to cache: every window in full, every step
     fast = PolicyController("cfm-km-pl", tmp_path / "s", channels_last=True)
     assert fast.channels_last
     np.testing.assert_allclose(fast.act(obs), want, atol=1e-5)

@@ -22,11 +22,13 @@ they are not measured (reported as null).
 --bench adds the speed targets of issue 9 (JSON): a cpu-preset policy step at batch 1 and 150 (warm
 cache and cold), and the DFM-KM / CFM-KM MPC time ratio with the same forward model.
 
-*Re-predicting every k steps* (--predict-every K, default 4; 1 leaves the rows out): the DFM-KM MPC
-rows once more with `PlanSchedule(predict_every=K)` (ppuu.planning: the plan is optimised every step,
-the environment predicted every K-th step, T + K - 1 frames ahead, and shifted in between).  The paper
-re-predicts every step; this is an opt-in setting.  Its time per step is the mean over a whole number
-of K-step cycles (a median would pick a step without a prediction).
+*Opt-in speed settings* (rows with a suffix; neither is the paper's method, which predicts every step
+and reads every pixel): the DFM-KM MPC rows once more with `PlanSchedule(predict_every=K)` (--predict-every
+K, default 4; 1 leaves the rows out: ppuu.planning, the plan is optimised every step, the environment
+predicted every K-th step, T + K - 1 frames ahead, and shifted in between), with
+`DfmKmMpcConfig(min_pixel=X)` (--min-pixel X, default 0.01; 0 leaves them out: ppuu.mpc, the learned
+frames' faint haze of pixels <= X is not read), and with both.  A predict-every-K row's time per step is
+the mean over a whole number of K-step cycles (a median would pick a step without a prediction).
 """
 
 from __future__ import annotations
@@ -50,16 +52,20 @@ METHODS = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
 
 
 def time_controller(ctl, obs_list) -> dict:
-    """Wall time [ms] of ctl.act over the observations: the first call apart, then the median."""
+    """Wall time [ms] of ctl.act over the observations: the first call apart, then the median (and the
+    mean); also the CPU time of this thread (one torch thread: all the work), which other processes
+    on a shared machine inflate far less than the wall time."""
     ctl.reset(obs_list[0].agent_ids())
-    times = []
+    times, cpu = [], []
     for obs in obs_list:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         ctl.act(obs)
         times.append((time.perf_counter() - t0) * 1e3)
-    rest = times[1:] or times
+        cpu.append((time.thread_time() - c0) * 1e3)
+    rest, cpu_rest = times[1:] or times, cpu[1:] or cpu
     return {"first_ms": times[0], "ms": statistics.median(rest), "ms_mean": statistics.fmean(rest),
-            "ms_min": min(rest), "ms_std": statistics.pstdev(rest), "steps": len(rest)}
+            "ms_min": min(rest), "ms_std": statistics.pstdev(rest), "steps": len(rest),
+            "cpu_ms": statistics.median(cpu_rest), "cpu_ms_mean": statistics.fmean(cpu_rest)}
 
 
 def action_spread(policies, examples, batch_size: int = 100) -> dict:
@@ -100,6 +106,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--predict-every", type=int, default=4,
                    help="also time DFM-KM MPC re-predicting every K steps (default 4; 1: not)")
+    p.add_argument("--min-pixel", type=float, default=0.01,
+                   help="also time DFM-KM MPC with this DfmKmMpcConfig.min_pixel (default 0.01; 0: not)")
     p.add_argument("--bench", action="store_true",
                    help="also the speed targets (policy b1 / b150, MPC ratio)")
     p.add_argument("--out", default=None, help="write the results as JSON here")
@@ -114,6 +122,7 @@ def main(argv=None) -> int:
     from ppuu.dataset import open_dataset
     from ppuu.models.policy import ASSETS, load_policy
     from ppuu.models.predictor import learned_predictor
+    from ppuu.mpc import DfmKmMpcConfig
     from ppuu.planning import DfmKmMpcController, PlanSchedule
     from ppuu.policies import PolicyController, observations_from_batch, resolve_fm
 
@@ -145,37 +154,46 @@ def main(argv=None) -> int:
         controllers["dfm-km-mpc"] = lambda: DfmKmMpcController(learned_predictor(str(dfm_km)))
         controllers["dfm-km-mpc (cfm-km fm, zero actions)"] = lambda: DfmKmMpcController(
             ZeroActionPredictor(cfm_km))
-        kp = args.predict_every
+        kp, mp = args.predict_every, args.min_pixel
+        # The opt-in settings (module docstring): name suffix -> (schedule, planner config).
+        variants = {}
+        if mp > 0:
+            variants[f", min_pixel {mp}"] = (PlanSchedule(), DfmKmMpcConfig(min_pixel=mp))
         if kp > 1:
-            every = PlanSchedule(predict_every=kp)
-            controllers[f"dfm-km-mpc, predict every {kp}"] = lambda: DfmKmMpcController(
-                learned_predictor(str(dfm_km)), schedule=every)
-            controllers[f"dfm-km-mpc (cfm-km fm, zero actions), predict every {kp}"] = lambda: \
-                DfmKmMpcController(ZeroActionPredictor(cfm_km), schedule=every)
+            variants[f", predict every {kp}"] = (PlanSchedule(predict_every=kp), DfmKmMpcConfig())
+        if kp > 1 and mp > 0:
+            variants[f", predict every {kp}, min_pixel {mp}"] = (PlanSchedule(predict_every=kp),
+                                                                 DfmKmMpcConfig(min_pixel=mp))
+        for suffix, (sched, cfg) in variants.items():
+            controllers["dfm-km-mpc" + suffix] = lambda sched=sched, cfg=cfg: DfmKmMpcController(
+                learned_predictor(str(dfm_km)), cfg, sched)
+            controllers["dfm-km-mpc (cfm-km fm, zero actions)" + suffix] = lambda sched=sched, cfg=cfg: \
+                DfmKmMpcController(ZeroActionPredictor(cfm_km), cfg, sched)
         timing = {}
         for name, make in controllers.items():
             n_steps = args.mpc_steps if "mpc" in name else args.steps
-            cycles = "predict every" in name
+            cycles = "predict every" in name and kp > 1
             if cycles:  # whole cycles: the first call predicts, then every kp-th after kp - 1 without
                 n_steps = kp * -(-n_steps // kp)
             runs = [time_controller(make(), obs[: n_steps + 1]) for obs in singles]
             if cycles:
                 for r in runs:
-                    r["ms"] = r["ms_mean"]
+                    r["ms"], r["cpu_ms"] = r["ms_mean"], r["cpu_ms_mean"]
             timing[name] = {"ms": statistics.median(r["ms"] for r in runs),
+                            "cpu_ms": statistics.median(r["cpu_ms"] for r in runs),
                             "ms_std": statistics.median(r["ms_std"] for r in runs),
                             "first_ms": statistics.median(r["first_ms"] for r in runs),
                             "steps": sum(r["steps"] for r in runs)}
             t = timing[name]
-            print(f"{name:40s} {t['ms']:10.2f} ms/step  (first call {t['first_ms']:.1f} ms, "
-                  f"{t['steps']} steps)", flush=True)
+            print(f"{name:40s} {t['ms']:10.2f} ms/step, CPU {t['cpu_ms']:.2f} ms  (first call "
+                  f"{t['first_ms']:.1f} ms, {t['steps']} steps)", flush=True)
         ex = ds.context_examples("test", args.examples, seed=0)
         spread = {}
         for m in METHODS:
             spread[m] = action_spread([load_policy(ckpt(m, s)) for s in seeds], ex)
             print(f"spread {m:12s} accel {spread[m]['accel']:.3f}  turn {spread[m]['turn']:.3f}  "
                   f"avg {spread[m]['avg']:.3f}", flush=True)
-        result = {"threads": args.threads, "predict_every": kp, "timing_ms_per_step": timing,
+        result = {"threads": args.threads, "predict_every": kp, "min_pixel": mp, "timing_ms_per_step": timing,
                   "spread": spread, "paper": PAPER,
                   "policies": str(pdir), "seeds": seeds, "fm": {"cfm-km": str(cfm_km), "dfm-km": str(dfm_km)},
                   "episodes": [ds.episode(int(e)) for e in index.episodes]}
@@ -184,15 +202,16 @@ def main(argv=None) -> int:
 
             b = {f"policy_b{n}": bench_policy(ckpt("cfm-km-pl", seeds[0]), n, threads=args.threads)
                  for n in (1, 150)}
-            same = timing["dfm-km-mpc (cfm-km fm, zero actions)"]["ms"] / timing["cfm-km-mpc"]["ms"]
-            b["dfm_over_cfm_km_mpc_same_fm"] = same
-            b["dfm_over_cfm_km_mpc"] = timing["dfm-km-mpc"]["ms"] / timing["cfm-km-mpc"]["ms"]
-            if kp > 1:
-                cfm_ms = timing["cfm-km-mpc"]["ms"]
-                b[f"dfm_over_cfm_km_mpc_same_fm_predict_every_{kp}"] = timing[
-                    f"dfm-km-mpc (cfm-km fm, zero actions), predict every {kp}"]["ms"] / cfm_ms
-                b[f"dfm_over_cfm_km_mpc_predict_every_{kp}"] = timing[
-                    f"dfm-km-mpc, predict every {kp}"]["ms"] / cfm_ms
+            # The ratios in wall time and, steadier on a shared machine, in CPU time (the `_cpu` keys).
+            pairs = [("", "dfm-km-mpc (cfm-km fm, zero actions)", "dfm-km-mpc")]
+            for suffix in variants:
+                key = "_" + suffix.strip(", ").replace(" ", "_").replace(",", "")
+                pairs.append((key, "dfm-km-mpc (cfm-km fm, zero actions)" + suffix, "dfm-km-mpc" + suffix))
+            for key, same_fm, learned in pairs:
+                for unit, field in (("", "ms"), ("_cpu", "cpu_ms")):
+                    cfm = timing["cfm-km-mpc"][field]
+                    b[f"dfm_over_cfm_km_mpc_same_fm{key}{unit}"] = timing[same_fm][field] / cfm
+                    b[f"dfm_over_cfm_km_mpc{key}{unit}"] = timing[learned][field] / cfm
             result["bench"] = b
             print(json.dumps(b, indent=1))
     except (InputError, CheckpointError) as exc:
@@ -203,7 +222,7 @@ def main(argv=None) -> int:
           "| average (paper) |")
     print("|---|---:|---:|---:|---:|")
     rows = list(METHODS) + ["cfm-km-mpc", "dfm-km-mpc", "dfm-km-mpc (cfm-km fm, zero actions)"]
-    rows += [m for m in timing if "predict every" in m]
+    rows += [m for m in timing if m not in rows and m not in PAPER]
     for m in rows:
         pp = PAPER.get(m, {})
         s = spread.get(m)

@@ -21,9 +21,10 @@ A cell in which nothing depends on the seed (a non-learned ego in replay or in D
 deterministic) runs once, as seed 1, and reports one seed.  Each record names its ego checkpoint (hash)
 and its canonical traffic (METHOD@REF#HASH12), so the policy seeds are part of every episode key.
 
-Scale: --scale NAME=EPISODES[:MAX_STEPS] gives a traffic column (NAME = TRAFFIC), an ego method
-(METHOD/*) or one cell (METHOD/TRAFFIC) fewer egos per seed (the first EPISODES of the egos taken in turn
-from each slot) and a step cap (DFM-KM-MPC traffic takes ~1.7 s a step).  A cell capped below 1500
+Scale: --scale NAME=EPISODES[:MAX_STEPS][:sSEED+SEED...] gives a traffic column (NAME = TRAFFIC), an ego
+method (METHOD/*) or one cell (METHOD/TRAFFIC) fewer egos per seed (the first EPISODES of the egos taken in
+turn from each slot; 0 leaves it out), a step cap (DFM-KM-MPC traffic takes ~1.7 s a step) and fewer
+seeds (e.g. dfm-km-mpc-fast=1:30:s1).  A cell capped below 1500
 steps (150 s, the default; by --max-steps or --scale) counts collisions and off-road as failures, not
 the episodes cut at the cap.
 --quick: 1 ego per slot, seed 1, 60 steps, DFM-KM-MPC traffic 1 ego of 20 steps (overrides --episodes,
@@ -89,19 +90,35 @@ class Run:
     episode cut short, not a failure."""
 
 
-def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, tuple[int, int | None]]:
-    """--scale NAME=EPISODES[:MAX_STEPS], NAME a traffic column (TRAFFIC), an ego method in every traffic
-    (METHOD/*) or one cell (METHOD/TRAFFIC) -> {name: (episodes per seed, max steps or None)}."""
+@dataclass(frozen=True)
+class Scale:
+    """A --scale limit."""
+
+    episodes: int
+    """Egos per seed (0: the cell is left out)."""
+    max_steps: int | None = None
+    seeds: tuple[int, ...] | None = None
+    """Only these of --seeds (None: all)."""
+
+
+def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, Scale]:
+    """--scale NAME=EPISODES[:MAX_STEPS][:sSEED+SEED...], NAME a traffic column (TRAFFIC), an ego method in
+    every traffic (METHOD/*) or one cell (METHOD/TRAFFIC) -> {'METHOD|*/TRAFFIC|*': Scale}."""
     from cosim import specs
 
     out = {}
     for item in items:
         name, eq, rest = item.partition("=")
-        n, _, cap = rest.partition(":")
+        n, *more = rest.split(":")
         try:
-            value = (int(n), int(cap) if cap else None)
+            caps = [int(x) for x in more if x and not x.startswith("s")]
+            seeds = [tuple(int(v) for v in x[1:].split("+")) for x in more if x.startswith("s")]
+            if len(caps) > 1 or len(seeds) > 1:
+                raise ValueError
+            value = Scale(int(n), caps[0] if caps else None, seeds[0] if seeds else None)
         except ValueError:
-            raise InputError(f"--scale {item!r}: expected NAME=EPISODES[:MAX_STEPS]") from None
+            raise InputError(f"--scale {item!r}: expected NAME=EPISODES[:MAX_STEPS][:sSEED+SEED...]"
+                             ) from None
         m, slash, t = name.partition("/")
         if not slash:
             m, t = "*", name
@@ -110,42 +127,43 @@ def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, tupl
                              f"METHOD/TRAFFIC (methods: {', '.join(METHODS)})")
         if m not in (*methods, "*") or t not in (*traffic, "*"):
             raise InputError(f"--scale {item!r}: {name} is not in --methods / --traffic")
-        specs.check_count("--scale episodes", value[0])
-        if value[1] is not None:
-            specs.check_count("--scale max steps", value[1])
+        specs.check_count("--scale episodes", value.episodes, 0)
+        if value.max_steps is not None:
+            specs.check_count("--scale max steps", value.max_steps)
         out[f"{m}/{t}"] = value
     return out
 
 
 def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[str, list[tuple[int, int]]],
-         max_steps: int, scale: dict[str, tuple[int, int | None]]) -> list[Run]:
+         max_steps: int, scale: dict[str, Scale]) -> list[Run]:
     """Every run of the table, cheap columns first (traffic in TRAFFIC order, then seed, ego, method).
 
     egos: per slot, (vehicle id, start frame) in list order.  scale: `parse_scale`'s, keys '*/TRAFFIC',
-    'METHOD/*', 'METHOD/TRAFFIC'.  A cell limited by it (the smallest limits that apply) takes the first
-    EPISODES of the egos taken in turn from each slot (slot 1's first, slot 2's first, ..., slot 1's
-    second, ...)."""
+    'METHOD/*', 'METHOD/TRAFFIC'.  A cell limited by it (the smallest limits that apply, the seeds all
+    allow) takes the first EPISODES of the egos taken in turn from each slot (slot 1's first, slot 2's
+    first, ..., slot 1's second, ...).  A cell in which nothing depends on the seed runs its first seed."""
     interleaved = []
     for i in range(max(map(len, egos.values()), default=0)):
         interleaved += [(slot, *es[i]) for slot, es in egos.items() if i < len(es)]
 
-    def limits(m: str, t: str) -> tuple[int, int]:
+    def limits(m: str, t: str) -> tuple[int, int, list[int]]:
         applied = [scale[k] for k in (f"*/{t}", f"{m}/*", f"{m}/{t}") if k in scale]
-        n = min([len(interleaved), *(a[0] for a in applied)])
-        return n, min([max_steps, *(a[1] for a in applied if a[1] is not None)])
+        n = min([len(interleaved), *(a.episodes for a in applied)])
+        allowed = [s for s in seeds if all(a.seeds is None or s in a.seeds for a in applied)]
+        if m not in POLICIES and t not in SEEDED_TRAFFIC:
+            allowed = allowed[:1]  # deterministic: the same episode for every seed
+        return n, min([max_steps, *(a.max_steps for a in applied if a.max_steps is not None)]), allowed
 
     runs = []
     for t in [t for t in TRAFFIC if t in traffic]:
         for seed in seeds:
             for i, (slot, vid, start) in enumerate(interleaved):
                 for m in methods:
-                    n, steps = limits(m, t)
-                    if i >= n:
+                    n, steps, allowed = limits(m, t)
+                    if i >= n or seed not in allowed:
                         continue
                     if m == "expert" and t != "replay":
                         continue  # the expert needs the log
-                    if m not in POLICIES and t not in SEEDED_TRAFFIC and seed != seeds[0]:
-                        continue  # deterministic: the same episode for every seed
                     runs.append(Run(m, t, seed, slot, vid, start, steps, steps < FULL_STEPS))
     return runs
 
@@ -272,7 +290,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
     p.add_argument("--data", default=None, help="the list's trajectories directory (default: recordings)")
     p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode")
-    p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS]",
+    p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS][:sSEEDS]",
                    help="fewer egos per seed and a step cap for a traffic column (TRAFFIC), a method "
                         "(METHOD/*) or a cell (METHOD/TRAFFIC); repeatable")
     p.add_argument("--quick", action="store_true", help="smoke scale (overrides the scale options)")

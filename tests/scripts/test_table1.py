@@ -45,7 +45,7 @@ def ego_list(world, tmp_path_factory):
 def test_grid_pairs_seeds_and_skips_what_does_not_depend_on_them():
     egos = {"a": [(1, 10), (2, 20)], "b": [(3, 30)]}
     runs = table1.grid(["cfm-km-pl", "idm", "expert"], ["replay", "sumo", "cfm-km-pl", "dfm-km-mpc"],
-                       [1, 2, 3], egos, 1500, {"*/dfm-km-mpc": (2, 7)})
+                       [1, 2, 3], egos, 1500, {"*/dfm-km-mpc": table1.Scale(2, 7)})
     cells = {}
     for r in runs:
         cells.setdefault((r.method, r.traffic), set()).add(r.seed)
@@ -62,15 +62,24 @@ def test_grid_pairs_seeds_and_skips_what_does_not_depend_on_them():
     assert all(r.max_steps == 1500 and not r.capped for r in runs if r.traffic != "dfm-km-mpc")
     # Method and cell limits: the smallest that apply.
     lim = table1.grid(["idm", "expert"], ["replay", "sumo"], [1], egos, 1500,
-                      {"idm/*": (2, None), "idm/sumo": (1, 50), "*/sumo": (3, 80)})
+                      {"idm/*": table1.Scale(2), "idm/sumo": table1.Scale(1, 50),
+                       "*/sumo": table1.Scale(3, 80)})
     assert [(r.method, r.traffic, r.vehicle_id, r.max_steps) for r in lim] == [
         ("idm", "replay", 1, 1500), ("expert", "replay", 1, 1500), ("idm", "replay", 3, 1500),
         ("expert", "replay", 3, 1500), ("expert", "replay", 2, 1500), ("idm", "sumo", 1, 50)]
-    short = table1.grid(["idm"], ["replay", "dfm-km-mpc"], [1], egos, 10, {"*/dfm-km-mpc": (1, 70)})
+    short = table1.grid(["idm"], ["replay", "dfm-km-mpc"], [1], egos, 10,
+                        {"*/dfm-km-mpc": table1.Scale(1, 70)})
     # 'dfm-km-mpc' names a method and a traffic: a bare name is the traffic column, METHOD/* the method.
-    assert table1.parse_scale(["dfm-km-mpc=1", "dfm-km-mpc/*=2:9", "idm/sumo=3"], ["dfm-km-mpc", "idm"],
-                              ["sumo", "dfm-km-mpc"]) == {"*/dfm-km-mpc": (1, None), "dfm-km-mpc/*": (2, 9),
-                                                          "idm/sumo": (3, None)}
+    got = table1.parse_scale(["dfm-km-mpc=1", "dfm-km-mpc/*=2:9", "idm/sumo=0:s2+3"], ["dfm-km-mpc", "idm"],
+                             ["sumo", "dfm-km-mpc"])
+    assert got == {"*/dfm-km-mpc": table1.Scale(1), "dfm-km-mpc/*": table1.Scale(2, 9),
+                   "idm/sumo": table1.Scale(0, None, (2, 3))}
+    # Seeds: a column on seed 2 only; a seed-free cell there runs its first allowed seed; 0 leaves a cell out.
+    few = table1.grid(["cfm-pl", "idm", "expert"], ["replay", "dfm-km-mpc"], [1, 2, 3], egos, 1500,
+                      {"*/dfm-km-mpc": table1.Scale(1, 30, (2, 3)), "expert/replay": table1.Scale(0)})
+    assert sorted({(r.method, r.traffic, r.seed) for r in few if r.traffic == "dfm-km-mpc"}) == [
+        ("cfm-pl", "dfm-km-mpc", 2), ("cfm-pl", "dfm-km-mpc", 3), ("idm", "dfm-km-mpc", 2)]
+    assert not [r for r in few if r.method == "expert"]
     assert [(r.traffic, r.max_steps, r.capped) for r in short] == [("replay", 10, True)] * 3 + [
         ("dfm-km-mpc", 10, True)]
     assert len({(r.method, r.traffic, r.seed, r.slot, r.vehicle_id) for r in runs}) == len(runs)
@@ -179,7 +188,10 @@ def test_quick_overrides_the_scale_of_the_columns_asked_for():
     (["--seeds", "0"], "--seeds '0'"),
     (["--seeds", "a"], "integers"),
     (["--scale", "dfm-km-mpc=x"], "NAME=EPISODES"),
-    (["--scale", "sumo=0"], "must be >= 1"),
+    (["--scale", "sumo=1:2:3"], "NAME=EPISODES"),
+    (["--scale", "sumo=1:sx"], "NAME=EPISODES"),
+    (["--scale", "sumo=-1"], "must be >= 0"),
+    (["--scale", "sumo=1:0"], "must be >= 1"),
     (["--scale", "idm/nope=1"], "NAME must be"),
     (["--scale", "idm=1"], "NAME must be"),
     (["--scale", "*/*=1"], "NAME must be"),

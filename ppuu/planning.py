@@ -149,19 +149,14 @@ class PlanSchedule:
         if self.replan_every > 1 and self.predict_every > 1:
             raise ValueError("PlanSchedule: at most one of replan_every and predict_every may be > 1")
 
-    @property
-    def default(self) -> bool:
-        """Whether this is the paper's schedule (everything every step)."""
-        return self.replan_every == 1 and self.predict_every == 1
-
 
 @dataclass(frozen=True)
 class TrafficSchedule(PlanSchedule):
     """The schedule of `dfm-km-mpc-fast` (MPC-driven traffic): re-plan every 5th step.  With ~150
-    constant-velocity-predictor agents the batched plan of all of them costs ~1.7 s (0.58 steps/s when
-    every agent plans every step); a fifth of them per step gives ~4.5x that (measured 3.7x at every
-    4th step, docs/performance.md "MPC").  On the crash-table egos (replay traffic) every 4th and
-    every 5th step gave the same outcomes as every step (docs/performance.md)."""
+    constant-velocity-predictor agents the batched plan of all of them costs ~1.7 s on an idle core
+    (0.58 steps/s when every agent plans every step); planning a fifth of them per step cut the warm
+    step's CPU time 4.8-6.1x (docs/performance.md, "MPC"), ~2.7-3.3 steps/s.  On the crash table's
+    egos (replay traffic) re-planning every 4th or 5th step gave the every-step outcomes."""
 
     replan_every: int = 5
     """k: each agent re-plans every 5th step (open loop for the 4 steps in between, 0.4 s)."""
@@ -175,8 +170,8 @@ class _Stagger:
     those whose value has served k calls) are due.  A due agent that had a value keeps its phase (it is
     next due k calls later); a new one takes the phase with the fewest agents (on ties the latest, so a
     lone agent, the ego, keeps its first value for k calls), so a batch of agents that all arrive at once
-    is due ~n/k at a time after its first call.  Everything is
-    relative to each agent's own calls, so the result depends only on the sequence of observations."""
+    is due ~n/k at a time after its first call.  Everything is relative to each agent's own calls, so
+    the result depends only on the sequence of observations."""
 
     def __init__(self, k: int) -> None:
         self.k = k

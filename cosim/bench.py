@@ -232,11 +232,60 @@ def bench_policy_profiles(quick: bool = False) -> dict:
     return out
 
 
+def bench_policy_interleaved(paper_checkpoint: str, batch: int = 150, rounds: int = 3) -> dict:
+    """The policy passes worth comparing, interleaved round by round so that each round's variants share
+    the machine's load of the moment (other jobs' load drifts over seconds): one `PolicyController.act`
+    of `batch` agents on synthetic uint8 windows for the paper preset (default layout with 1 and 2
+    threads, channels-last with 1) and the shipped cpu preset (warm feature cache: consecutive windows),
+    beside MKL's sgemm 2048^3 on 1 thread (what a core delivers now, GFLOP/s).  -> per variant the ms of
+    each round and their median; GFLOP/s of the paper pass and of sgemm."""
+    from ppuu.policies import PolicyController, observations_from_batch
+    from ppuu.train.synthetic import synthetic_batch
+
+    data = synthetic_batch(batch, 20, rounds + 1, torch.Generator().manual_seed(0))
+    obs = observations_from_batch(data, rounds + 2)
+    del data
+    paper = PolicyController("cfm-km-pl", paper_checkpoint)
+    flop = 2.0 * paper.policy.macs_per_sample()["total"] * batch
+    fast = PolicyController("cfm-km-pl", paper_checkpoint, channels_last=True)
+    variants = {
+        "paper_1thread": (paper, 1),
+        "paper_channels_last_1thread": (fast, 1),
+        "paper_2threads": (paper, 2),
+        "cpu_1thread": (PolicyController("cfm-km-pl"), 1),
+    }
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    ms: dict[str, list[float]] = {k: [] for k in (*variants, "sgemm_2048_1thread")}
+    old = torch.get_num_threads()
+    try:
+        for ctl, threads in variants.values():  # warm-up: kernels' primitives, the cpu preset's cache
+            torch.set_num_threads(threads)
+            ctl.act(obs[0])
+        for r in range(rounds):
+            for name, (ctl, threads) in variants.items():
+                torch.set_num_threads(threads)
+                t0 = time.perf_counter()
+                ctl.act(obs[r + 1])
+                ms[name].append((time.perf_counter() - t0) * 1e3)
+            torch.set_num_threads(1)
+            t0 = time.perf_counter()
+            for _ in range(3):
+                a @ b
+            ms["sgemm_2048_1thread"].append((time.perf_counter() - t0) * 1e3 / 3)
+    finally:
+        torch.set_num_threads(old)
+    med = {k: statistics.median(v) for k, v in ms.items()}
+    return {"batch": batch, "rounds": rounds, "ms": ms, "ms_median": med,
+            "paper_gflop_per_pass": flop / 1e9,
+            "gflop_per_s": {"sgemm_2048_1thread": 2 * 2048**3 / (med["sgemm_2048_1thread"] * 1e-3) / 1e9,
+                            **{k: flop / (med[k] * 1e-3) / 1e9 for k in ms if k.startswith("paper")}}}
+
+
 def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
     """~150 vehicles driven by the CFM-KM PL policy (cpu preset, one batched act; and the paper preset
     with a fixed-seed random initialisation, `paper_policy_checkpoint`) and by DFM-KM MPC
     (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`);
-    the policies' profiles (`bench_policy_profiles`)."""
+    the policies' profiles (`bench_policy_profiles`) and interleaved passes (`bench_policy_interleaved`)."""
     import tempfile
 
     torch.set_num_threads(1)
@@ -270,6 +319,7 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
             two["traffic"] = two["traffic"].replace(str(Path(tmp)), "TMP")
             two["torch_threads"] = 2
             out["cfm_km_pl_paper_2threads"] = two
+        out["policy_interleaved"] = bench_policy_interleaved(ckpt, 16 if quick else 150, 1 if quick else 3)
     out["dfm_km_mpc"] = bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc")
     out["policy_profiles"] = bench_policy_profiles(quick)
     return out

@@ -55,6 +55,10 @@ def main(argv=None) -> int:
             print(f"{k} ({a['traffic']}): {a['mean_agents']:.0f} agents, {a['steps']} steps: "
                   f"{a['steps_per_s']:.2f} steps/s ({a['ms_per_step']:.1f} ms; {parts} ms; first act "
                   f"{a['act_ms_first']:.0f} ms)")
+        il = res["policy_interleaved"]
+        print(f"policy passes interleaved (batch {il['batch']}, median of {il['rounds']} rounds): "
+              + ", ".join(f"{k} {v:.1f} ms" for k, v in il["ms_median"].items()) + "; GFLOP/s "
+              + ", ".join(f"{k} {v:.1f}" for k, v in il["gflop_per_s"].items()))
         for k, p in res["policy_profiles"].items():
             if isinstance(p, dict):
                 parts = ", ".join(f"{n} {v:.1f}" for n, v in p["ms"].items())

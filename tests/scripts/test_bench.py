@@ -49,6 +49,10 @@ def test_bench_agents_suite_quick(slot_dir, tmp_path):
         assert a["traffic"].startswith("cfm-km-pl@TMP/cfm-km-pl-paper-random-s0#"), a["traffic"]
         assert a["mean_agents"] > 20 and a["act_calls"] >= 1 and "traffic_act" in a["ms_parts"]
     assert res["cfm_km_pl_paper"]["preset"] == "paper" and "random" in res["cfm_km_pl_paper"]["weights"]
+    il = res["policy_interleaved"]
+    assert set(il["ms_median"]) == {"paper_1thread", "paper_channels_last_1thread", "paper_2threads",
+                                    "cpu_1thread", "sgemm_2048_1thread"}
+    assert all(len(v) == il["rounds"] for v in il["ms"].values())
     prof = res["policy_profiles"]
     paper = prof["paper_1thread"]
     assert paper["macs_per_vehicle"]["total"] > 100e6 > 10 * prof["cpu_1thread"]["macs_per_vehicle"]["total"]

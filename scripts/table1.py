@@ -272,6 +272,8 @@ def plot(cells, path: str | Path, title: str = "") -> None:
     ax.set_ylim(0, 105)
     ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 5), loc="upper center",
               bbox_to_anchor=(0.5, -0.28))
+    if any(hatch for c in cells for hatch in [c.capped is not None]):
+        title = f"{title}\nhatched: episodes capped in steps (failure = collision or off-road before the cap)"
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

@@ -286,6 +286,7 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
     with a fixed-seed random initialisation, `paper_policy_checkpoint`) and by DFM-KM MPC
     (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`);
     the policies' profiles (`bench_policy_profiles`) and interleaved passes (`bench_policy_interleaved`)."""
+    import os
     import tempfile
 
     torch.set_num_threads(1)
@@ -293,6 +294,7 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
     out = {
         "slot": slot,
         "torch_threads": torch.get_num_threads(),
+        "load_average_start": list(os.getloadavg()),  # 1, 5, 15 min: how busy the shared cores were
         "idm": bench_agents(world, slot, vid, 5 if quick else 100, "idm"),
         "cfm_km_pl": bench_agents(world, slot, vid, 5 if quick else 100, "cfm-km-pl"),
     }
@@ -322,6 +324,7 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
         out["policy_interleaved"] = bench_policy_interleaved(ckpt, 16 if quick else 150, 1 if quick else 3)
     out["dfm_km_mpc"] = bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc")
     out["policy_profiles"] = bench_policy_profiles(quick)
+    out["load_average_end"] = list(os.getloadavg())
     return out
 
 

@@ -70,7 +70,9 @@ def test_frames_colour_each_car_by_its_driver(world):
         _, n = _colour_centroid(frame, kind)
         assert n > 20, (kind, n)  # the box (and the legend's patch, which sits below the road)
     road = frame[: int(0.7 * frame.shape[0])]  # the top-down view, without the legend
-    order = [_colour_centroid(road, k)[0] for k in ("policy", "replay", "ego", "sumo", "policy-log")]
+    found = [_colour_centroid(road, k) for k in ("policy", "replay", "ego", "sumo", "policy-log")]
+    assert all(n > 20 for _, n in found), found  # every car drawn in its colour (no legend up here)
+    order = [col for col, _ in found]
     assert order == sorted(order), order  # each colour where its car is
 
 

@@ -65,7 +65,9 @@ def save(path: str | os.PathLike, tensors: dict[str, torch.Tensor], *, kind: str
     wpath.parent.mkdir(parents=True, exist_ok=True)
     flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     tmp_w = wpath.with_name(wpath.name + ".tmp")
-    save_file(flat, str(tmp_w), metadata={"format": FORMAT, "kind": kind})
+    # One metadata entry: safetensors writes its metadata map in hash order, which differs between
+    # saves, so two entries made the same weights hash differently (and a policy's key with them).
+    save_file(flat, str(tmp_w), metadata={"checkpoint": f"{FORMAT} {kind}"})
     os.chmod(tmp_w, 0o644)  # safetensors creates the file owner-only; checkpoints are shared data
     meta = {
         "format": FORMAT,

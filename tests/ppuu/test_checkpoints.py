@@ -102,3 +102,12 @@ def test_generic_modules_and_kinds(tmp_path):
     wrong = nn.Sequential(nn.Linear(3, 5), nn.ReLU(), nn.Linear(5, 2))
     with pytest.raises(CheckpointError, match="0.weight is"):
         checkpoints.load_state(wrong, tensors, tmp_path / "pol")
+
+
+def test_the_same_weights_save_to_the_same_bytes(tmp_path):
+    # The weights hash names a checkpoint in episode keys (`cfm-km-pl@...#HASH12`): saving the same tensors
+    # again must give the same file, or a retrained-identical policy would look like another one.
+    tensors = {"w": torch.arange(12.0).reshape(3, 4), "b": torch.ones(4)}
+    saved = [checkpoints.save(tmp_path / f"c{i}", tensors, kind="test") for i in range(8)]
+    digests = {checkpoints.read_meta(p)["weights_sha256"] for p in saved}
+    assert len(digests) == 1

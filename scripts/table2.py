@@ -102,7 +102,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=30, help="timed steps of the policies (default 30)")
     p.add_argument("--mpc-steps", type=int, default=4, help="timed steps of the MPCs (default 4)")
     p.add_argument("--episodes", type=int, default=2, help="episodes the steps are taken from (default 2)")
-    p.add_argument("--examples", type=int, default=1000, help="dataset examples of the spread (default 1000)")
+    p.add_argument("--examples", type=int, default=1000,
+                   help="dataset examples of the spread (default 1000; 0: times only, no spread)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--predict-every", type=int, default=4,
                    help="also time DFM-KM MPC re-predicting every K steps (default 4; 1: not)")
@@ -187,13 +188,14 @@ def main(argv=None) -> int:
             t = timing[name]
             print(f"{name:40s} {t['ms']:10.2f} ms/step, CPU {t['cpu_ms']:.2f} ms  (first call "
                   f"{t['first_ms']:.1f} ms, {t['steps']} steps)", flush=True)
-        ex = ds.context_examples("test", args.examples, seed=0)
         spread = {}
-        for m in METHODS:
+        ex = ds.context_examples("test", args.examples, seed=0) if args.examples > 0 else None
+        for m in METHODS if ex is not None else ():
             spread[m] = action_spread([load_policy(ckpt(m, s)) for s in seeds], ex)
             print(f"spread {m:12s} accel {spread[m]['accel']:.3f}  turn {spread[m]['turn']:.3f}  "
                   f"avg {spread[m]['avg']:.3f}", flush=True)
-        result = {"threads": args.threads, "predict_every": kp, "min_pixel": mp, "timing_ms_per_step": timing,
+        result = {"data": str(args.data), "threads": args.threads, "predict_every": kp, "min_pixel": mp,
+                  "timing_ms_per_step": timing,
                   "spread": spread, "paper": PAPER,
                   "policies": str(pdir), "seeds": seeds, "fm": {"cfm-km": str(cfm_km), "dfm-km": str(dfm_km)},
                   "episodes": [ds.episode(int(e)) for e in index.episodes]}

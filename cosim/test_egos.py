@@ -59,7 +59,8 @@ class EgoList:
     sources: dict[str, dict]
     """Per slot: sha256 of the trajectories file, and the recording's minutes and seed (or None for a
     user's file)."""
-    manifest_sha256: str
+    manifest_sha256: str | None
+    """Of the dataset the list was written from (None: the split was recomputed from the recordings)."""
 
     @classmethod
     def load(cls, path: str | Path = DEFAULT_PATH) -> EgoList:
@@ -76,7 +77,7 @@ class EgoList:
             raise InputError(f"--egos-file {p}: not a test-ego list (format {FORMAT!r} version {VERSION})")
         egos = {slot: tuple(TestEgo(slot, int(v), int(f)) for v, f in rows)
                 for slot, rows in d["egos"].items()}
-        return cls(p, egos, dict(d["sources"]), str(d["dataset"]["manifest_sha256"]))
+        return cls(p, egos, dict(d["sources"]), d["dataset"].get("manifest_sha256"))
 
     @property
     def slots(self) -> tuple[str, ...]:
@@ -99,7 +100,8 @@ class EgoList:
         first use), their sha256 checked against the list's."""
         from cosim.record import cache_dir, default_slot_path, sidecar_of, verified_sha256
 
-        out = cache_dir() / f"test-egos-{self.manifest_sha256[:12]}"
+        ident = hashlib.sha256("".join(self.sources[s]["sha256"] for s in slots).encode()).hexdigest()
+        out = cache_dir() / f"test-egos-{ident[:12]}"
         out.mkdir(parents=True, exist_ok=True)
         for slot in slots:
             src = self.sources[slot]
@@ -151,51 +153,95 @@ def test_egos_grid(episodes: int, slots: str | None = None, egos_file: str | Pat
 test_egos_grid.__test__ = False  # not a pytest test
 
 
-def write_test_egos(dataset: str | Path, out: str | Path = DEFAULT_PATH, data_dir: str | Path | None = None,
-                    command: str = "") -> dict:
+@dataclass(frozen=True)
+class SplitConfig:
+    """What determines a dataset's episodes and split (`cosim.dataset_build.BuildConfig`'s fields of
+    them), for recomputing the split from the recordings alone (`write_test_egos` without a dataset)."""
+
+    slots: tuple[str, ...] = ("0400-0415", "0500-0515", "0515-0530")
+    minutes: float = 15.0
+    """Recording length of each slot [min] (`BuildConfig.record_minutes`)."""
+    seed: int = 1
+    """Recording seed (`BuildConfig.record_seed`)."""
+    min_frames: int = 50
+    split_seed: int = 0
+    fractions: tuple[float, float] = (0.8, 0.1)
+    max_vehicles: int | None = None
+
+
+def recomputed_split(world, config: SplitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(episodes (E, 3) int64: slot index, vehicle id, first valid frame; split codes (E,) int8) exactly as
+    `cosim.dataset_build.build` makes them (the same `slot_episodes` and `split_codes`, without
+    rendering anything)."""
+    from collections import defaultdict
+
+    from cosim.dataset_build import slot_episodes, split_codes
+
+    counts: dict = defaultdict(int)
+    eps = []
+    for s, slot in enumerate(config.slots):
+        eps += slot_episodes(world.log(slot), s, config.min_frames, counts, config.max_vehicles)
+    table = np.array([[e.slot, e.vehicle_id, e.first_frame] for e in eps], dtype=np.int64).reshape(-1, 3)
+    return table, split_codes(len(eps), config.split_seed, config.fractions)
+
+
+def write_test_egos(dataset: str | Path | None, out: str | Path = DEFAULT_PATH,
+                    data_dir: str | Path | None = None, command: str = "",
+                    recompute: SplitConfig | None = None) -> dict:
     """Write the test-ego list of a dataset directory to `out`; returns the JSON object written.
 
-    data_dir: the directory of the dataset's trajectories files where they were a user's (--data of the
-    build); None for our recordings (re-recorded from the manifest's minutes and seed if not cached).
+    dataset: the dataset directory (its manifest, episodes.npy and split.npy), or None to recompute the
+    episodes and split from the recordings with `recompute` (`recomputed_split`: what a build of that
+    configuration writes; provenance then says so, and holds no manifest hash).
+    data_dir: the directory of the trajectories files where they were a user's (--data of the build);
+    None for our recordings (re-recorded from the minutes and seed if not cached).
     command: the command line that wrote it (provenance).
     """
     from cosim.record import default_slot_path
     from cosim.world import World
-    from ppuu.dataset import EPISODE_COLUMNS, SPLITS
+    from ppuu.checkpoints import sha256_file
+    from ppuu.dataset import SPLITS
 
-    root = Path(dataset)
-    mpath = root / "manifest.json"
-    if not mpath.is_file():
-        raise InputError(f"--dataset {root}: no manifest.json (not a dataset directory)")
-    raw = mpath.read_bytes()
-    manifest = json.loads(raw)
-    episodes = np.load(root / "episodes.npy", allow_pickle=False)
-    split = np.load(root / "split.npy", allow_pickle=False)
-    test = episodes[split == SPLITS.index("test")]
-    col = {name: i for i, name in enumerate(EPISODE_COLUMNS)}
+    if dataset is not None:
+        root = Path(dataset)
+        mpath = root / "manifest.json"
+        if not mpath.is_file():
+            raise InputError(f"--dataset {root}: no manifest.json (not a dataset directory)")
+        raw = mpath.read_bytes()
+        manifest = json.loads(raw)
+        plan = [(src["slot"], src.get("minutes"), src.get("seed"), src.get("path"))
+                for src in manifest["sources"]]
+        slot_names = list(manifest["slots"])
+    else:
+        recompute = recompute or SplitConfig()
+        plan = [(slot, recompute.minutes, recompute.seed, None) for slot in recompute.slots]
+        slot_names = list(recompute.slots)
 
     links = Path(tempfile.mkdtemp(prefix="test-egos-sources-"))
     sources, egos, skipped = {}, {}, {}
     try:
-        for src in manifest["sources"]:
-            slot = src["slot"]
+        for slot, minutes, seed, origin in plan:
             if data_dir is not None:
-                path, minutes, seed = Path(data_dir) / f"trajectories-{slot}.txt", None, None
-            elif src.get("minutes") is not None:
-                minutes, seed = float(src["minutes"]), int(src["seed"])
-                path = default_slot_path(slot, minutes=minutes, seed=seed)
+                path = Path(data_dir) / f"trajectories-{slot}.txt"
+                if not path.is_file():
+                    raise InputError(f"--data {data_dir}: no trajectories-{slot}.txt")
+            elif minutes is not None:
+                path = default_slot_path(slot, minutes=float(minutes), seed=int(seed))
             else:
-                raise InputError(f"{mpath}: slot {slot} came from {src['path']}; pass its directory as "
-                                 "--data")
+                raise InputError(f"slot {slot} came from {origin}; pass its directory as --data")
             (links / f"trajectories-{slot}.txt").symlink_to(Path(path).resolve())
         world = World(links)
-        for src in manifest["sources"]:
-            slot = src["slot"]
-            sha = world.slot_sha256(slot)
-            sources[slot] = {"sha256": sha, "minutes": None, "seed": None} if data_dir is not None else {
-                "sha256": sha, "minutes": float(src["minutes"]), "seed": int(src["seed"])}
-            slot_index = manifest["slots"].index(slot)
-            ids = sorted({int(v) for v in test[test[:, col["slot"]] == slot_index, col["vehicle_id"]]})
+        if dataset is not None:
+            table = np.load(root / "episodes.npy", allow_pickle=False)[:, :3]
+            split = np.load(root / "split.npy", allow_pickle=False)
+        else:
+            table, split = recomputed_split(world, recompute)
+        test = table[split == SPLITS.index("test")]
+        for slot, minutes, seed, _ in plan:
+            mine = data_dir is None
+            sources[slot] = {"sha256": world.slot_sha256(slot), "minutes": float(minutes) if mine else None,
+                             "seed": int(seed) if mine else None}
+            ids = sorted({int(v) for v in test[test[:, 0] == slot_names.index(slot), 1]})
             eligible = set(world.episode_vehicles(slot).tolist())
             log = world.log(slot)
             rows = sorted((int(log.track(v).frames[0]), v) for v in ids if v in eligible)
@@ -205,14 +251,28 @@ def write_test_egos(dataset: str | Path, out: str | Path = DEFAULT_PATH, data_di
         for p in links.iterdir():
             p.unlink()
         links.rmdir()
+    if dataset is not None:
+        prov = {"root": str(root.resolve()), "manifest_sha256": hashlib.sha256(raw).hexdigest(),
+                "built_utc": manifest.get("built_utc"), "code_version": manifest.get("code_version"),
+                "split": manifest.get("split"),
+                "episodes_sha256": sha256_file(root / "episodes.npy"),
+                "split_sha256": sha256_file(root / "split.npy")}
+    else:
+        from dataclasses import asdict
+
+        from cosim.results import code_version
+
+        settings = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(recompute).items()}
+        prov = {"manifest_sha256": None, "code_version": code_version(), "recomputed": settings,
+                "note": "episodes and split recomputed from the recordings (cosim.test_egos."
+                        "recomputed_split: dataset_build.slot_episodes + split_codes, what `make_dataset.py "
+                        "episodes` with these settings writes), not read from a dataset directory"}
+    prov.update(episodes=int(len(table)), test_episodes=int(len(test)))
     doc = {
         "format": FORMAT,
         "version": VERSION,
         "written_by": command,
-        "dataset": {"root": str(root.resolve()), "manifest_sha256": hashlib.sha256(raw).hexdigest(),
-                    "built_utc": manifest.get("built_utc"), "code_version": manifest.get("code_version"),
-                    "split": manifest.get("split"),
-                    "test_episodes": int(len(test))},
+        "dataset": prov,
         "criterion": "test-split episode (split.npy == 2) whose vehicle World.episode_vehicles accepts; "
                      "start_frame = the vehicle's first logged frame",
         "sources": sources,

@@ -8,6 +8,7 @@ Examples:
   python scripts/make_dataset.py build-net                              # rebuild sumo_nets/i80/*.net.xml
   python scripts/make_dataset.py episodes --out /work/data/i80-episodes  # learning episodes (3 slots)
   python scripts/make_dataset.py test-egos --dataset /work/data/i80-episodes  # cosim/data/test-egos.json
+  python scripts/make_dataset.py test-egos        # the same list, its split recomputed from the recordings
 """
 
 from __future__ import annotations
@@ -74,8 +75,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 
     t = sub.add_parser("test-egos", help="the co-simulation egos of a dataset's test split, as a small JSON "
                        "list (cosim.test_egos; evaluate.py --egos test)")
-    t.add_argument("--dataset", required=True, help="dataset directory (make_dataset.py episodes)")
-    t.add_argument("--data", default=None, help="its trajectories directory, if it was built from --data")
+    t.add_argument("--dataset", default=None, help="dataset directory (make_dataset.py episodes); without it "
+                   "the episodes and split are recomputed from the recordings as `episodes` makes them, "
+                   "with the options below")
+    t.add_argument("--data", default=None, help="the trajectories directory, if built from --data")
+    t.add_argument("--slots", default="0400-0415,0500-0515,0515-0530", help="(no --dataset) slots")
+    t.add_argument("--minutes", type=_positive_minutes, default=15.0, help="(no --dataset) recording minutes")
+    t.add_argument("--seed", type=int, default=1, help="(no --dataset) recording seed")
+    t.add_argument("--min-frames", type=int, default=50, help="(no --dataset) as `episodes --min-frames`")
+    t.add_argument("--split-seed", type=int, default=0, help="(no --dataset) as `episodes --split-seed`")
     t.add_argument("--out", default=None, help="output JSON (default: cosim/data/test-egos.json)")
 
     b = sub.add_parser("build-net", help="rebuild the I-80 nets from sumo_nets/i80/*.xml with netconvert")
@@ -175,14 +183,19 @@ def cmd_episodes(args: argparse.Namespace) -> int:
 def cmd_test_egos(args: argparse.Namespace) -> int:
     import shlex
 
-    from cosim.test_egos import DEFAULT_PATH, write_test_egos
+    from cosim.test_egos import DEFAULT_PATH, SplitConfig, write_test_egos
 
     out = Path(args.out) if args.out else DEFAULT_PATH
     command = "python scripts/make_dataset.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    doc = write_test_egos(args.dataset, out, data_dir=args.data, command=command)
+    recompute = SplitConfig(tuple(s.strip() for s in args.slots.split(",") if s.strip()), args.minutes,
+                            args.seed, args.min_frames, args.split_seed)
+    doc = write_test_egos(args.dataset, out, data_dir=args.data, command=command,
+                          recompute=None if args.dataset else recompute)
     counts = ", ".join(f"{slot} {len(rows)}" for slot, rows in doc["egos"].items())
-    print(f"{out}: test egos {counts} (of {doc['dataset']['test_episodes']} test episodes; manifest "
-          f"{doc['dataset']['manifest_sha256'][:12]})")
+    where = (f"manifest {doc['dataset']['manifest_sha256'][:12]}" if doc["dataset"]["manifest_sha256"]
+             else "split recomputed from the recordings")
+    print(f"{out}: test egos {counts} (of {doc['dataset']['test_episodes']} test episodes of "
+          f"{doc['dataset']['episodes']}; {where})")
     return 0
 
 

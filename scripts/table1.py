@@ -242,7 +242,7 @@ def report(records, cells: dict, methods: list[str], traffic: list[str]):
 
 def plot(cells, path: str | Path, title: str = "") -> None:
     """Grouped bars of the failure rate per ego method (groups) and traffic (bars), error bars = std over
-    seeds (none for a one-seed cell); capped cells hatched."""
+    seeds (none for a one-seed cell); capped cells hatched; above each bar its episodes per seed x seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -253,9 +253,9 @@ def plot(cells, path: str | Path, title: str = "") -> None:
     traffic = [t for t in TRAFFIC if any(c.traffic == t for c in cells)]
     by = {(c.method, c.traffic): c for c in cells}
     width = 0.8 / max(len(traffic), 1)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(methods) + 2), 4.2))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.4 * len(methods) + 2), 4.8))
     for j, t in enumerate(traffic):
-        xs, ys, es, hatch = [], [], [], []
+        xs, ys, es, hatch, notes = [], [], [], [], []
         for i, m in enumerate(methods):
             c = by.get((m, t))
             if c is not None:
@@ -263,17 +263,21 @@ def plot(cells, path: str | Path, title: str = "") -> None:
                 ys.append(c.failure.mean)
                 es.append(c.failure.std if c.failure.seeds > 1 else 0.0)
                 hatch.append(c.capped is not None)
+                notes.append(f"{min(c.episodes)}×{len(c.seeds)}")
         bars = ax.bar(xs, ys, width, yerr=es, capsize=2, label=t)
-        for b, h in zip(bars, hatch, strict=True):
+        for b, h, x, y, e, note in zip(bars, hatch, xs, ys, es, notes, strict=True):
             if h:
                 b.set_hatch("//")
-    ax.set_xticks(np.arange(len(methods)), methods, rotation=20, ha="right")
+            # Episodes per seed x seeds above each bar: a 0 % bar is visible, and so is the sample size.
+            ax.text(x, min(y + e, 100) + 1.5, note, ha="center", va="bottom", fontsize=5.5, rotation=90)
+    ax.set_xticks(np.arange(len(methods)), methods, rotation=25, ha="right")
     ax.set_ylabel("episode failure rate [%]")
-    ax.set_ylim(0, 105)
-    ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 5), loc="upper center",
-              bbox_to_anchor=(0.5, -0.28))
+    ax.set_ylim(0, 118)
+    ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 6), loc="upper center",
+              bbox_to_anchor=(0.5, -0.36))
     if any(hatch for c in cells for hatch in [c.capped is not None]):
-        title = f"{title}\nhatched: episodes capped in steps (failure = collision or off-road before the cap)"
+        title = (f"{title}\nhatched: episodes capped in steps (failure = collision or off-road before the "
+                 "cap); above the bars: episodes per seed × seeds")
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

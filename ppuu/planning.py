@@ -153,10 +153,11 @@ class PlanSchedule:
 @dataclass(frozen=True)
 class TrafficSchedule(PlanSchedule):
     """The schedule of `dfm-km-mpc-fast` (MPC-driven traffic): re-plan every 5th step.  With ~150
-    constant-velocity-predictor agents the batched plan of all of them costs ~1.7 s on an idle core
-    (0.58 steps/s when every agent plans every step); planning a fifth of them per step cut the warm
-    step's CPU time 4.8-6.1x (docs/performance.md, "MPC"), ~2.7-3.3 steps/s.  On the crash table's
-    egos (replay traffic) re-planning every 4th or 5th step gave the every-step outcomes."""
+    constant-velocity-predictor agents the batched plan of all of them costs ~1.7-2.5 s on one core
+    (0.4-0.6 steps/s when every agent plans every step); planning a fifth of them per step cut the warm
+    step 4.8-6.3x, to 1.9-2.4 steps/s measured (docs/performance.md, "MPC").  On the crash table's egos
+    (replay traffic) re-planning every 4th or 5th step gave the every-step outcomes.  K is not part of
+    the traffic name: change it only together with the name, or episodes recorded with it change."""
 
     replan_every: int = 5
     """k: each agent re-plans every 5th step (open loop for the 4 steps in between, 0.4 s)."""

@@ -284,7 +284,8 @@ def bench_policy_interleaved(paper_checkpoint: str, batch: int = 150, rounds: in
 def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
     """~150 vehicles driven by the CFM-KM PL policy (cpu preset, one batched act; and the paper preset
     with a fixed-seed random initialisation, `paper_policy_checkpoint`) and by DFM-KM MPC
-    (constant-velocity predictor, one batched plan), each beside the IDM-driven step (`bench_agents`);
+    (constant-velocity predictor, one batched plan; and `dfm-km-mpc-fast`, each car re-planning every
+    5th step), each beside the IDM-driven step (`bench_agents`);
     the policies' profiles (`bench_policy_profiles`) and interleaved passes (`bench_policy_interleaved`)."""
     import os
     import tempfile
@@ -323,6 +324,9 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
             out["cfm_km_pl_paper_2threads"] = two
         out["policy_interleaved"] = bench_policy_interleaved(ckpt, 16 if quick else 150, 1 if quick else 3)
     out["dfm_km_mpc"] = bench_agents(world, slot, vid, 2 if quick else 5, "dfm-km-mpc")
+    # Each car re-plans every 5th step (staggered): 11 frames are two whole cycles after the first act,
+    # in which every car plans.
+    out["dfm_km_mpc_fast"] = bench_agents(world, slot, vid, 3 if quick else 11, "dfm-km-mpc-fast")
     out["policy_profiles"] = bench_policy_profiles(quick)
     out["load_average_end"] = list(os.getloadavg())
     return out

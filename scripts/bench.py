@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         text = json.dumps(res, indent=2)
         print(text)
         for k in ("idm", "cfm_km_pl", "cfm_km_pl_paper", "cfm_km_pl_paper_channels_last",
-                  "cfm_km_pl_paper_2threads", "dfm_km_mpc"):
+                  "cfm_km_pl_paper_2threads", "dfm_km_mpc", "dfm_km_mpc_fast"):
             if k not in res:
                 continue
             a = res[k]

@@ -38,7 +38,8 @@ def test_bench_agents_suite_quick(slot_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr
     res = json.loads(out.read_text())
     assert res["cfm_km_pl"]["traffic"].startswith("cfm-km-pl@cfm-km-pl-cpu-s1#")  # the canonical key
-    for k, prefix in (("idm", "idm="), ("cfm_km_pl", "cfm-km-pl@"), ("dfm_km_mpc", "dfm-km-mpc=")):
+    for k, prefix in (("idm", "idm="), ("cfm_km_pl", "cfm-km-pl@"), ("dfm_km_mpc", "dfm-km-mpc="),
+                      ("dfm_km_mpc_fast", "dfm-km-mpc-fast=")):
         a = res[k]
         assert a["vehicles"].startswith(prefix) and a["mean_agents"] > 20 and a["act_calls"] >= 1, a
         assert a["ms_per_step"] > 0 and "traffic_act" in a["ms_parts"]  # figures, not timing assertions

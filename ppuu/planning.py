@@ -285,9 +285,12 @@ class DfmKmMpcController:
         t0 = time.perf_counter()
         ref, frames = self.predictor.predict(obs, self.horizon)
         t1 = time.perf_counter()
-        state = torch.from_numpy(np.asarray(obs.state, dtype=np.float32))
-        res = self.mpc.plan(state, ref.to(torch.float32), frames, torch.from_numpy(obs.length).float(),
-                            torch.from_numpy(obs.width).float(), prev_plan=self._prev_plan(ids))
+        res = self._optimise(obs, ref, frames, self._prev_plan(ids))
+        return self._finish(res, ids, t0, t1)
+
+    def _finish(self, res, ids: tuple, t0: float, t1: float) -> np.ndarray:
+        """Keep the agents' plans (warm starts), count the time of prediction (t0 -> t1) and optimisation
+        (t1 -> now); -> the first actions (n, 2) float64."""
         t2 = time.perf_counter()
         if self.config.warm_start:
             self._plans = {i: res.actions[r].to(torch.float32) for r, i in enumerate(ids)}
@@ -352,13 +355,7 @@ class DfmKmMpcController:
             ref = torch.stack([self._predictions[i][0][age[i]: age[i] + T] for i in ids])
             frames = torch.stack([self._predictions[i][1][age[i]: age[i] + T] for i in ids])
         res = self._optimise(obs, ref, frames, self._prev_plan(ids))
-        t2 = time.perf_counter()
-        if self.config.warm_start:
-            self._plans = {i: res.actions[r].to(torch.float32) for r, i in enumerate(ids)}
-        self.timings.predict_ms += (t1 - t0) * 1e3
-        self.timings.optimise_ms += (t2 - t1) * 1e3
-        self.timings.calls += 1
-        return res.first.to(torch.float64).numpy()
+        return self._finish(res, ids, t0, t1)
 
 
 PREDICTORS = ("constant-velocity", "oracle", "dfm-km@CHECKPOINT", "dfm-km+map@CHECKPOINT")

@@ -180,34 +180,40 @@ PAPER_POLICY_SEED = 0
 """torch seed of the paper-preset policy's random initialisation (`paper_policy_checkpoint`)."""
 
 
+def paper_policy(seed: int = PAPER_POLICY_SEED):
+    """A CFM-KM PL `PolicyNet` of the `paper` preset with a fixed-seed random initialisation and the
+    shipped policy's normaliser, in eval mode (timing only: no policy of that size is trained here)."""
+    from ppuu.models.policy import PolicyNet, load_policy, policy_config, shipped_policy
+
+    shipped = load_policy(shipped_policy("cfm-km-pl", 1))
+    torch.manual_seed(seed)
+    return PolicyNet(policy_config("paper"), shipped.normaliser).eval()
+
+
 def paper_policy_checkpoint(directory, seed: int = PAPER_POLICY_SEED) -> str:
     """A CFM-KM PL policy of the `paper` preset (reference sizes: 80 stacked channels, nf 256, hidden 256,
     6.5 M parameters) with a fixed-seed random initialisation and the shipped policy's normaliser, saved
     in `directory`: for timing only (no policy of that size is trained here; the cost of a forward pass
     does not depend on the weights' values).  -> its path."""
-    from ppuu.models.policy import PolicyNet, load_policy, policy_config, save_policy, shipped_policy
+    from ppuu.models.policy import save_policy
 
-    shipped = load_policy(shipped_policy("cfm-km-pl", 1))
-    torch.manual_seed(seed)
-    net = PolicyNet(policy_config("paper"), shipped.normaliser).eval()
-    path = save_policy(Path(directory) / f"cfm-km-pl-paper-random-s{seed}", net,
+    path = save_policy(Path(directory) / f"cfm-km-pl-paper-random-s{seed}", paper_policy(seed),
                        provenance={"method": "cfm-km-pl", "preset": "paper",
                                    "weights": f"random initialisation, torch seed {seed} (timing only)"})
     return str(path.with_suffix(""))
 
 
 def bench_policy_profiles(quick: bool = False) -> dict:
-    """Where a batched policy pass of 150 vehicles spends its time (`ppuu.policies.profile_policy`): the
+    """Where a batched policy pass of 150 vehicles spends its time (`ppuu.policy_bench.profile_policy`): the
     shipped cpu-preset policy (warm feature cache: one new frame per vehicle) and the paper preset (every
     window's 20 frames), fp32 with 1 and 2 intra-op threads; and the paper preset under bf16 autocast
     beside fp32 at a small batch (bf16 is emulated on a CPU without AVX512-BF16 / AMX: measured, not
     assumed), with the largest action difference bf16 makes."""
-    from ppuu.models.policy import PolicyNet, load_policy, policy_config, shipped_policy
-    from ppuu.policies import profile_policy
+    from ppuu.models.policy import load_policy, shipped_policy
+    from ppuu.policy_bench import profile_policy
 
     cpu = load_policy(shipped_policy("cfm-km-pl", 1))
-    torch.manual_seed(PAPER_POLICY_SEED)
-    paper = PolicyNet(policy_config("paper"), cpu.normaliser).eval()
+    paper = paper_policy()
     b, reps = (16, 1) if quick else (150, 3)
     out = {"cpu_1thread": profile_policy(cpu, b, 1, reps), "paper_1thread": profile_policy(paper, b, 1, reps)}
     out["cpu_2threads"] = profile_policy(cpu, b, 2, reps)

@@ -153,20 +153,29 @@ def test_egos_grid(episodes: int, slots: str | None = None, egos_file: str | Pat
 test_egos_grid.__test__ = False  # not a pytest test
 
 
+def _build_default(name: str):
+    """The default of `cosim.dataset_build.BuildConfig` field `name`: the split is recomputed with the
+    build's own settings, so the two cannot drift apart."""
+    from cosim.dataset_build import BuildConfig
+
+    return BuildConfig.__dataclass_fields__[name].default
+
+
 @dataclass(frozen=True)
 class SplitConfig:
     """What determines a dataset's episodes and split (`cosim.dataset_build.BuildConfig`'s fields of
-    them), for recomputing the split from the recordings alone (`write_test_egos` without a dataset)."""
+    them, with its defaults), for recomputing the split from the recordings alone (`write_test_egos`
+    without a dataset)."""
 
     slots: tuple[str, ...] = ("0400-0415", "0500-0515", "0515-0530")
-    minutes: float = 15.0
+    minutes: float = _build_default("record_minutes")
     """Recording length of each slot [min] (`BuildConfig.record_minutes`)."""
-    seed: int = 1
+    seed: int = _build_default("record_seed")
     """Recording seed (`BuildConfig.record_seed`)."""
-    min_frames: int = 50
-    split_seed: int = 0
-    fractions: tuple[float, float] = (0.8, 0.1)
-    max_vehicles: int | None = None
+    min_frames: int = _build_default("min_frames")
+    split_seed: int = _build_default("split_seed")
+    fractions: tuple[float, float] = _build_default("split_fractions")
+    max_vehicles: int | None = _build_default("max_vehicles")
 
 
 def recomputed_split(world, config: SplitConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -275,7 +275,7 @@ def plot(cells, path: str | Path, title: str = "") -> None:
     ax.set_ylim(0, 118)
     ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 6), loc="upper center",
               bbox_to_anchor=(0.5, -0.36))
-    if any(hatch for c in cells for hatch in [c.capped is not None]):
+    if any(c.capped is not None for c in cells):
         title = (f"{title}\nhatched: episodes capped in steps (failure = collision or off-road before the "
                  "cap); above the bars: episodes per seed × seeds")
     if title:
@@ -364,8 +364,10 @@ def main(argv=None) -> int:
     from cosim.tables import markdown_table
 
     errors = 0
+    latest = latest_results(args.out)
     if not args.report:
-        todo = [t for t in tasks if t.key.id() not in usable(latest_results(args.out), tasks)]
+        done = usable(latest, tasks)
+        todo = [t for t in tasks if t.key.id() not in done]
         print(f"{len(tasks)} episodes in the grid, {len(todo)} to run")
         backend = args.backend or ("process" if args.workers > 1 else "sequential")
         # resume=False: `todo` already leaves out what is done, and a record of another step cap with the
@@ -373,7 +375,8 @@ def main(argv=None) -> int:
         results = run_batch(todo, backend=backend, workers=args.workers, out=args.out, resume=False,
                             ray_address=args.ray_address, progress=not args.no_progress)
         errors = sum(r.outcome == "error" for r in results)
-    records = list(usable(latest_results(args.out), tasks).values())
+        latest.update({r.key_id(): r for r in results})  # appended to --out: the newest record wins
+    records = list(usable(latest, tasks).values())
     summaries = report(records, cells, methods, traffic)
     missing = len(tasks) - len(records)
     text = markdown_table(summaries, traffic_columns=True)

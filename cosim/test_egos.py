@@ -295,3 +295,65 @@ def write_test_egos(dataset: str | Path | None, out: str | Path = DEFAULT_PATH,
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_text(f'{head},\n "egos": {{\n{body}\n }}\n}}\n')
     return json.loads(Path(out).read_text())
+
+
+def split_egos(split: str, per_slot: int, egos_file: str | Path | None = None,
+               data: str | Path | None = None) -> tuple[str, list[TestEgo]]:
+    """Egos of any split of the learning data - 'val' for closed-loop validation during training, where
+    the test egos must stay unseen - on the recordings the committed list was written from.
+
+    The split is recomputed (`recomputed_split`) with the settings the list records (its provenance's
+    `recomputed`, else `SplitConfig()`), so it is the split the dataset build of those settings writes;
+    the recordings' sha256 are checked against the list's.  Returns (data directory, egos): `per_slot`
+    egos per slot, the middles of equal parts of that slot's eligible vehicles of the split in start
+    order (the first recorded minutes are an emptier road than the rest).  data: the directory of the
+    list's trajectories files (None: the recordings, `EgoList.data_dir`), checked."""
+    from cosim.world import get_world
+    from ppuu.dataset import SPLITS
+
+    if split not in SPLITS:
+        raise InputError(f"split {split!r}: one of {', '.join(SPLITS)}")
+    ego_list = EgoList.load(egos_file or DEFAULT_PATH)
+    raw = json.loads(ego_list.path.read_text(encoding="utf-8"))["dataset"].get("recomputed")
+    config = SplitConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}) if raw \
+        else SplitConfig()
+    if data is None:
+        data = ego_list.data_dir(config.slots)
+        world = get_world(data)
+    else:
+        world = get_world(data)
+        for slot in config.slots:
+            ego_list.check_source(slot, world.slot_sha256(slot))
+    table, codes = _cached_split(world, config, [ego_list.sources[s]["sha256"] for s in config.slots])
+    rows = table[codes == SPLITS.index(split)]
+    chosen: list[TestEgo] = []
+    for s, slot in enumerate(config.slots):
+        eligible = set(world.episode_vehicles(slot).tolist())
+        log = world.log(slot)
+        ids = sorted({int(v) for v in rows[rows[:, 0] == s, 1]} & eligible)
+        egos = sorted((TestEgo(slot, v, int(log.track(v).frames[0])) for v in ids),
+                      key=lambda e: (e.start_frame, e.vehicle_id))
+        if per_slot < len(egos):  # the middles of per_slot equal parts (not the slot's empty start)
+            egos = [egos[i] for i in ((np.arange(per_slot) + 0.5) * len(egos) / per_slot).astype(int)]
+        chosen += egos
+    return str(data), chosen
+
+
+def _cached_split(world, config: SplitConfig, sha256s: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """`recomputed_split`, kept in the recordings cache under a key of the trajectories' sha256 and the
+    split settings: recomputing replays every vehicle's kinematics (~1-2 min for the three 15-minute
+    slots), which a training run's closed-loop validation should not pay each time."""
+    from dataclasses import asdict
+
+    from cosim.record import cache_dir
+
+    ident = json.dumps([sha256s, asdict(config)], sort_keys=True, default=list)
+    path = cache_dir() / f"split-{hashlib.sha256(ident.encode()).hexdigest()[:16]}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            return z["episodes"], z["split"]
+    table, codes = recomputed_split(world, config)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.npz")
+    np.savez(tmp, episodes=table, split=codes)
+    os.replace(tmp, path)  # atomic: a parallel run reads a whole file or none
+    return table, codes

@@ -46,6 +46,13 @@ def main(argv=None) -> int:
                    "invocation (resumable)")
     p.add_argument("--check-batch", default=None, help="a check batch (ppuu.policies.save_check_batch) "
                    "on which the final policy's cost is recorded in model.json")
+    p.add_argument("--closed-loop", type=int, default=0, metavar="EPISODES",
+                   help="closed-loop validation: drive this many val-split egos in the co-simulation "
+                   "(replay traffic) at every --closed-loop-every steps and at the end (0: off)")
+    p.add_argument("--closed-loop-every", type=int, default=200, metavar="STEPS",
+                   help="training steps between closed-loop validations (a multiple of the validation "
+                   "interval; 0: only at the end)")
+    p.add_argument("--closed-loop-steps", type=int, default=300, help="step cap of those episodes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
 
@@ -91,6 +98,17 @@ def main(argv=None) -> int:
         else:
             source = open_dataset_source(args.data, "actual", args.seed)
         check = load_check_batch(args.check_batch) if args.check_batch else None
+        validator = None
+        if args.closed_loop:
+            from cosim.closed_loop import ClosedLoopConfig, ClosedLoopValidator
+
+            if args.closed_loop < 0:
+                raise InputError(f"--closed-loop: must be >= 0, got {args.closed_loop}")
+            if args.closed_loop_every % tcfg.val_every:
+                raise InputError(f"--closed-loop-every {args.closed_loop_every}: not a multiple of the "
+                                 f"validation interval ({tcfg.val_every}; --val-every)")
+            validator = ClosedLoopValidator(args.method, ClosedLoopConfig(
+                episodes=args.closed_loop, every=args.closed_loop_every, max_steps=args.closed_loop_steps))
         fm_meta = checkpoints.read_meta(fm_path)
         provenance = {
             "command": "python scripts/train_policy.py " + " ".join(map(shlex.quote, argv if argv is not None
@@ -102,7 +120,8 @@ def main(argv=None) -> int:
         }
         res = train_policy(args.method, pcfg, tcfg, fm, source, args.out, seed=args.seed,
                            minutes=args.minutes, device=device, resume=not args.no_resume,
-                           progress=not args.quiet, provenance=provenance, stop_after=args.stop_after)
+                           progress=not args.quiet, provenance=provenance, stop_after=args.stop_after,
+                           callback=validator)
         if check is not None and res.model_path.name.startswith("model"):
             from ppuu.models.policy import load_policy, save_policy
 
@@ -118,6 +137,11 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     v = res.val
+    if "closed_loop_success" in v:
+        print(f"closed loop ({v['closed_loop_episodes']} val egos, <= {args.closed_loop_steps} steps): "
+              f"success {v['closed_loop_success']:.2f}, failure {v['closed_loop_failure']:.2f} (collision "
+              f"{v['closed_loop_collision']:.2f}, off-road {v['closed_loop_off_road']:.2f}), timeout "
+              f"{v['closed_loop_timeout']:.2f}")
     print(f"{args.method} ({args.preset}, seed {args.seed}): {res.steps} steps in "
           f"{res.seconds / 60:.1f} min; val cost {v['cost']:.5f} (proximity {v['proximity']:.5f}, "
           f"lane {v['lane']:.5f}, offroad {v['offroad']:.5f}) over {v['horizon']} steps -> {res.model_path}")

@@ -446,13 +446,15 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
                  source: BatchSource, out_dir: str | os.PathLike, *, seed: int = 0,
                  minutes: float | None = None, device: str = "cpu", resume: bool = True,
                  progress: bool = True, provenance: dict | None = None, stop_after: int | None = None,
-                 callback: Callable[[int, PolicyNet], dict] | None = None) -> PolicyTrainResult:
+                 callback: Callable[[int, PolicyNet, bool], dict] | None = None) -> PolicyTrainResult:
     """Train one policy into `out_dir` (module docstring); resumes from out_dir's last checkpoint.
 
     fm: the frozen forward model of the method's variant (its normaliser becomes the policy's).
     stop_after: end this invocation after that many steps, at a checkpoint (a resume continues).
-    callback(step, policy) -> extra metrics, called at each validation (e.g. a closed-loop success rate
-    measured by the caller in the co-simulation; ppuu never imports it).
+    callback(step, policy, final) -> extra metrics, called at each validation, final=True at the last
+    (e.g. `cosim.closed_loop.ClosedLoopValidator`: a closed-loop success rate measured in the
+    co-simulation; ppuu never imports it).  Its metrics go to val.csv's extra column and the checkpoint's
+    provenance; it must not change the policy.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; one of {', '.join(METHODS)}")
@@ -515,7 +517,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     def validate_and_save(final: bool) -> dict:
         metrics = evaluate_policy(method, policy, fm, val_batch, train_cfg)
         if callback is not None:
-            metrics.update(callback(step, policy))
+            metrics.update(callback(step, policy, final))
         csv_append(out / "val.csv", val_header,
                     [step] + [f"{metrics.get(k, math.nan):.6g}" for k in val_header[1:-1]] +
                     [json.dumps({k: v for k, v in metrics.items() if k not in val_header})])

@@ -182,3 +182,21 @@ def test_imitation_warm_start_fits_the_logged_actions_then_hands_over_to_mpur(fm
     assert sum(bc[-5:]) / 5 < 0.5 * sum(bc[:5]) / 5, bc
     with pytest.raises(ValueError, match="imitation_steps"):
         train_config("tiny", imitation_steps=-1)
+
+
+def test_the_callback_sees_every_validation_and_the_final_one_and_its_metrics_are_kept(fms, tmp_path):
+    calls = []
+
+    def callback(step, policy, final):
+        calls.append((step, final, policy.training))
+        return {"closed_loop_success": 0.5} if final else {}
+
+    cfg = train_config("tiny", steps=8, val_every=4)
+    res = train_policy("dfm-km-pl", policy_config("tiny"), cfg, fms["dfm-km"], SyntheticSource(3), tmp_path,
+                       seed=1, progress=False, callback=callback)
+    assert [(s, f) for s, f, _ in calls] == [(4, False), (8, True)]
+    assert res.val["closed_loop_success"] == 0.5
+    meta = json.loads((tmp_path / "model.json").read_text())
+    assert meta["provenance"]["val"]["closed_loop_success"] == 0.5
+    extra = [json.loads(r["extra"]) for r in csv.DictReader(open(tmp_path / "val.csv"))]
+    assert extra[-1]["closed_loop_success"] == 0.5 and "closed_loop_success" not in extra[0]

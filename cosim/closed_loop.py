@@ -1,0 +1,134 @@
+"""Closed-loop validation of a policy while it trains: a few val-split egos driven in the co-simulation.
+
+The open-loop validation of `ppuu.train.policy` (the cost of a fixed val batch under the frozen forward
+model) says how well the policy exploits the model; whether it can drive is only seen in the
+co-simulation, where its own actions decide the frames it sees next.  `ClosedLoopValidator` is the
+`callback` of `ppuu.train.policy.train_policy` (ppuu never imports cosim):
+
+    validator = ClosedLoopValidator("cfm-km-pl", ClosedLoopConfig(episodes=6, every=200))
+    train_policy(..., callback=validator)      # -> closed_loop_success, _failure, ... in val.csv's extra
+
+Egos come from the **val** split (`cosim.test_egos.split_egos`): the test egos of the crash tables stay
+unseen by every choice made during training.  The policy is written to a temporary checkpoint and driven
+by the same `ppuu.policies.PolicyController` that evaluation uses, so the numbers mean what the crash
+tables' numbers mean, on shorter episodes (`max_steps`; an episode still running at the cap counts as a
+timeout, neither success nor failure).  Deterministic: replay traffic and a deterministic policy give the
+same outcomes for the same weights.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from cosim.episode import Episode, EpisodeConfig
+from cosim.errors import InputError
+from cosim.results import EpisodeKey, EpisodeResult
+
+FAILURES = ("collision", "off_road")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """Which episodes a closed-loop validation drives, and how often."""
+
+    episodes: int = 6
+    """Val egos, spread evenly over the slots (at least one per slot)."""
+    max_steps: int = 300
+    """Controlled steps per episode (30 s; a full I-80 episode is 40-100 s)."""
+    every: int = 200
+    """Run at training steps that are multiples of this (and at the end); 0: only at the end."""
+    traffic: str = "replay"
+    """Traffic around the ego (any `--traffic` mix)."""
+    seed: int = 0
+    """Episode seed (SUMO, traffic assignment)."""
+    egos_file: str = ""
+    """The ego list whose recordings and split settings are used ('': the committed test-ego list)."""
+    data: str = ""
+    """Directory of that list's trajectories files ('': the recordings, recorded on first use)."""
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.max_steps < 1 or self.every < 0:
+            raise InputError("closed-loop validation: episodes and max_steps must be >= 1, every >= 0")
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    """Fractions of the outcomes (success, failure = collision or off-road, timeout) and the mean
+    distance driven [m]; an errored episode is counted and named, never silently dropped."""
+    n = len(results)
+    out = {
+        "closed_loop_episodes": n,
+        "closed_loop_success": sum(r.outcome == "success" for r in results) / n,
+        "closed_loop_failure": sum(r.outcome in FAILURES for r in results) / n,
+        "closed_loop_collision": sum(r.outcome == "collision" for r in results) / n,
+        "closed_loop_off_road": sum(r.outcome == "off_road" for r in results) / n,
+        "closed_loop_timeout": sum(r.outcome == "timeout" for r in results) / n,
+        "closed_loop_distance_m": sum(r.distance_m for r in results) / n,
+    }
+    errors = [r.error for r in results if r.outcome == "error"]
+    if errors:
+        out["closed_loop_errors"] = errors
+    return out
+
+
+class ClosedLoopValidator:
+    """Drives the policy under training on the configured val egos (module docstring)."""
+
+    def __init__(self, method: str, config: ClosedLoopConfig = ClosedLoopConfig()) -> None:
+        from cosim import specs
+        from cosim.test_egos import DEFAULT_PATH, EgoList, split_egos
+        from cosim.world import get_world
+        from ppuu.models.policy import METHODS
+
+        if method not in METHODS:
+            raise InputError(f"closed-loop validation: {method!r} is not a policy method "
+                             f"({', '.join(METHODS)})")
+        self.method = method
+        self.config = config
+        specs.validate_traffic(config.traffic)
+        n_slots = len(EgoList.load(config.egos_file or DEFAULT_PATH).slots)
+        data, egos = split_egos("val", -(-config.episodes // n_slots), config.egos_file or None,
+                                config.data or None)
+        if not egos:
+            raise InputError("closed-loop validation: the val split has no runnable ego")
+        self.world = get_world(data)
+        # Round-robin over the slots so that any count samples all of them.
+        by_slot: dict[str, list] = {}
+        for e in egos:
+            by_slot.setdefault(e.slot, []).append(e)
+        order = [e for i in range(max(map(len, by_slot.values()))) for lst in by_slot.values()
+                 if i < len(lst) for e in [lst[i]]]
+        self.egos = order[:config.episodes]
+        self.episode_config = EpisodeConfig(max_steps=config.max_steps)
+
+    def due(self, step: int, final: bool) -> bool:
+        every = self.config.every
+        return final or (every > 0 and step % every == 0)
+
+    def run(self, policy) -> list[EpisodeResult]:
+        """Drive `policy` (a `ppuu.models.policy.PolicyNet`; not modified) on every ego."""
+        from ppuu.models.policy import save_policy
+        from ppuu.policies import PolicyController
+
+        results = []
+        with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
+            path = Path(tmp) / "policy"
+            save_policy(path, policy, provenance={"method": self.method})
+            controller = PolicyController(self.method, path)
+            for ego in self.egos:
+                key = EpisodeKey(ego.slot, ego.vehicle_id, self.method, traffic=self.config.traffic,
+                                 seed=self.config.seed, start_frame=ego.start_frame,
+                                 **self.world.identity(ego.slot))
+                results.append(Episode(self.world, key, controller, self.episode_config).run())
+        return results
+
+    def __call__(self, step: int, policy, final: bool = False) -> dict:
+        if not self.due(step, final):
+            return {}
+        was_training = policy.training
+        try:
+            return summarise(self.run(policy))
+        finally:
+            policy.train(was_training)
+

@@ -1,0 +1,67 @@
+"""Closed-loop validation while a policy trains (cosim.closed_loop): val-split egos, real episodes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cosim.closed_loop import ClosedLoopConfig, ClosedLoopValidator, summarise
+from cosim.errors import InputError
+from cosim.results import EpisodeKey, EpisodeResult
+from cosim.test_egos import EgoList, SplitConfig, recomputed_split, split_egos, write_test_egos
+from ppuu.dataset import SPLITS
+from ppuu.models.policy import PolicyNet, policy_config
+from ppuu.train.synthetic import NORMALISER
+
+SLOT = "0500-0515"
+
+
+@pytest.fixture(scope="module")
+def ego_file(slot_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("egos") / "test-egos.json"
+    write_test_egos(None, out, data_dir=slot_dir, command="test", recompute=SplitConfig(slots=(SLOT,)))
+    return out
+
+
+def test_split_egos_are_the_val_split_and_never_test_egos(ego_file, slot_dir, world):
+    data, egos = split_egos("val", 100, ego_file, slot_dir)
+    episodes, split = recomputed_split(world, SplitConfig(slots=(SLOT,)))
+    val_ids = {int(v) for v in episodes[split == SPLITS.index("val"), 1]}
+    ids = [e.vehicle_id for e in egos]
+    assert ids and set(ids) <= val_ids & set(world.episode_vehicles(SLOT).tolist())
+    assert not set(ids) & {e.vehicle_id for e in EgoList.load(ego_file).egos[SLOT]}
+    assert [e.start_frame for e in egos] == sorted(e.start_frame for e in egos)
+    # A smaller pick is a deterministic subset, from the middle of the slot rather than its start.
+    _, two = split_egos("val", 2, ego_file, slot_dir)
+    assert two == split_egos("val", 2, ego_file, slot_dir)[1] and set(two) <= set(egos)
+    if len(egos) > 2:
+        assert two[0] != egos[0]
+    with pytest.raises(InputError, match="split"):
+        split_egos("validation", 1, ego_file, slot_dir)
+
+
+def test_validator_drives_the_policy_deterministically_without_changing_it(ego_file, slot_dir):
+    torch.manual_seed(0)
+    policy = PolicyNet(policy_config("tiny"), NORMALISER).train()
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    cfg = ClosedLoopConfig(episodes=2, max_steps=15, every=100, egos_file=str(ego_file), data=str(slot_dir))
+    validator = ClosedLoopValidator("cfm-km-pl", cfg)
+    assert len(validator.egos) == 2
+    assert validator(50, policy) == {}  # not due
+    first = validator(100, policy)
+    assert first["closed_loop_episodes"] == 2 and "closed_loop_errors" not in first
+    assert first["closed_loop_success"] + first["closed_loop_failure"] + first["closed_loop_timeout"] == 1.0
+    assert first["closed_loop_distance_m"] > 0
+    assert validator(7, policy, final=True) == first  # the same weights: the same outcomes
+    assert policy.training and all(torch.equal(before[k], v) for k, v in policy.state_dict().items())
+    with pytest.raises(InputError, match="not a policy method"):
+        ClosedLoopValidator("idm", cfg)
+
+
+def test_summary_counts_errors_and_names_them():
+    key = EpisodeKey(SLOT, 1, "cfm-pl")
+    ok = EpisodeResult.failed(key, "boom")
+    s = summarise([ok])
+    assert s["closed_loop_failure"] == 0 and s["closed_loop_errors"] == ["boom"]
+    with pytest.raises(InputError):
+        ClosedLoopConfig(episodes=0)

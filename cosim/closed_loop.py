@@ -14,6 +14,12 @@ by the same `ppuu.policies.PolicyController` that evaluation uses, so the number
 tables' numbers mean, on shorter episodes (`max_steps`; an episode still running at the cap counts as a
 timeout, neither success nor failure).  Deterministic: replay traffic and a deterministic policy give the
 same outcomes for the same weights.
+
+*Expert shadow* (`shadow=True`): the expert drives the same egos and the policy only watches, acting on
+every observation the expert sees; the gap between the two actions is behaviour cloning's open-loop error
+on the simulator's own observations.  Its mean longitudinal part (`shadow_accel_bias`, m/s^2) matters most
+in replay: logged followers do not react, so an ego that brakes 0.05 m/s^2 more than its log loses
+~1 m/s in 20 s and is run into from behind.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from cosim.episode import Episode, EpisodeConfig
 from cosim.errors import InputError
@@ -47,6 +55,8 @@ class ClosedLoopConfig:
     """The ego list whose recordings and split settings are used ('': the committed test-ego list)."""
     data: str = ""
     """Directory of that list's trajectories files ('': the recordings, recorded on first use)."""
+    shadow: bool = False
+    """Also measure the policy's actions along the expert's own drive (module docstring)."""
 
     def __post_init__(self):
         if self.episodes < 1 or self.max_steps < 1 or self.every < 0:
@@ -108,27 +118,66 @@ class ClosedLoopValidator:
 
     def run(self, policy) -> list[EpisodeResult]:
         """Drive `policy` (a `ppuu.models.policy.PolicyNet`; not modified) on every ego."""
+        with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
+            controller = self._controller(policy, tmp)
+            return [Episode(self.world, self._key(ego, self.method), controller, self.episode_config).run()
+                    for ego in self.egos]
+
+    def _controller(self, policy, tmp: str):
         from ppuu.models.policy import save_policy
         from ppuu.policies import PolicyController
 
-        results = []
+        path = Path(tmp) / "policy"
+        save_policy(path, policy, provenance={"method": self.method})
+        return PolicyController(self.method, path)
+
+    def _key(self, ego, controller: str) -> EpisodeKey:
+        return EpisodeKey(ego.slot, ego.vehicle_id, controller, traffic=self.config.traffic,
+                          seed=self.config.seed, start_frame=ego.start_frame, **self.world.identity(ego.slot))
+
+    def shadow(self, policy) -> dict:
+        """The policy's actions against the expert's along the expert's drive of every ego: mean and RMS
+        of (policy - expert) per component, pooled over all steps (a0 [m/s^2], a1 [rad/s])."""
+        from ppuu.controllers import ExpertController
+
+        gaps = []
         with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
-            path = Path(tmp) / "policy"
-            save_policy(path, policy, provenance={"method": self.method})
-            controller = PolicyController(self.method, path)
+            follower = _Shadow(ExpertController(), self._controller(policy, tmp), gaps)
             for ego in self.egos:
-                key = EpisodeKey(ego.slot, ego.vehicle_id, self.method, traffic=self.config.traffic,
-                                 seed=self.config.seed, start_frame=ego.start_frame,
-                                 **self.world.identity(ego.slot))
-                results.append(Episode(self.world, key, controller, self.episode_config).run())
-        return results
+                result = Episode(self.world, self._key(ego, "expert"), follower, self.episode_config).run()
+                if result.outcome == "error":
+                    raise RuntimeError(f"expert shadow of {ego}: {result.error}")
+        d = np.concatenate(gaps)
+        bias, rmse = d.mean(0), np.sqrt((d ** 2).mean(0))
+        return {"shadow_steps": int(len(d)), "shadow_accel_bias": float(bias[0]),
+                "shadow_accel_rmse": float(rmse[0]), "shadow_turn_bias": float(bias[1]),
+                "shadow_turn_rmse": float(rmse[1])}
 
     def __call__(self, step: int, policy, final: bool = False) -> dict:
         if not self.due(step, final):
             return {}
         was_training = policy.training
         try:
-            return summarise(self.run(policy))
+            out = summarise(self.run(policy))
+            if self.config.shadow:
+                out.update(self.shadow(policy))
+            return out
         finally:
             policy.train(was_training)
+
+
+class _Shadow:
+    """Drives with `lead` (the expert); `follower` acts on the same observations, unexecuted."""
+
+    def __init__(self, lead, follower, gaps: list) -> None:
+        self.lead, self.follower, self.gaps = lead, follower, gaps
+
+    def reset(self, ids=()) -> None:
+        self.lead.reset(ids)
+        self.follower.reset(ids)
+
+    def act(self, obs) -> np.ndarray:
+        a = self.lead.act(obs)
+        self.gaps.append(np.asarray(self.follower.act(obs), dtype=np.float64) - a)
+        return a
 

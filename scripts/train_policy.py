@@ -53,6 +53,8 @@ def main(argv=None) -> int:
                    help="training steps between closed-loop validations (a multiple of the validation "
                    "interval; 0: only at the end)")
     p.add_argument("--closed-loop-steps", type=int, default=300, help="step cap of those episodes")
+    p.add_argument("--closed-loop-shadow", action="store_true", help="also measure the policy's action "
+                   "error along the expert's own drive of the same egos (shadow_accel_bias, ...)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
 
@@ -108,7 +110,8 @@ def main(argv=None) -> int:
                 raise InputError(f"--closed-loop-every {args.closed_loop_every}: not a multiple of the "
                                  f"validation interval ({tcfg.val_every}; --val-every)")
             validator = ClosedLoopValidator(args.method, ClosedLoopConfig(
-                episodes=args.closed_loop, every=args.closed_loop_every, max_steps=args.closed_loop_steps))
+                episodes=args.closed_loop, every=args.closed_loop_every, max_steps=args.closed_loop_steps,
+                shadow=args.closed_loop_shadow))
         fm_meta = checkpoints.read_meta(fm_path)
         provenance = {
             "command": "python scripts/train_policy.py " + " ".join(map(shlex.quote, argv if argv is not None

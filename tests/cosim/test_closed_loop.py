@@ -65,3 +65,35 @@ def test_summary_counts_errors_and_names_them():
     assert s["closed_loop_failure"] == 0 and s["closed_loop_errors"] == ["boom"]
     with pytest.raises(InputError):
         ClosedLoopConfig(episodes=0)
+
+
+def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_file, slot_dir):
+    from cosim.episode import Episode
+    from ppuu.controllers import ExpertController
+
+    torch.manual_seed(0)
+    policy = PolicyNet(policy_config("tiny"), NORMALISER)
+    head = [m for m in policy.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():  # a constant normalised output (0.5, -0.2): executed as 0.5 * std + mean
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([0.5, -0.2]))
+    const = policy.clamp_and_denormalise(torch.tensor([[0.5, -0.2]]))[0].double().numpy()
+    cfg = ClosedLoopConfig(episodes=2, max_steps=20, egos_file=str(ego_file), data=str(slot_dir), shadow=True)
+    validator = ClosedLoopValidator("dfm-km-pl", cfg)
+    out = validator.shadow(policy)
+    expert_actions = []
+
+    class Recorder(ExpertController):
+        def act(self, obs):
+            a = super().act(obs)
+            expert_actions.append(a[0])
+            return a
+
+    for ego in validator.egos:
+        Episode(validator.world, validator._key(ego, "expert"), Recorder(), validator.episode_config).run()
+    mean = sum(expert_actions) / len(expert_actions)
+    assert out["shadow_steps"] == len(expert_actions) == 40
+    assert out["shadow_accel_bias"] == pytest.approx(const[0] - mean[0], abs=1e-9)
+    assert out["shadow_turn_bias"] == pytest.approx(const[1] - mean[1], abs=1e-9)
+    assert out["shadow_accel_rmse"] >= abs(out["shadow_accel_bias"])
+    assert set(validator(0, policy, final=True)) >= {"closed_loop_success", "shadow_accel_bias"}

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import tempfile
 from dataclasses import dataclass
+from itertools import zip_longest
 from pathlib import Path
 
 import numpy as np
@@ -107,8 +108,7 @@ class ClosedLoopValidator:
         by_slot: dict[str, list] = {}
         for e in egos:
             by_slot.setdefault(e.slot, []).append(e)
-        order = [e for i in range(max(map(len, by_slot.values()))) for lst in by_slot.values()
-                 if i < len(lst) for e in [lst[i]]]
+        order = [e for turn in zip_longest(*by_slot.values()) for e in turn if e is not None]
         self.egos = order[:config.episodes]
         self.episode_config = EpisodeConfig(max_steps=config.max_steps)
 
@@ -117,7 +117,8 @@ class ClosedLoopValidator:
         return final or (every > 0 and step % every == 0)
 
     def run(self, policy) -> list[EpisodeResult]:
-        """Drive `policy` (a `ppuu.models.policy.PolicyNet`; not modified) on every ego."""
+        """Drive `policy` (a `ppuu.models.policy.PolicyNet`) on every ego: a copy of its weights, through a
+        temporary checkpoint, so the policy itself (weights, train mode) is never touched."""
         with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
             controller = self._controller(policy, tmp)
             return [Episode(self.world, self._key(ego, self.method), controller, self.episode_config).run()
@@ -156,14 +157,10 @@ class ClosedLoopValidator:
     def __call__(self, step: int, policy, final: bool = False) -> dict:
         if not self.due(step, final):
             return {}
-        was_training = policy.training
-        try:
-            out = summarise(self.run(policy))
-            if self.config.shadow:
-                out.update(self.shadow(policy))
-            return out
-        finally:
-            policy.train(was_training)
+        out = summarise(self.run(policy))
+        if self.config.shadow:
+            out.update(self.shadow(policy))
+        return out
 
 
 class _Shadow:

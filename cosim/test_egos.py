@@ -61,6 +61,8 @@ class EgoList:
     user's file)."""
     manifest_sha256: str | None
     """Of the dataset the list was written from (None: the split was recomputed from the recordings)."""
+    recomputed: dict | None = None
+    """The `SplitConfig` settings the split was recomputed with (None: read from a dataset)."""
 
     @classmethod
     def load(cls, path: str | Path = DEFAULT_PATH) -> EgoList:
@@ -77,7 +79,8 @@ class EgoList:
             raise InputError(f"--egos-file {p}: not a test-ego list (format {FORMAT!r} version {VERSION})")
         egos = {slot: tuple(TestEgo(slot, int(v), int(f)) for v, f in rows)
                 for slot, rows in d["egos"].items()}
-        return cls(p, egos, dict(d["sources"]), d["dataset"].get("manifest_sha256"))
+        return cls(p, egos, dict(d["sources"]), d["dataset"].get("manifest_sha256"),
+                   d["dataset"].get("recomputed"))
 
     @property
     def slots(self) -> tuple[str, ...]:
@@ -250,12 +253,10 @@ def write_test_egos(dataset: str | Path | None, out: str | Path = DEFAULT_PATH,
             mine = data_dir is None
             sources[slot] = {"sha256": world.slot_sha256(slot), "minutes": float(minutes) if mine else None,
                              "seed": int(seed) if mine else None}
-            ids = sorted({int(v) for v in test[test[:, 0] == slot_names.index(slot), 1]})
-            eligible = set(world.episode_vehicles(slot).tolist())
-            log = world.log(slot)
-            rows = sorted((int(log.track(v).frames[0]), v) for v in ids if v in eligible)
-            egos[slot] = [[v, f] for f, v in rows]
-            skipped[slot] = len(ids) - len(rows)
+            ids = {int(v) for v in test[test[:, 0] == slot_names.index(slot), 1]}
+            runnable = _runnable_egos(world, slot, ids)
+            egos[slot] = [[e.vehicle_id, e.start_frame] for e in runnable]
+            skipped[slot] = len(ids) - len(runnable)
     finally:
         for p in links.iterdir():
             p.unlink()
@@ -314,7 +315,7 @@ def split_egos(split: str, per_slot: int, egos_file: str | Path | None = None,
     if split not in SPLITS:
         raise InputError(f"split {split!r}: one of {', '.join(SPLITS)}")
     ego_list = EgoList.load(egos_file or DEFAULT_PATH)
-    raw = json.loads(ego_list.path.read_text(encoding="utf-8"))["dataset"].get("recomputed")
+    raw = ego_list.recomputed
     config = SplitConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}) if raw \
         else SplitConfig()
     if data is None:
@@ -328,15 +329,20 @@ def split_egos(split: str, per_slot: int, egos_file: str | Path | None = None,
     rows = table[codes == SPLITS.index(split)]
     chosen: list[TestEgo] = []
     for s, slot in enumerate(config.slots):
-        eligible = set(world.episode_vehicles(slot).tolist())
-        log = world.log(slot)
-        ids = sorted({int(v) for v in rows[rows[:, 0] == s, 1]} & eligible)
-        egos = sorted((TestEgo(slot, v, int(log.track(v).frames[0])) for v in ids),
-                      key=lambda e: (e.start_frame, e.vehicle_id))
+        egos = _runnable_egos(world, slot, {int(v) for v in rows[rows[:, 0] == s, 1]})
         if per_slot < len(egos):  # the middles of per_slot equal parts (not the slot's empty start)
             egos = [egos[i] for i in ((np.arange(per_slot) + 0.5) * len(egos) / per_slot).astype(int)]
         chosen += egos
     return str(data), chosen
+
+
+def _runnable_egos(world, slot: str, ids: set[int]) -> list[TestEgo]:
+    """The vehicles of `ids` the co-simulation can run as episodes (`World.episode_vehicles`), each
+    starting at its first logged frame, sorted by that frame (then id)."""
+    eligible = set(world.episode_vehicles(slot).tolist())
+    log = world.log(slot)
+    starts = sorted((int(log.track(v).frames[0]), v) for v in ids if v in eligible)
+    return [TestEgo(slot, v, f) for f, v in starts]
 
 
 def _cached_split(world, config: SplitConfig, sha256s: list[str]) -> tuple[np.ndarray, np.ndarray]:

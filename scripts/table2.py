@@ -189,11 +189,12 @@ def main(argv=None) -> int:
             print(f"{name:40s} {t['ms']:10.2f} ms/step, CPU {t['cpu_ms']:.2f} ms  (first call "
                   f"{t['first_ms']:.1f} ms, {t['steps']} steps)", flush=True)
         spread = {}
-        ex = ds.context_examples("test", args.examples, seed=0) if args.examples > 0 else None
-        for m in METHODS if ex is not None else ():
-            spread[m] = action_spread([load_policy(ckpt(m, s)) for s in seeds], ex)
-            print(f"spread {m:12s} accel {spread[m]['accel']:.3f}  turn {spread[m]['turn']:.3f}  "
-                  f"avg {spread[m]['avg']:.3f}", flush=True)
+        if args.examples > 0:
+            ex = ds.context_examples("test", args.examples, seed=0)
+            for m in METHODS:
+                spread[m] = action_spread([load_policy(ckpt(m, s)) for s in seeds], ex)
+                print(f"spread {m:12s} accel {spread[m]['accel']:.3f}  turn {spread[m]['turn']:.3f}  "
+                      f"avg {spread[m]['avg']:.3f}", flush=True)
         result = {"data": str(args.data), "threads": args.threads, "predict_every": kp, "min_pixel": mp,
                   "timing_ms_per_step": timing,
                   "spread": spread, "paper": PAPER,

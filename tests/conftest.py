@@ -1,6 +1,10 @@
-"""Shared fixtures: a short recorded slot that the runtime tests run episodes on."""
+"""Shared fixtures: a short recorded slot that the runtime tests run episodes on; scripts as modules."""
 
 from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -9,6 +13,23 @@ torch.set_num_threads(1)
 
 RUNTIME_SLOT = "0500-0515"
 RUNTIME_MINUTES = 1.5
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_script(name: str):
+    """scripts/NAME.py as a module (scripts/ is not a package), registered in sys.modules under its name
+    (dataclasses defined in it look their module up there)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def load_script():
+    """`load_script("table2").main([...])`: a script's functions, called in-process."""
+    return _load_script
 
 
 @pytest.fixture(scope="session")

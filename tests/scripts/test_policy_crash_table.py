@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 from cosim.results import EpisodeKey, EpisodeResult, append_result
@@ -11,15 +9,6 @@ from cosim.specs import file_hash
 from ppuu.models.policy import ASSETS
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _main():
-    path = ROOT / "scripts" / "policy_crash_table.py"
-    spec = importlib.util.spec_from_file_location("policy_crash_table", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["policy_crash_table"] = mod
-    spec.loader.exec_module(mod)
-    return mod.main
 
 
 def _record(seed: int, vid: int, outcome: str, checkpoint: str | None = None) -> EpisodeResult:
@@ -31,13 +20,13 @@ def _record(seed: int, vid: int, outcome: str, checkpoint: str | None = None) ->
         cost_offroad=0.0, ms_per_step=1.0, ms_controller=0.5, sumo_collisions=0, final_x=20.0)
 
 
-def test_rows_split_by_checkpoint_seed(tmp_path):
+def test_rows_split_by_checkpoint_seed(tmp_path, load_script):
     path, table = tmp_path / "r.jsonl", tmp_path / "t.md"
     # Seed 1: 1 of 2 off-road; seed 2: 2 of 2 collisions; a record of an unknown checkpoint is left out.
     for r in (_record(1, 1, "off_road"), _record(1, 2, "success"), _record(2, 1, "collision"),
               _record(2, 2, "collision"), _record(3, 1, "collision", checkpoint="0" * 16)):
         append_result(path, r)
-    assert _main()([str(path), "--table", str(table)]) == 0
+    assert load_script("policy_crash_table").main([str(path), "--table", str(table)]) == 0
     row = [line for line in table.read_text().splitlines() if line.startswith("| cfm-pl")]
     assert row == ["| cfm-pl | replay | 2 | 2 | 75.0 ± 35.4 | 50.0 ± 70.7 | 25.0 ± 35.4 | 0.0 ± 0.0 | "
                    "25.2 ± 3.0 |"]

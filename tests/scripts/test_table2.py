@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -12,24 +10,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("table2", ROOT / "scripts" / "table2.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["table2"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.slow  # builds a dataset, loads five models, runs CFM-KM MPC: ~1-2 min
-def test_table2_times_every_row_and_the_opt_in_settings(slot_dir, tmp_path):
+def test_table2_times_every_row_and_the_opt_in_settings(slot_dir, tmp_path, load_script):
     from cosim.dataset_build import BuildConfig, build
 
     data = tmp_path / "ds"
     build(BuildConfig(slots=("0500-0515",), out=data, data_dir=Path(slot_dir), max_vehicles=60,
                       progress=False))
     out = tmp_path / "t2.json"
-    rc = _load().main(["--data", str(data), "--episodes", "1", "--steps", "2", "--mpc-steps", "2",
-                       "--predict-every", "2", "--examples", "0", "--bench", "--out", str(out)])
+    rc = load_script("table2").main(["--data", str(data), "--episodes", "1", "--steps", "2", "--mpc-steps",
+                                     "2", "--predict-every", "2", "--examples", "0", "--bench", "--out",
+                                     str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
     timing = res["timing_ms_per_step"]

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,14 +14,6 @@ from ppuu.train.synthetic import NORMALISER
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _main():
-    spec = importlib.util.spec_from_file_location("train_policy_script", ROOT / "scripts" / "train_policy.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["train_policy_script"] = mod
-    spec.loader.exec_module(mod)
-    return mod.main
-
-
 @pytest.fixture(scope="module")
 def tiny_fm(tmp_path_factory):
     torch.manual_seed(0)
@@ -32,11 +22,12 @@ def tiny_fm(tmp_path_factory):
     return path
 
 
-def test_a_tiny_run_writes_its_model_with_the_command_and_the_warm_start(tiny_fm, tmp_path, capsys):
+def test_a_tiny_run_writes_its_model_with_the_command_and_the_warm_start(tiny_fm, tmp_path, capsys,
+                                                                         load_script):
     out = tmp_path / "run"
     args = ["--method", "cfm-km-pl", "--fm", str(tiny_fm), "--preset", "tiny", "--synthetic", "--seed", "2",
             "--steps", "6", "--imitation-steps", "3", "--val-every", "3", "--out", str(out), "--quiet"]
-    assert _main()(args) == 0
+    assert load_script("train_policy").main(args) == 0
     assert "cfm-km-pl (tiny, seed 2): 6 steps" in capsys.readouterr().out
     prov = json.loads((out / "model.json").read_text())["provenance"]
     assert prov["command"].endswith(" ".join(args)) and prov["steps"] == 6
@@ -49,10 +40,10 @@ def test_a_tiny_run_writes_its_model_with_the_command_and_the_warm_start(tiny_fm
     (["--imitation-steps", "-1"], "--imitation-steps: must be >= 0"),
     (["--steps", "0"], "--steps: must be >= 1"),
 ])
-def test_bad_flags_are_one_line_and_exit_2(tiny_fm, tmp_path, capsys, extra, message):
+def test_bad_flags_are_one_line_and_exit_2(tiny_fm, tmp_path, capsys, extra, message, load_script):
     args = ["--method", "cfm-km-pl", "--fm", str(tiny_fm), "--preset", "tiny", "--synthetic",
             "--val-every", "3", "--out", str(tmp_path / "run"), "--quiet", *extra]
-    assert _main()(args) == 2
+    assert load_script("train_policy").main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: ") and message in err[-1]
     assert not (tmp_path / "run" / "model.json").exists()

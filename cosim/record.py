@@ -700,9 +700,16 @@ def write_recording(rec: Recording, out_dir: str | Path, stem: str | None = None
 
 
 def cache_dir() -> Path:
-    """Where `default_slot_path` keeps recordings: $I80_COSIM_CACHE or ~/.cache/i80-cosim."""
+    """Where `default_slot_path` keeps recordings (and the split cache): $I80_COSIM_CACHE or
+    ~/.cache/i80-cosim, created on first use (a fresh machine has neither)."""
     env = os.environ.get(CACHE_ENV)
-    return Path(env) if env else Path.home() / ".cache" / "i80-cosim"
+    path = Path(env) if env else Path.home() / ".cache" / "i80-cosim"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{path}: cache directory not writable ({exc.strerror or exc}); set "
+                         f"{CACHE_ENV} to a writable directory") from None
+    return path
 
 
 def _recording_key(spec: SlotSpec, minutes: float, seed: int, net_file: Path) -> str:

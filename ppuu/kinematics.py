@@ -155,13 +155,38 @@ def states_from_positions(
 
 
 def _limit_turns(heading: torch.Tensor, max_step: float) -> torch.Tensor:
-    """Headings (..., T, 2) whose angle changes by at most max_step [rad] per step (sequential)."""
+    """Headings (..., T, 2) whose angle changes by at most max_step [rad] per step (sequential).
+
+    The recurrence out[t] = out[t-1] + clamp(wrap(theta[t] - out[t-1])) cannot be vectorised over time.
+    For a few tracks (a logged vehicle: T up to thousands of frames) it runs on Python floats, ~50x
+    faster than one torch op per frame and bit-identical to it (float64 `%` is torch.remainder's
+    fmod-then-sign rule; clamp and add are exact IEEE operations); for many rows it steps all rows at
+    once with tensor ops."""
     theta = torch.atan2(heading[..., 1], heading[..., 0])
-    out = theta.clone()
-    for t in range(1, theta.shape[-1]):
-        d = torch.remainder(theta[..., t] - out[..., t - 1] + math.pi, 2 * math.pi) - math.pi
-        out[..., t] = out[..., t - 1] + d.clamp(-max_step, max_step)
+    rows = theta.reshape(-1, theta.shape[-1]) if theta.dim() else theta.reshape(1, 1)
+    if theta.dtype == torch.float64 and rows.shape[0] <= _SCALAR_ROWS:
+        two_pi, lo, hi = 2 * math.pi, -max_step, max_step
+        out_rows = []
+        for row in rows.tolist():
+            prev = row[0]
+            done = [prev]
+            for value in row[1:]:
+                d = (value - prev + math.pi) % two_pi - math.pi
+                prev = prev + (lo if d < lo else hi if d > hi else d)
+                done.append(prev)
+            out_rows.append(done)
+        out = torch.tensor(out_rows, dtype=theta.dtype).reshape(theta.shape)
+    else:
+        out = theta.clone()
+        for t in range(1, theta.shape[-1]):
+            d = torch.remainder(theta[..., t] - out[..., t - 1] + math.pi, 2 * math.pi) - math.pi
+            out[..., t] = out[..., t - 1] + d.clamp(-max_step, max_step)
     return torch.stack([torch.cos(out), torch.sin(out)], dim=-1)
+
+
+_SCALAR_ROWS = 64
+"""Up to this many rows `_limit_turns` loops on Python floats (~0.3 us a frame) rather than stepping all
+rows with torch ops (~30 us a frame)."""
 
 
 def _fill_headings(heading: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:

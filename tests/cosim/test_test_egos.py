@@ -108,3 +108,19 @@ def test_evaluate_runs_the_lists_egos(ego_file, slot_dir, tmp_path):
     bad = subprocess.run(cmd[:-2] + ["--slots", "0400-0415", "--out", str(out)], capture_output=True,
                          text=True, timeout=300)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "not in the test-ego list" in bad.stderr
+
+
+def test_the_split_cache_is_made_in_a_cache_directory_that_does_not_exist_yet(world, tmp_path, monkeypatch):
+    # A fresh machine has no cache directory: the first split_egos used to fail with FileNotFoundError.
+    from cosim import record
+    from cosim.test_egos import _cached_split
+
+    fresh = tmp_path / "new" / "cache"
+    monkeypatch.setenv(record.CACHE_ENV, str(fresh))
+    config = SplitConfig(slots=(SLOT,))
+    table, codes = _cached_split(world, config, [world.slot_sha256(SLOT)])
+    assert [p.name.startswith("split-") for p in fresh.iterdir()] == [True]
+    want_table, want_codes = recomputed_split(world, config)
+    assert np.array_equal(table, want_table) and np.array_equal(codes, want_codes)
+    again = _cached_split(world, config, [world.slot_sha256(SLOT)])  # read back from the cache
+    assert np.array_equal(again[0], table) and np.array_equal(again[1], codes)

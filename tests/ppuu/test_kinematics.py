@@ -94,3 +94,36 @@ def test_given_headings_and_turn_limit_keep_states_consistent():
     assert float(turn.abs().max()) <= math.atan(0.1) + 1e-12
     replayed = km.rollout(states[0], km.inverse(states))
     assert torch.allclose(replayed, states[1:], atol=1e-9)
+
+
+def _limit_turns_stepwise(heading: torch.Tensor, max_step: float) -> torch.Tensor:
+    """The turn limiter written as its definition: one tensor operation per frame."""
+    theta = torch.atan2(heading[..., 1], heading[..., 0])
+    out = theta.clone()
+    for t in range(1, theta.shape[-1]):
+        d = torch.remainder(theta[..., t] - out[..., t - 1] + math.pi, 2 * math.pi) - math.pi
+        out[..., t] = out[..., t - 1] + d.clamp(-max_step, max_step)
+    return torch.stack([torch.cos(out), torch.sin(out)], dim=-1)
+
+
+def test_turn_limiter_is_bit_identical_to_its_stepwise_definition():
+    # Logged headings with jitter, occasional flips (clamped for several frames) and wraps past +-pi:
+    # the fast path (Python floats) and the batched path must give the stepwise result bit for bit,
+    # since the dataset's states and the test-ego list are built from them.
+    g = torch.Generator().manual_seed(3)
+    max_step = math.atan(km.TURN_BOUND * km.DT)
+    rows = []
+    for _ in range(40):
+        steps = torch.randn(500, generator=g, dtype=torch.float64) * 0.1
+        steps[torch.rand(500, generator=g) < 0.02] += 3.0
+        rows.append(torch.cumsum(steps, 0))
+    theta = torch.stack(rows)
+    headings = torch.stack([theta.cos(), theta.sin()], -1)  # (40, 500, 2)
+    want = _limit_turns_stepwise(headings, max_step)
+    assert not torch.equal(want, headings)  # the limiter did clamp
+    for one in range(3):
+        assert torch.equal(km._limit_turns(headings[one], max_step), want[one])
+    assert torch.equal(km._limit_turns(headings, max_step), want)  # <= _SCALAR_ROWS rows: floats
+    many = headings.repeat(2, 1, 1)  # more rows than _SCALAR_ROWS: the batched tensor path
+    assert many.shape[0] > km._SCALAR_ROWS
+    assert torch.equal(km._limit_turns(many, max_step), want.repeat(2, 1, 1))

@@ -53,12 +53,28 @@ Conventions
   no jump faster than the speed limit and no v_Vel change beyond the acceleration limit (the later
   row of such a pair is reported).  A binary, non-text or corrupt gzip file is one error naming it.  With
   ``on_error="raise"`` the first offending line of the file is reported.  With ``on_error="skip"``
-  bad rows are dropped and counted by reason (`SKIP_REASONS`); of duplicates the first occurrence is
-  kept.  A frame gap is not a bad row: the rows are kept, each gap is counted under "frame_gap",
-  and `to_tracks` splits the vehicle into separate segments there.
+  bad rows are dropped and counted by reason (`SKIP_REASONS`); of duplicates that repeat a row
+  exactly the first occurrence is kept, but duplicates with different values (two recordings in one
+  file, e.g. two slot files concatenated) are refused in both modes, with the same message, since
+  either choice would replay a silent mix.  A frame gap is not a bad row: the rows are kept, each gap
+  is counted under "frame_gap".
+- Gaps and tracks (what a researcher replaying the file expects: no logged car vanishes): `to_tracks`
+  fills a gap of up to `MAX_FILL_FRAMES` (1 s) across which the motion is plausible by linear
+  interpolation (a bad row dropped in a track costs that row, not the smoothing window around it);
+  any other gap (an id reused for a later vehicle, a track lost longer) starts a new segment, and
+  `separate_vehicles` makes each segment a vehicle of its own, id v + k * `SEGMENT_ID_STRIDE` for
+  segment k >= 1 of NGSIM id v.  `cosim.world.World` replays every segment that way.
+- Global_Time and Total_Frames are not used by the episode but are checked (`WARNING_REASONS`):
+  Global_Time must follow one clock of `FRAME_MS` = 100 ms per frame, Total_Frames must be the
+  vehicle's row count.  A mismatch is an `NgsimWarning` (file:line of the first offence, the count)
+  in both modes, and is kept in `NgsimTable.notes`; it is not an error.
+- Memory: before reading, `check_memory` compares the memory the read needs (`MEMORY_FACTOR` times
+  the text plus `MEMORY_OVERHEAD`) with what the process can get (MemAvailable, the cgroup limit,
+  ``ulimit -v``) and refuses a file too large with one line naming its size and what is available.
 - `NgsimFormatError` is a `cosim.errors.InputError`: front ends print its one line and exit 2.
-- The reader is vectorised (numpy's C `loadtxt` on ~4 MB blocks).  Only a block that fails to parse
-  is re-read line by line in Python, to name the offending line.  A 1e6-row slot reads in ~2 s.
+- The reader is vectorised (numpy's C `loadtxt` on ~4 MB blocks, parsed into one preallocated array;
+  checks run on pieces of rows).  Only a block that fails to parse is re-read line by line in
+  Python, to name the offending line.  A 1e6-row slot reads in ~2 s with a peak of ~2.4x its size.
 - The writer writes the whitespace format atomically (a temp file beside the target, then
   `os.replace`), floats with 3 decimals as NGSIM does, integers as integers.  Values with more
   precision than 0.001 are rounded on writing, so read(write(read(f))) == read(f) holds exactly for
@@ -72,13 +88,14 @@ import gzip
 import io
 import os
 import re
+import resource
 import stat
 import tempfile
 import warnings
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Literal
 
@@ -138,6 +155,26 @@ SKIP_REASONS: tuple[str, ...] = (
 gaps in a vehicle's frames, whose rows are kept (see `to_tracks`)."""
 
 
+WARNING_REASONS: tuple[str, ...] = ("global_time", "total_frames")
+"""Keys of `NgsimTable.notes`: fields that are checked but only warned about (the episode does not
+use them): Global_Time off the 100 ms-per-frame clock, Total_Frames not the vehicle's row count."""
+
+FRAME_MS = 100
+"""Global_Time milliseconds per frame."""
+
+MAX_FILL_FRAMES = 10
+"""`to_tracks` fills a gap of up to this many missing frames (1 s) by interpolation, where the
+vehicle's motion across it is plausible; a longer gap makes separate vehicles."""
+
+SEGMENT_ID_STRIDE = 1_000_000
+"""`separate_vehicles`: segment k >= 1 of NGSIM vehicle v becomes vehicle v + k * SEGMENT_ID_STRIDE
+(NGSIM ids are far below it: I-80 slots have ~2,000-3,400 vehicles)."""
+
+
+class NgsimWarning(UserWarning):
+    """A warnings-only issue of an NGSIM file (one line: file:line, field, count)."""
+
+
 @dataclass(frozen=True)
 class Plausibility:
     """Ranges outside which a row cannot be a vehicle of the study area (a tracking glitch, a unit or
@@ -178,10 +215,20 @@ _SIZE_COLS = np.array([_FIELDS.index("v_length"), _FIELDS.index("v_width")])
 _CLASS_COL = _FIELDS.index("v_class")
 _LANE_COL = _FIELDS.index("lane_id")
 _TIME_COL = _FIELDS.index("global_time")
+_TOTAL_COL = _FIELDS.index("total_frames")
 _X_COL, _Y_COL = _FIELDS.index("local_x"), _FIELDS.index("local_y")
 _VEL_COL, _ACC_COL = _FIELDS.index("v_vel"), _FIELDS.index("v_acc")
 _N_COLS = len(_FIELDS)
 _MAX_EXACT_INT = 2.0**53  # integers beyond this do not survive a float64 parse
+MEMORY_FACTOR = 3.0
+"""Peak memory of `read_ngsim` per byte of text: measured 2.4 on a 120 MB, 1e6-row whitespace file (the
+text and the (N, 18) float64 rows, 1.2x, while parsing; validation works in pieces) and 2.8 on the same
+text gzipped (the compressed bytes too), rounded up.  `check_memory` refuses files whose need exceeds
+what is available."""
+MEMORY_OVERHEAD = 32 << 20
+"""[bytes] Memory of a read beyond `MEMORY_FACTOR` times the text: the parser's per-block buffers
+(measured ~21 MB on a 20 MB file, where the peak is 3.2 times the text)."""
+_CHECK_ROWS = 1 << 16  # rows per piece of the vectorised checks (bounds their temporaries)
 _BLOCK_BYTES = 4 << 20  # ~40k lines: big enough for loadtxt's speed, small for a slow re-read
 # Row-check codes (index into this tuple); 0 means the row is fine.
 _VALUE_REASONS = ("", "non_finite", "non_integer", "non_positive_size", "lane_id", "v_class", "out_of_area",
@@ -254,6 +301,9 @@ class NgsimTable:
     """Reason -> the full error message of its first occurrence in the file, to go and look."""
     lines: np.ndarray | None = None
     """(N,) int64 1-based source line of each row, aligned with `rows`; None for in-memory rows."""
+    notes: dict[str, str] = field(default_factory=dict)
+    """Reason (see `WARNING_REASONS`) -> one-line message of a warnings-only inconsistency of fields
+    the episode does not use (also issued as an `NgsimWarning` by `read_ngsim`)."""
 
     def __post_init__(self) -> None:
         rows = _coerce_rows(self.rows)
@@ -394,11 +444,24 @@ class _Layout:
 class _Parsed:
     """What the blocks of a file parsed into, before validation."""
 
-    values: list[np.ndarray] = field(default_factory=list)  # (n, 18) float64 each
-    lines: list[np.ndarray] = field(default_factory=list)  # (n,) int64 each
+    # One buffer for all rows, sized from the file's line count: blocks parse into it rather than into
+    # a list of arrays whose concatenation would briefly hold every row twice (`MEMORY_FACTOR`).
+    capacity: int
+    values: np.ndarray = field(init=False)  # (capacity, 18) float64; rows [0, n) are filled
+    lines: np.ndarray = field(init=False)  # (capacity,) int64
+    n: int = 0
     errors: list[NgsimFormatError] = field(default_factory=list)  # token-level, in line order
     locations: Counter = field(default_factory=Counter)  # Location as written -> rows
     n_data_lines: int = 0  # non-blank lines after the header, whatever their location or fate
+
+    def __post_init__(self) -> None:
+        self.values = np.empty((self.capacity, _N_COLS), dtype=np.float64)
+        self.lines = np.empty(self.capacity, dtype=np.int64)
+
+    def add(self, values: np.ndarray, lines: np.ndarray) -> None:
+        lo, hi = self.n, self.n + len(values)
+        self.values[lo:hi], self.lines[lo:hi] = values, lines
+        self.n = hi
 
 
 def read_ngsim(
@@ -425,20 +488,18 @@ def read_ngsim(
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
     shown = os.fspath(path)
+    check_memory(path)
     data = _read_bytes(path, shown)
     layout = _detect_layout(data, shown, location)
-    parsed = _Parsed()
+    parsed = _Parsed(data.count(b"\n", layout.data_offset) + 1)
     want = None if location is None else _norm_location(location)
     for block, first_line, n_newlines in _blocks(data, layout.data_offset, layout.first_line):
         if not _parse_block_fast(block, first_line, n_newlines, layout, want, parsed):
             _parse_block_slow(block, first_line, layout, want, parsed, shown)
+    del data  # the text is parsed: free it before validation needs its temporaries
 
-    if parsed.values:
-        values = np.concatenate(parsed.values)
-        lines = np.concatenate(parsed.lines)
-    else:
-        values = np.empty((0, _N_COLS))
-        lines = np.empty(0, dtype=np.int64)
+    values, lines = parsed.values[: parsed.n], parsed.lines[: parsed.n]
+    parsed.values = parsed.lines = None  # only the views above hold the buffer (time_range may drop it)
     if time_range is not None:
         lo, hi = time_range
         gt = values[:, _TIME_COL]
@@ -447,6 +508,89 @@ def read_ngsim(
             inside = ~np.isfinite(gt) | ((gt >= lo) & (gt < hi))
         values, lines = values[inside], lines[inside]
     return _assemble(shown, values, lines, parsed, layout, on_error, location, time_range, plausibility)
+
+
+def check_memory(path: str | os.PathLike) -> None:
+    """Raise `NgsimFormatError` (one line: the file, its size, the memory needed and available) if
+    reading `path` would need more memory than this process can get; nothing is read.
+
+    The need is `MEMORY_FACTOR` times the text size (a gzip file's uncompressed size from its trailer)
+    plus `MEMORY_OVERHEAD`.
+    What is available is the least of /proc/meminfo's MemAvailable, the room left under the cgroup's
+    memory limit (v2 memory.max, v1 memory.limit_in_bytes) and under the address-space rlimit; a limit
+    that cannot be read is not one (no check on systems without any of them).
+    """
+    shown = os.fspath(path)
+    try:
+        size = _text_size(path)
+    except OSError:
+        return  # open() in the reader reports a missing or unreadable file
+    need = int(MEMORY_FACTOR * size) + MEMORY_OVERHEAD
+    have = available_memory()
+    if have is not None and need > have[0]:
+        raise NgsimFormatError(
+            shown, None, None,
+            f"too large to read here: {size / 1e9:.2f} GB of text needs about {need / 1e9:.1f} GB of "
+            f"memory, {have[0] / 1e9:.1f} GB available ({have[1]}); split the file or free memory",
+        )  # fmt: skip
+
+
+def _text_size(path: str | os.PathLike) -> int:
+    """Bytes of text in the file: its size, or for gzip the uncompressed size in the trailer (ISIZE,
+    the size modulo 2**32: a result smaller than the file itself cannot be right and becomes 4x)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        if f.read(2) != b"\x1f\x8b" or size < 20:
+            return size
+        f.seek(-4, os.SEEK_END)
+        isize = int.from_bytes(f.read(4), "little")
+    return isize if isize >= size else 4 * size
+
+
+def available_memory() -> tuple[int, str] | None:
+    """(bytes this process can still allocate, where the bound comes from), or None if unknown."""
+    bounds: list[tuple[int, str]] = []
+
+    def read_int(path: str) -> int | None:
+        try:
+            text = Path(path).read_text().strip()
+        except OSError:
+            return None
+        return int(text) if text.isdigit() else None
+
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                bounds.append((int(line.split()[1]) * 1024, "MemAvailable"))
+    except (OSError, ValueError, IndexError):
+        pass
+    cgroup = "/sys/fs/cgroup"
+    try:  # cgroup v2: "0::/path" in /proc/self/cgroup
+        own = Path("/proc/self/cgroup").read_text().splitlines()
+        rel = next(ln[3:] for ln in own if ln.startswith("0::"))
+    except (OSError, StopIteration):
+        rel = ""
+    for d in dict.fromkeys([cgroup + rel.rstrip("/"), cgroup]):
+        limit, used = read_int(f"{d}/memory.max"), read_int(f"{d}/memory.current")
+        if limit is not None:
+            bounds.append((limit - (used or 0), f"cgroup memory.max {limit / 2**30:.1f} GiB"))
+            break
+    else:
+        limit = read_int(f"{cgroup}/memory/memory.limit_in_bytes")
+        used = read_int(f"{cgroup}/memory/memory.usage_in_bytes")
+        if limit is not None and limit < 1 << 60:  # v1 writes a huge number for "no limit"
+            bounds.append((limit - (used or 0), f"cgroup memory limit {limit / 2**30:.1f} GiB"))
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        vm = 0
+        try:
+            for line in Path("/proc/self/status").read_text().splitlines():
+                if line.startswith("VmSize:"):
+                    vm = int(line.split()[1]) * 1024
+        except (OSError, ValueError, IndexError):
+            pass
+        bounds.append((soft - vm, f"ulimit -v {soft / 2**30:.1f} GiB"))
+    return min(bounds) if bounds else None
 
 
 def _read_bytes(path: str | os.PathLike, shown: str) -> bytes:
@@ -608,8 +752,7 @@ def _parse_block_fast(
     parsed.n_data_lines += n_lines
     if keep is not None:
         arr, lines = arr[keep], lines[keep]
-    parsed.values.append(arr)
-    parsed.lines.append(lines)
+    parsed.add(arr, lines)
     return True
 
 
@@ -686,8 +829,7 @@ def _parse_block_slow(
             rows.append(values)
             row_lines.append(line)
     if rows:
-        parsed.values.append(np.array(rows, dtype=np.float64))
-        parsed.lines.append(np.array(row_lines, dtype=np.int64))
+        parsed.add(np.array(rows, dtype=np.float64), np.array(row_lines, dtype=np.int64))
 
 
 def _clip(text: str, n: int = 60) -> str:
@@ -702,6 +844,11 @@ def _check_values(
     Returns (code (N,) int8: index into `_VALUE_REASONS`, 0 = fine; column (N,) int16 at fault).
     Each row gets the first failing check, in the order of `_VALUE_REASONS`.
     """
+    if len(values) > _CHECK_ROWS:
+        # By pieces: the checks' (n, 18) temporaries would otherwise add about the size of `values`.
+        parts = [_check_values(values[lo : lo + _CHECK_ROWS], plausibility)
+                 for lo in range(0, len(values), _CHECK_ROWS)]
+        return np.concatenate([c for c, _ in parts]), np.concatenate([col for _, col in parts])
     n = len(values)
     code = np.zeros(n, dtype=np.int8)
     column = np.zeros(n, dtype=np.int16)
@@ -874,6 +1021,8 @@ def _assemble(
         )
         if layout.location_col is not None and time_range is None:
             msg += "; this file may hold several recording periods: select one with time_range"
+        elif np.any(values[at] != values[first]):
+            msg += " with different values: are two recordings concatenated in this file?"
         return NgsimFormatError(shown, int(lines[at]), "Frame_ID", msg, "duplicate")
 
     def gap_error(j: int) -> NgsimFormatError:
@@ -881,8 +1030,8 @@ def _assemble(
         f0, f1 = int(values[prev, 1]), int(values[at, 1])
         msg = (
             f"vehicle {int(values[at, 0])} jumps from frame {f0} (line {int(lines[prev])}) to "
-            f"{f1}, {f1 - f0 - 1} frames missing; on_error='skip' keeps the rows and "
-            "to_tracks splits the track there"
+            f"{f1}, {f1 - f0 - 1} frames missing; on_error='skip' keeps the rows, to_tracks fills "
+            f"a gap of up to {MAX_FILL_FRAMES} frames and makes separate vehicles of longer ones"
         )
         return NgsimFormatError(shown, int(lines[at]), "Frame_ID", msg, "frame_gap")
 
@@ -906,20 +1055,95 @@ def _assemble(
 
     if on_error == "raise" and found:
         raise min(found.values(), key=lambda t: t[0])[2]()
+    if len(cont.dup_at):
+        # Two rows that claim the same vehicle and frame but disagree cannot both be true, and which
+        # one is cannot be known: typically two recordings in one file.  Skipping one would replay a
+        # silent mix of both, so the lenient reader refuses them as `check` does.  An exact repeat of
+        # a row loses nothing and stays a counted, skipped row.
+        at, first = ok[cont.dup_at], ok[cont.dup_first]
+        conflict = np.flatnonzero(np.any(values[at] != values[first], axis=1))
+        if len(conflict):
+            raise dup_error(int(conflict[np.argmin(lines[at[conflict]])]))
 
     keep = ok[cont.order]
     if len(keep) == 0:
         raise _no_rows_error(shown, layout, parsed, found, location, time_range)
-    if len(keep) == len(values) and np.array_equal(keep, np.arange(len(values))):
-        kept, kept_lines = np.ascontiguousarray(values), lines  # the common case: nothing moves
-    else:
-        kept, kept_lines = values[keep], lines[keep]
     reasons = {r: found[r][1] for r in SKIP_REASONS if r in found}
-    # Messages first: `_values_to_rows` may turn `values` into records in place.
+    # Messages first: the rows are compacted and turned into records in place below.
     examples = {r: str(found[r][2]()) for r in SKIP_REASONS if r in found}
     skipped = sum(n for r, n in reasons.items() if r != "frame_gap")
+    notes = _consistency_notes(shown, values, lines, keep, bad)
+    if len(keep) == len(values) and np.array_equal(keep, np.arange(len(values))):
+        kept, kept_lines = np.ascontiguousarray(values), lines  # the common case: nothing moves
+    elif np.all(np.diff(keep) > 0):
+        # A sorted file that lost rows: move the kept rows down in place, by pieces (row i comes from
+        # keep[i] >= i, never from a place already written), instead of a copy of every row.
+        for lo in range(0, len(keep), _CHECK_ROWS):
+            idx = keep[lo : lo + _CHECK_ROWS]
+            values[lo : lo + len(idx)] = values[idx]
+        kept, kept_lines = values[: len(keep)], lines[keep]
+    else:
+        kept, kept_lines = values[keep], lines[keep]
     rows = _values_to_rows(kept)
-    return NgsimTable(rows, shown, skipped, reasons, examples, kept_lines)
+    for message in notes.values():
+        warnings.warn(NgsimWarning(message), stacklevel=3)
+    return NgsimTable(rows, shown, skipped, reasons, examples, kept_lines, notes)
+
+
+def _consistency_notes(
+    shown: str, values: np.ndarray, lines: np.ndarray, keep: np.ndarray, dropped: np.ndarray
+) -> dict[str, str]:
+    """Global_Time and Total_Frames checks on the kept rows `values[keep]` (see `WARNING_REASONS`).
+
+    Global_Time: NGSIM's clock runs 100 ms per frame, so Global_Time - 100 * Frame_ID is one constant
+    per file; rows off the file's most common constant are counted.  Total_Frames: each row must
+    carry the number of rows of its Vehicle_ID in the file; a row dropped as bad (`dropped`, indices
+    into `values`) still counts for its vehicle where its Vehicle_ID is readable, so that a skipped
+    row is reported once, as skipped, and not again here.  Returns reason -> one-line message
+    (file:line of the first offending row, the count); empty when all is consistent.
+    """
+    notes: dict[str, str] = {}
+    if len(keep) == 0:
+        return notes
+    fr = values[keep, 1].astype(np.int64)
+    offset = values[keep, _TIME_COL].astype(np.int64) - FRAME_MS * fr
+    values_, counts = np.unique(offset, return_counts=True)
+    clock = values_[np.argmax(counts)]
+    off = np.flatnonzero(offset != clock)
+    if len(off):
+        i = off[np.argmin(lines[keep[off]])]
+        j = keep[i]
+        notes["global_time"] = (
+            f"{shown}:{int(lines[j])}: field Global_Time: {len(off)} rows off the file's clock of "
+            f"{FRAME_MS} ms per frame (Global_Time = {clock} + {FRAME_MS} * Frame_ID); first: vehicle "
+            f"{int(values[j, 0])} frame {int(fr[i])} has {int(values[j, _TIME_COL])}, expected "
+            f"{clock + FRAME_MS * int(fr[i])} (not used by the episode)"
+        )
+    vid = values[keep, 0].astype(np.int64)
+    ids, inverse, n_rows = np.unique(vid, return_inverse=True, return_counts=True)
+    gone = values[dropped, 0]
+    with np.errstate(invalid="ignore"):
+        gone = gone[np.isfinite(gone) & (gone == np.trunc(gone)) & (np.abs(gone) < _MAX_EXACT_INT)]
+    gone_ids, gone_n = np.unique(gone.astype(np.int64), return_counts=True)
+    where = np.searchsorted(ids, gone_ids)
+    known = where < len(ids)
+    known[known] = ids[where[known]] == gone_ids[known]
+    n_rows = n_rows.copy()
+    n_rows[where[known]] += gone_n[known]
+    total = values[keep, _TOTAL_COL].astype(np.int64)
+    wrong = total != n_rows[inverse.ravel()]
+    if wrong.any():
+        bad_rows = np.flatnonzero(wrong)
+        i = bad_rows[np.argmin(lines[keep[bad_rows]])]
+        j = keep[i]
+        n_bad = len(np.unique(vid[bad_rows]))
+        notes["total_frames"] = (
+            f"{shown}:{int(lines[j])}: field Total_Frames: {n_bad} of {len(ids)} vehicles have a "
+            f"Total_Frames that is not their number of rows; first: vehicle {int(vid[i])} has "
+            f"Total_Frames {int(total[i])} and {int(n_rows[inverse.ravel()[i]])} rows (not used by the "
+            "episode)"
+        )
+    return notes
 
 
 def _values_to_rows(values: np.ndarray) -> np.ndarray:
@@ -929,8 +1153,9 @@ def _values_to_rows(values: np.ndarray) -> np.ndarray:
     as a row of the value matrix: writing the int64 bits into the integer columns and viewing the
     matrix as records avoids 18 strided field copies (0.5 s on a 1e6-row slot).
     """
-    ints = values[:, _INT_COLS].astype(np.int64)
-    values.view(np.int64)[:, _INT_COLS] = ints
+    for lo in range(0, len(values), _CHECK_ROWS):  # by pieces, to keep the int copy small
+        piece = values[lo : lo + _CHECK_ROWS]
+        piece.view(np.int64)[:, _INT_COLS] = piece[:, _INT_COLS].astype(np.int64)
     return values.view(NGSIM_DTYPE).reshape(len(values))
 
 
@@ -1120,15 +1345,16 @@ def _atomic_write(path: str | os.PathLike, write: Callable[[IO[str]], None]) -> 
 class VehicleTrack:
     """One vehicle's consecutive frames in SI units and the world frame (DESIGN.md §4).
 
-    A vehicle whose frames have gaps gives one track per gap-free segment (`segment` 0, 1, ...).
+    A vehicle whose frames have gaps that `to_tracks` does not fill gives one track per segment
+    (`segment` 0, 1, ...); `separate_vehicles` gives the segments distinct ids.
     """
 
     vehicle_id: int
-    """NGSIM Vehicle_ID."""
+    """NGSIM Vehicle_ID (after `separate_vehicles`, + segment * `SEGMENT_ID_STRIDE`)."""
     segment: int
-    """0 for the first gap-free run of frames of this vehicle, 1 for the next, ..."""
+    """0 for the first run of frames of this vehicle, 1 for the run after the first unfilled gap, ..."""
     frames: np.ndarray
-    """(T,) int64 Frame_IDs, consecutive."""
+    """(T,) int64 Frame_IDs, consecutive (filled gaps included)."""
     time: np.ndarray
     """(T,) float64 [s] frame * 0.1."""
     front: np.ndarray
@@ -1150,6 +1376,14 @@ class VehicleTrack:
     """1 motorcycle, 2 auto, 3 truck (the most common value over the rows)."""
     lane: np.ndarray
     """(T,) int64 NGSIM Lane_ID per frame."""
+    filled: np.ndarray | None = None
+    """(T,) bool: True at frames missing from the file that `to_tracks` interpolated (a gap of up to
+    `MAX_FILL_FRAMES`); None (tracks built elsewhere) means none."""
+
+    @property
+    def ngsim_id(self) -> int:
+        """The Vehicle_ID of the file (`vehicle_id` less a `separate_vehicles` offset)."""
+        return self.vehicle_id % SEGMENT_ID_STRIDE
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -1160,11 +1394,27 @@ class VehicleTrack:
         return np.column_stack([self.rear, self.heading, self.speed])
 
 
-def to_tracks(table: NgsimTable | np.ndarray, *, smoothing_window: int | None = None) -> list[VehicleTrack]:
+def to_tracks(
+    table: NgsimTable | np.ndarray,
+    *,
+    smoothing_window: int | None = None,
+    max_fill_frames: int = MAX_FILL_FRAMES,
+) -> list[VehicleTrack]:
     """Per-vehicle tracks in SI units and the world frame, sorted by (vehicle_id, segment).
 
-    World position of the front: x = 0.3048 * Local_Y, y = -0.3048 * Local_X.  A vehicle is split
-    into segments at gaps in its frames (which a table read with on_error="skip" may keep).
+    World position of the front: x = 0.3048 * Local_Y, y = -0.3048 * Local_X.
+
+    Gaps in a vehicle's frames (a table read with on_error="skip" keeps them: a bad row dropped in
+    the middle of a track, or an id that the file reuses for a later vehicle) are handled so that no
+    vehicle silently vanishes:
+    - a gap of at most `max_fill_frames` missing frames (default `MAX_FILL_FRAMES`, 1 s) across which
+      the front moves plausibly (no faster than `Plausibility.max_implied_speed_ft_s`, no v_Vel
+      change beyond `max_implied_accel_ft_s2`) is filled: the missing rows are linearly interpolated
+      (integer fields such as Lane_ID repeat the row before), marked in `VehicleTrack.filled`.  A
+      dropped row so costs that row only, not the smoothing window on both sides of it;
+    - any other gap starts a new segment (`segment` 1, 2, ...).  Segments are separate vehicles: give
+      them distinct ids with `separate_vehicles` before keying tracks by id.  max_fill_frames=0 fills
+      nothing.
 
     smoothing_window k (PPUU's option, k = 15 there): Local_X and Local_Y are replaced by the
     forward-aligned rolling mean mean(rows t .. t+k-1) before conversion, so the last k-1 rows of
@@ -1180,6 +1430,10 @@ def to_tracks(table: NgsimTable | np.ndarray, *, smoothing_window: int | None = 
             raise TypeError(f"smoothing_window must be an int or None, got {smoothing_window!r}")
         if smoothing_window < 1:
             raise ValueError(f"smoothing_window must be >= 1, got {smoothing_window}")
+    if isinstance(max_fill_frames, bool) or not isinstance(max_fill_frames, int | np.integer) or (
+        max_fill_frames < 0
+    ):
+        raise ValueError(f"max_fill_frames must be an int >= 0, got {max_fill_frames!r}")
     rows = (table if isinstance(table, NgsimTable) else NgsimTable(table)).rows
     if len(rows) == 0:
         return []
@@ -1187,19 +1441,74 @@ def to_tracks(table: NgsimTable | np.ndarray, *, smoothing_window: int | None = 
     new_vehicle = vid[1:] != vid[:-1]
     if np.any(~new_vehicle & (fr[1:] == fr[:-1])):
         raise ValueError("the table holds duplicate (vehicle_id, frame_id) rows")
-    cuts = np.flatnonzero(new_vehicle | (fr[1:] != fr[:-1] + 1)) + 1
+    gap = ~new_vehicle & (fr[1:] != fr[:-1] + 1)
+    fill = gap & _fillable(rows, max_fill_frames)
+    cuts = np.flatnonzero(new_vehicle | (gap & ~fill)) + 1
     bounds = np.r_[0, cuts, len(rows)]
     tracks = []
     segment = 0
     for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
         segment = 0 if lo == 0 or vid[lo] != vid[lo - 1] else segment + 1
-        track = _segment_track(rows[lo:hi], segment, smoothing_window)
+        seg, filled = rows[lo:hi], np.zeros(hi - lo, dtype=bool)
+        if fill[lo : hi - 1].any():
+            seg, filled = _fill_gaps(seg)
+        track = _segment_track(seg, segment, smoothing_window, filled)
         if track is not None:
             tracks.append(track)
     return tracks
 
 
-def _segment_track(seg: np.ndarray, segment: int, k: int | None) -> VehicleTrack | None:
+def _fillable(rows: np.ndarray, max_fill_frames: int, p: Plausibility = I80_PLAUSIBILITY) -> np.ndarray:
+    """(N-1,) bool: may the step from row i to row i+1 (of one vehicle) be filled by interpolation?
+
+    At most `max_fill_frames` frames missing, and the motion across the gap no faster and no more
+    abrupt than `p` allows between consecutive frames (an id reused by another vehicle jumps)."""
+    dt = np.diff(rows["frame_id"]) * FRAME_DT
+    dx, dy = np.diff(rows["local_x"]), np.diff(rows["local_y"])
+    fast = np.hypot(dx, dy) > p.max_implied_speed_ft_s * dt
+    jerk = np.abs(np.diff(rows["v_vel"])) > p.max_implied_accel_ft_s2 * dt
+    missing = np.diff(rows["frame_id"]) - 1
+    return (missing >= 1) & (missing <= max_fill_frames) & ~fast & ~jerk
+
+
+def _fill_gaps(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of one vehicle with gaps -> (rows at every frame from its first to its last, (T,) bool
+    mask of the filled ones).
+
+    Float fields are interpolated linearly in the frame number; integer fields repeat the row before
+    the gap, except Global_Time, which keeps its clock (`FRAME_MS` per frame)."""
+    fr = seg["frame_id"]
+    frames = np.arange(fr[0], fr[-1] + 1)
+    before = np.searchsorted(fr, frames, side="right") - 1
+    out = seg[before]  # integer fields: the row before; floats are overwritten below
+    for name in _FIELDS:
+        if NGSIM_DTYPE[name].kind == "f":
+            out[name] = np.interp(frames, fr, seg[name])
+    out["frame_id"] = frames
+    out["global_time"] = seg["global_time"][before] + FRAME_MS * (frames - fr[before])
+    return out, frames != fr[before]
+
+
+def separate_vehicles(tracks: list[VehicleTrack]) -> list[VehicleTrack]:
+    """Tracks with one distinct id per vehicle: segment k >= 1 of NGSIM vehicle v becomes vehicle
+    v + k * `SEGMENT_ID_STRIDE` (segment 0 keeps v; `VehicleTrack.ngsim_id` gives v back).
+
+    A gap that `to_tracks` does not fill is an id reused for a later vehicle or a track lost for more
+    than a second; either way each piece is a vehicle of its own.  The ids depend only on the file, so
+    reruns and episode keys are stable.  Raises ValueError for an id outside [0, SEGMENT_ID_STRIDE)
+    (a synthetic id could then collide with a real one).
+    """
+    out = []
+    for t in tracks:
+        if not 0 <= t.vehicle_id < SEGMENT_ID_STRIDE:
+            raise ValueError(f"vehicle id {t.vehicle_id} outside [0, {SEGMENT_ID_STRIDE}): cannot give its "
+                             "segments distinct ids")
+        new_id = t.vehicle_id + t.segment * SEGMENT_ID_STRIDE
+        out.append(t if t.segment == 0 else replace(t, vehicle_id=new_id))
+    return out
+
+
+def _segment_track(seg: np.ndarray, segment: int, k: int | None, filled: np.ndarray) -> VehicleTrack | None:
     local_x, local_y = seg["local_x"], seg["local_y"]
     n = len(seg)
     if k is not None:
@@ -1209,7 +1518,7 @@ def _segment_track(seg: np.ndarray, segment: int, k: int | None) -> VehicleTrack
         local_x = np.lib.stride_tricks.sliding_window_view(local_x, k).mean(axis=1)
         local_y = np.lib.stride_tricks.sliding_window_view(local_y, k).mean(axis=1)
         n = len(local_x)
-        seg = seg[:n]
+        seg, filled = seg[:n], filled[:n]
     front = np.column_stack([FOOT * local_y, -FOOT * local_x])
     length = FOOT * float(np.median(seg["v_length"]))
     heading, speed = _headings(front, FOOT * seg["v_vel"])
@@ -1228,6 +1537,7 @@ def _segment_track(seg: np.ndarray, segment: int, k: int | None) -> VehicleTrack
         width=FOOT * float(np.median(seg["v_width"])),
         v_class=int(classes[np.argmax(counts)]),
         lane=seg["lane_id"].copy(),
+        filled=filled,
     )
 
 

@@ -121,22 +121,28 @@ class World:
             self.slot_sha256(slot)  # a recording cut short fails here, before a warning about its last row
             # Real NGSIM files carry the odd bad row; an episode runner should not refuse a whole slot
             # for one, but the user must hear about it (`make_dataset.py check` gives every line).
+            # Rows that contradict each other (two recordings in one file) are refused here as by `check`.
             table = ngsim.read_ngsim(path, on_error="skip")
+            tracks = ngsim.to_tracks(table, smoothing_window=SMOOTHING_WINDOW)
+            # A short gap (a dropped bad row) is filled; a longer one (an id reused for a later vehicle)
+            # leaves pieces that are vehicles of their own, under ids of their own (`separate_vehicles`),
+            # so that no logged car is missing from the traffic.
+            try:
+                tracks = ngsim.separate_vehicles(tracks)
+            except ValueError as exc:
+                raise InputError(f"{path}: {exc}") from None
             if table.skipped_reasons:
                 examples = "; ".join(table.skipped_examples.values())
-                warnings.warn(f"{table.path}: skipped {table.skipped} bad rows {table.skipped_reasons} "
+                filled = sum(int(t.filled.sum()) for t in tracks)
+                pieces = sum(1 for t in tracks if t.segment > 0)
+                warnings.warn(f"{table.path}: skipped {table.skipped} bad rows {table.skipped_reasons}; "
+                              f"{filled} missing frames interpolated, {pieces} track pieces after a gap "
+                              f"replayed as separate vehicles (id + k * {ngsim.SEGMENT_ID_STRIDE}) "
                               f"(first of each: {examples})", stacklevel=2)
-            tracks = ngsim.to_tracks(table, smoothing_window=SMOOTHING_WINDOW)
-            # A vehicle with frame gaps gives several segments; the episode keys vehicles by id, so keep
-            # each vehicle's longest segment.
-            best: dict[int, ngsim.VehicleTrack] = {}
-            for t in tracks:
-                if t.vehicle_id not in best or len(t) > len(best[t.vehicle_id]):
-                    best[t.vehicle_id] = t
-            if not best:
+            if not tracks:
                 raise InputError(f"{path}: no vehicle has {SMOOTHING_WINDOW + 1} consecutive frames "
                                  f"({table.n_rows} rows of {table.n_vehicles} vehicles)")
-            self._logs[slot] = LogIndex(list(best.values()))
+            self._logs[slot] = LogIndex(tracks)
             self._read.add(slot)
         return self._logs[slot]
 

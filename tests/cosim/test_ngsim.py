@@ -31,6 +31,10 @@ from cosim.ngsim import (
 
 T0 = 1113433135300  # Global_Time of frame 0 [ms], as in I-80 0400-0415
 
+# `_row` writes Total_Frames 10 whatever the file holds, which the reader rightly warns about; those
+# warnings-only checks are tested in test_ngsim_hostile.py.
+pytestmark = pytest.mark.filterwarnings("ignore::cosim.ngsim.NgsimWarning")
+
 
 def _row(vid: int, frame: int, **over: object) -> list[str]:
     """One NGSIM row as 18 strings: vehicle `vid` in lane 2 at 30 ft/s, 15 ft x 6 ft."""
@@ -594,7 +598,11 @@ def test_gaps_split_a_vehicle_into_segments(tmp_path):
     lines = [_row(4, f) for f in (*range(10, 15), *range(18, 22))] + [_row(5, f) for f in range(10, 13)]
     table = read_ngsim(_write_text(tmp_path / "t.txt", lines), on_error="skip")
     assert table.n_gaps == 1 and table.skipped_reasons == {"frame_gap": 1}
-    tracks = to_tracks(table)
+    # By default the 3 missing frames are filled (tests/cosim/test_ngsim_hostile.py); without filling
+    # the gap splits the vehicle.
+    (filled, _) = to_tracks(table)
+    assert len(filled) == 12 and filled.filled.tolist() == [False] * 5 + [True] * 3 + [False] * 4
+    tracks = to_tracks(table, max_fill_frames=0)
     assert [(t.vehicle_id, t.segment, t.frames[0], len(t)) for t in tracks] == [
         (4, 0, 10, 5),
         (4, 1, 18, 4),
@@ -602,7 +610,9 @@ def test_gaps_split_a_vehicle_into_segments(tmp_path):
     ]
     assert tracks[1].time[0] == pytest.approx(18 * FRAME_DT)
     # Smoothing works per segment: k=4 keeps only the segments with >= 5 rows.
-    assert [(t.vehicle_id, t.segment) for t in to_tracks(table, smoothing_window=4)] == [(4, 0)]
+    assert [(t.vehicle_id, t.segment) for t in to_tracks(table, smoothing_window=4, max_fill_frames=0)] == [
+        (4, 0)
+    ]
 
 
 def test_to_tracks_accepts_raw_rows_and_rejects_duplicates():

@@ -1,7 +1,7 @@
 """Per-vehicle learning episodes from NGSIM-format slots, as PPUU's simulator dumps them (ppuu.dataset).
 
-For every vehicle of a slot's log (`cosim.world.World.log`: 15-frame smoothing, a vehicle's longest
-gap-free segment):
+For every vehicle of a slot's log (`cosim.world.World.log`: 15-frame smoothing; gaps of up to
+1 s interpolated, the pieces around a longer gap vehicles of their own):
 
 * states: the ones the co-simulation gives a logged ego (`cosim.ego.log_states(track.rear,
   track.heading)`: integrated rear-centre positions, the log's headings with the turn limit);

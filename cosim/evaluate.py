@@ -8,19 +8,39 @@ crash of the code or the machine, not a result); the new record is appended and,
 records, the last one counts (`latest_results`).  libsumo runs one simulation per process, so a worker
 runs its episodes one after the other; each worker uses one torch thread (two spin-waiting OpenMP
 threads per worker on two cores turn a 1 s planning step into 30 s, cpu-cost-model.md).
+
+A batch with a results file holds its lock (`cosim.results.results_lock`) from reading it to its last
+record: a second batch on the same file waits, then runs only what is still missing.  Pool workers die
+with their parent, however it ends (PR_SET_PDEATHSIG on Linux; kill -9 included), so no orphan finishes
+episodes whose results nobody records.  SIGINT (and SIGTERM, for the process pool) stops the pool and
+raises `BatchInterrupted`; `main_exit` turns it into one line and exit 128 + the signal.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Generator, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from tqdm import tqdm
 
 from cosim.episode import Episode, EpisodeConfig
-from cosim.results import EpisodeKey, EpisodeResult, append_result, read_results
+from cosim.errors import EXIT_EPISODE_FAILED, EXIT_INTERRUPTED
+from cosim.results import (
+    EpisodeKey,
+    EpisodeResult,
+    ResultsWriteError,
+    read_results,
+    results_lock,
+    save_result,
+    with_caps,
+)
 
 
 @dataclass(frozen=True)
@@ -34,11 +54,74 @@ class Task:
     controller_options: tuple[tuple[str, object], ...] = ()
     """Keyword arguments of the controller factory, as sorted pairs (hashable, picklable)."""
 
+    def __post_init__(self) -> None:
+        # The step cap is part of the key (a result of another cap is another result): a key without
+        # one takes the config's, and a key that names another cap than the config runs is refused.
+        if self.key.max_steps is None:
+            object.__setattr__(self, "key", replace(self.key, max_steps=self.config.max_steps))
+        elif self.key.max_steps != self.config.max_steps:
+            raise ValueError(f"episode key {self.key.id()}: max_steps {self.key.max_steps} is not the "
+                             f"config's {self.config.max_steps}")
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """A batch stopped by SIGINT (or SIGTERM): its pool is gone, the records so far are in the file.
+    A KeyboardInterrupt, so code that does not know it still stops as on Ctrl-C."""
+
+    def __init__(self, done: int, total: int, out: str | Path | None, signum: int = signal.SIGINT) -> None:
+        super().__init__(done, total, out, signum)
+        self.done, self.total, self.out, self.signum = done, total, out, signum
+
+    def __str__(self) -> str:
+        where = f", records in {self.out}" if self.out is not None else " (no --out: nothing kept)"
+        return f"interrupted: {self.done} of {self.total} episodes done{where}"
+
+
+class _Terminated(KeyboardInterrupt):
+    """Raised by the SIGTERM handler of a pool batch, so that the pool is stopped as on Ctrl-C."""
+
+
+def main_exit(main: Callable[..., int], argv=None) -> int:
+    """`main(argv)`'s exit status, with an interrupt as one line on stderr and 128 + the signal
+    (EXIT_INTERRUPTED, 130, for SIGINT) instead of a traceback, and a record that could not be written
+    as one line and EXIT_EPISODE_FAILED (the command-line entry of the scripts that run batches)."""
+    try:
+        return main(argv)
+    except BatchInterrupted as exc:
+        print(exc, file=sys.stderr, flush=True)
+        return 128 + int(exc.signum)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+    except ResultsWriteError as exc:
+        print(f"error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_EPISODE_FAILED
+
 
 def _limit_threads() -> None:
     import torch
 
     torch.set_num_threads(1)
+
+
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal this process gets when the thread that created it exits."""
+
+
+def _init_worker(parent: int) -> None:
+    """Pool worker setup: die with the parent (SIGKILL on its death, Linux; a worker whose parent
+    has already gone exits at once), leave SIGINT to the parent (Ctrl-C reaches the whole process group;
+    the parent stops the pool, and a traceback per worker says nothing), one torch thread."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+        if os.getppid() != parent:  # the parent died before the signal was armed: nobody will record
+            os._exit(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _limit_threads()
 
 
 def run_task(task: Task) -> EpisodeResult:
@@ -68,39 +151,56 @@ def run_batch(
 ) -> list[EpisodeResult]:
     """Run `tasks`, append each result to `out` (JSONL) as it arrives; return them in task order.
 
-    Keys must have explicit start frames for resuming to recognise them.
+    Keys must have explicit start frames for resuming to recognise them.  With `out`, the batch holds
+    the file's lock throughout (a second batch on it waits, then resumes).  Raises BatchInterrupted on
+    SIGINT (and on SIGTERM with the process backend, whose workers are stopped first), and
+    ResultsWriteError if a record cannot be appended (the batch stops; the message says where the record
+    was kept).
     """
     out = Path(out) if out is not None else None
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-    previous = {}
-    if out is not None and resume:
-        previous = {k: r for k, r in latest_results(out).items() if r.outcome != "error"}
-    todo = [t for t in tasks if t.key.id() not in previous]
     results: dict[str, EpisodeResult] = {}
+    previous: dict[str, EpisodeResult] = {}
+    with results_lock(out) if out is not None else nullcontext():
+        if out is not None and resume:
+            latest = latest_results(out, [t.key for t in tasks])
+            previous = {t.key.id(): latest[t.key.id()] for t in tasks
+                        if t.key.id() in latest and latest[t.key.id()].outcome != "error"}
+        todo = [t for t in tasks if t.key.id() not in previous]
 
-    def record(result: EpisodeResult) -> None:
-        results[result.key_id()] = result
-        if out is not None:
-            append_result(out, result)
-        if on_result is not None:
-            on_result(result)
+        def record(result: EpisodeResult) -> None:
+            results[result.key_id()] = result
+            if out is not None:
+                save_result(out, result)
+            if on_result is not None:
+                on_result(result)
 
-    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, leave=False)
-    for result in _execute(todo, backend, workers, ray_address):
-        record(result)
-        bar.update(1)
-    bar.close()
+        bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, leave=False)
+        stream = _execute(todo, backend, workers, ray_address)
+        try:
+            for result in stream:
+                record(result)
+                bar.update(1)
+        except KeyboardInterrupt as exc:
+            signum = signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT
+            raise BatchInterrupted(len(previous) + len(results), len(tasks), out, signum) from None
+        finally:
+            stream.close()  # a pool still running (a failed write, an interrupt) is stopped, not awaited
+            bar.close()
     merged = {**previous, **results}
     return [merged[t.key.id()] for t in tasks if t.key.id() in merged]
 
 
-def latest_results(path: str | Path) -> dict[str, EpisodeResult]:
-    """The records of a results file by key id, the last record of a key winning (a retried error)."""
-    return {r.key_id(): r for r in read_results(path)}
+def latest_results(path: str | Path, keys: Iterable[EpisodeKey] = ()) -> dict[str, EpisodeResult]:
+    """The records of a results file by key id, the last record of a key winning (a retried error);
+    with `keys`, also the records from before the step cap was in the key that stand for them
+    (`cosim.results.with_caps`)."""
+    return with_caps({r.key_id(): r for r in read_results(path)}, keys)
 
 
-def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str | None) -> Iterable:
+def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str | None
+             ) -> Generator[EpisodeResult, None, None]:
     if not tasks:
         return
     if backend == "sequential" or (backend == "process" and workers <= 1):
@@ -111,11 +211,17 @@ def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str
         import multiprocessing as mp
 
         # spawn: a fresh interpreter per worker, one libsumo each, no forked torch/OpenMP state.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_limit_threads) as pool:
-            futures = [pool.submit(run_task, t) for t in tasks]
-            for f in as_completed(futures):
-                yield f.result()
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_init_worker, initargs=(os.getpid(),))
+        with _sigterm_interrupts():
+            try:
+                futures = [pool.submit(run_task, t) for t in tasks]
+                for f in as_completed(futures):
+                    yield f.result()
+            except BaseException:  # an interrupt, a failed write, the consumer gone: stop, do not wait
+                _stop_pool(pool)
+                raise
+            pool.shutdown(wait=True)
     elif backend == "ray":
         try:
             import ray
@@ -131,6 +237,47 @@ def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str
             yield ray.get(done[0])
     else:
         raise ValueError(f"unknown backend {backend!r} (expected sequential, process or ray)")
+
+
+@contextmanager
+def _sigterm_interrupts():
+    """While a pool runs, SIGTERM raises _Terminated in the main thread (so the pool is stopped and
+    the batch ends as on Ctrl-C) instead of killing the parent alone; elsewhere (another thread, where
+    no handler can be set) nothing changes, and the workers still die with the process."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminate(signum, frame):
+        raise _Terminated()
+
+    before = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop `pool` now: its workers terminated (killed if they linger), queued episodes cancelled, with
+    SIGINT held off meanwhile (a second Ctrl-C must not leave workers behind)."""
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        # ProcessPoolExecutor has no public way to stop running work before Python 3.14
+        # (terminate_workers); its process table is the one handle on the workers.
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for p in procs:
+            p.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+                p.join(timeout=5)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, before)
 
 
 def _ray_task(task: Task) -> EpisodeResult:

@@ -4,18 +4,30 @@ The key's fields are defined once, in `EpisodeKey`; `EpisodeResult` extends the 
 so a record carries every key field under the same name and `EpisodeResult.key()` / `key_id()` give the
 key back.  A results file is appended and flushed record by record, so a killed batch loses nothing
 finished and can resume by skipping keys already present (`completed_ids`).  Lines that are not whole
-records (a torn last line after a kill, stray bytes, invalid UTF-8) are skipped, never fatal.
+records (a torn last line after a kill, stray bytes, invalid UTF-8) are skipped, never fatal.  A results
+file is only ever a regular file: reading or appending to anything else (a device whose reads never end,
+a FIFO whose open blocks) is refused.  A batch holds `results_lock` on the file while it runs, so a second
+batch on the same file waits and then resumes instead of running every episode twice.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
+import stat
 import subprocess
+import sys
+import tempfile
 import warnings
-from dataclasses import MISSING, asdict, dataclass, fields
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 from functools import lru_cache
 from pathlib import Path
+
+from cosim.errors import InputError
 
 OUTCOMES = ("success", "collision", "off_road", "timeout", "log_exhausted", "error")
 
@@ -89,6 +101,11 @@ class EpisodeKey:
     net_hash: str = ""
     """First HASH_DIGITS hex digits of the sha256 of the SUMO net file (`World.net_sha256`); '' = not
     recorded."""
+    max_steps: int | None = None
+    """Step cap of the episode (`EpisodeConfig.max_steps`: a timeout after this many controlled steps);
+    `cosim.evaluate.Task` fills it from its config.  None = not recorded: a record written before this
+    field existed reads as its cap where the record shows it (a timeout stops at the cap: max_steps =
+    steps), else None, and `with_caps` lets it stand for a key whose cap it ended within."""
 
     def id(self) -> str:
         """The key as one string, every field in declaration order, '/'-separated (resume matches it)."""
@@ -184,39 +201,128 @@ class EpisodeResult(EpisodeKey):
     @classmethod
     def from_dict(cls, d: dict) -> EpisodeResult:
         """A record from its JSON object; fields it lacks (written before they existed) get their
-        defaults, unknown ones are ignored."""
+        defaults, unknown ones are ignored.  A record without max_steps that timed out ran with a cap of
+        its steps (the only step count at which an episode times out)."""
         names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        values = {k: v for k, v in d.items() if k in names}
+        if "max_steps" not in d and d.get("outcome") == "timeout" and isinstance(d.get("steps"), int):
+            values["max_steps"] = d["steps"]
+        return cls(**values)
 
     def key_id(self) -> str:
         """`id()` of this record's key."""
         return self.key().id()
 
 
+def fits(record: EpisodeResult, max_steps: int) -> bool:
+    """Whether `record` is the result an episode of its key gives under a cap of `max_steps` steps: it
+    timed out exactly there, or it ended otherwise within them (the cap only decides when an episode
+    times out, so an episode that ended earlier ends the same under any cap it did not reach)."""
+    if record.outcome == "timeout":
+        return record.steps == max_steps
+    return record.steps <= max_steps
+
+
+def with_caps(records: Mapping[str, EpisodeResult], keys: Iterable[EpisodeKey]) -> dict[str, EpisodeResult]:
+    """`records` (by key id) plus, for each of `keys` with a cap and no record of its own, the record
+    without a cap (max_steps None: written before the cap was in the key) of its other fields, if it
+    `fits` the cap: that record read as one of the cap (`replace(record, max_steps=cap)`), so resume and
+    the tables built from old records find it under the key's id."""
+    out = dict(records)
+    for key in keys:
+        if key.max_steps is None or key.id() in out:
+            continue
+        old = records.get(replace(key.key(), max_steps=None).id())
+        if old is not None and fits(old, key.max_steps):
+            out[key.id()] = replace(old, max_steps=key.max_steps)
+    return out
+
+
+def _open_regular(path: Path, flags: int) -> int:
+    """os.open(path, flags) without blocking (a FIFO opens at once), refused unless a regular file."""
+    fd = os.open(path, flags | os.O_NONBLOCK, 0o666)
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OSError(errno.EINVAL, "not a regular file (a results file must be one)", str(path))
+    return fd
+
+
 def append_result(path: str | Path, result: EpisodeResult) -> None:
-    """Append one record and flush it to disk (after a torn last line from a kill, on a new line)."""
-    p = Path(path)
-    torn = False
-    if p.exists() and p.stat().st_size:
-        with open(p, "rb") as fh:
-            fh.seek(-1, os.SEEK_END)
-            torn = fh.read(1) != b"\n"
-    with open(p, "a", encoding="utf-8") as fh:
-        fh.write(("\n" if torn else "") + result.to_json() + "\n")
+    """Append one record and flush it to disk (after a torn last line from a kill, on a new line).
+    OSError if the file cannot take it (also where it is not a regular file)."""
+    fd = _open_regular(Path(path), os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    with os.fdopen(fd, "ab") as fh:
+        torn = False
+        size = os.fstat(fd).st_size
+        if size:
+            with open(path, "rb") as rd:
+                rd.seek(size - 1)
+                torn = rd.read(1) != b"\n"
+        fh.write((("\n" if torn else "") + result.to_json() + "\n").encode("utf-8"))
         fh.flush()
         os.fsync(fh.fileno())
+
+
+class ResultsWriteError(RuntimeError):
+    """A record could not be appended to its results file (a full disk, ...); the message is one line
+    that says where the record was kept instead."""
+
+
+def save_result(path: str | Path, result: EpisodeResult) -> None:
+    """`append_result`, and where that fails, keep the record elsewhere and raise ResultsWriteError: in
+    TMPDIR/NAME.unsaved-PID.jsonl (to append to the results file once it takes writes again), or where
+    that fails too, in the error's message itself, so a finished episode is never lost without a word."""
+    try:
+        append_result(path, result)
+        return
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+    spare = Path(tempfile.gettempdir()) / f"{Path(path).name}.unsaved-{os.getpid()}.jsonl"
+    try:
+        append_result(spare, result)
+        kept = f"kept in {spare} (append it to {path} and rerun to resume)"
+    except OSError:
+        kept = f"not kept anywhere else; the record: {result.to_json()}"
+    raise ResultsWriteError(f"cannot write the record of {result.key_id()} to {path} ({why}); {kept}")
+
+
+@contextmanager
+def results_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive advisory lock (fcntl.flock) on the results file `path` (made if absent) for the
+    block: a second batch on the same file waits here, saying so on stderr, until the first is done, and
+    then resumes from its records.  The lock is on the results file itself, not a sidecar, so nothing is
+    left beside it and a file in a directory that takes no new files can still be locked; it goes with
+    the process, however that ends (kill -9 included)."""
+    fd = _open_regular(Path(path), os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another run on {path} to finish (it holds the file's lock)",
+                  file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 def read_results(path: str | Path) -> list[EpisodeResult]:
     """All complete records of a JSONL file.  A line that is not a whole record is skipped: silently
     where it is cut or garbled (not UTF-8, not JSON: what a kill mid-write leaves, also once later
     records follow it), with a warning naming file:line where it is JSON but not a result (a record
-    of another format, which would otherwise be rerun without a word)."""
+    of another format, which would otherwise be rerun without a word).  A missing file has none;
+    anything but a regular file is an InputError, never read (a device's reads may never end)."""
     out = []
     p = Path(path)
     if not p.exists():
         return out
-    for i, raw in enumerate(p.read_bytes().split(b"\n")):
+    try:
+        fd = _open_regular(p, os.O_RDONLY)
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read it as results ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as fh:
+        data = fh.read()
+    for i, raw in enumerate(data.split(b"\n")):
         if not raw.strip():
             continue
         try:

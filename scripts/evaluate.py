@@ -15,7 +15,9 @@ slot spread evenly over the slot's log; --egos test takes them from the learning
 15-minute recordings the dataset was built from; --slots defaults to the list's).  Records are appended
 to --out as they finish; a rerun resumes (and retries error records).  The table (Markdown) groups by
 controller, predictor and traffic.
-Exit status: 0 ok, 1 an episode failed, 2 bad input (one line, before anything runs).
+Exit status: 0 ok, 1 an episode failed or a record could not be written (one line), 2 bad input (one
+line, before anything runs), 130 interrupted (Ctrl-C; 143 SIGTERM of a --workers run: one line, records
+kept, a rerun resumes).
 """
 
 from __future__ import annotations
@@ -27,13 +29,14 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cosim.episode import EpisodeConfig  # noqa: E402
-from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
-from cosim.evaluate import Task, latest_results, run_batch  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings  # noqa: E402
+from cosim.evaluate import Task, latest_results, main_exit, run_batch  # noqa: E402
 from cosim.reporting import markdown_table, summary_lines  # noqa: E402
 from cosim.results import EpisodeKey  # noqa: E402
 
 
 def main(argv=None) -> int:
+    one_line_warnings()  # data warnings as one line each, like the error: line
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--slots", default=None, help="comma-separated slot names (default: 0500-0515; with "
                    "--egos test, the list's slots)")
@@ -134,4 +137,4 @@ def ego_grid(args):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main_exit(main))

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.errors import EXIT_BAD_INPUT, InputError  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, InputError, one_line_warnings  # noqa: E402
 from cosim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, RoadMap, build_network  # noqa: E402
 from cosim.ngsim import FOOT, read_ngsim  # noqa: E402
 from cosim.record import (  # noqa: E402
@@ -202,6 +202,7 @@ def cmd_test_egos(args: argparse.Namespace) -> int:
 def main(argv=None) -> int:
     """Run a subcommand; bad input (`InputError`, NGSIM format errors included) is one line on stderr and
     exit status 2."""
+    one_line_warnings()  # data warnings as one line each, like the error: line
     args = parse_args(argv)
     try:
         return _dispatch(args)

@@ -11,8 +11,10 @@ Examples:
   python scripts/run_cosim.py --vehicle 123 --video episode.gif
   python scripts/run_cosim.py --episodes 1 --traffic cfm-km-pl --video learned.gif --video-every 2
 
-Exit status: 0 every episode ran; 1 at least one episode failed (its record carries the error);
-2 bad input (one line on stderr; checked before anything runs, nothing written).
+Exit status: 0 every episode ran; 1 at least one episode failed (its record carries the error) or a
+record could not be written (one line: where it was kept); 2 bad input (one line on stderr; checked
+before anything runs, nothing written); 130 interrupted (Ctrl-C; 143 SIGTERM of a --workers run): one
+line, the records so far kept, a rerun resumes.
 """
 
 from __future__ import annotations
@@ -25,10 +27,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cosim.episode import Episode, EpisodeConfig  # noqa: E402
-from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
-from cosim.evaluate import Task, run_batch  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings  # noqa: E402
+from cosim.evaluate import BatchInterrupted, Task, main_exit, run_batch  # noqa: E402
 from cosim.reporting import summary_lines  # noqa: E402
-from cosim.results import EpisodeKey, append_result  # noqa: E402
+from cosim.results import EpisodeKey, results_lock, save_result  # noqa: E402
 
 DEFAULT_CONTROLLER = "dfm-km-mpc"
 
@@ -118,6 +120,7 @@ def prepare(args) -> tuple:
 
 
 def main(argv=None) -> int:
+    one_line_warnings()  # data warnings as one line each, like the error: line
     args = parse_args(argv)
     import torch
 
@@ -150,24 +153,33 @@ def main(argv=None) -> int:
               flush=True)
 
     if args.video or args.gui:
+        from contextlib import nullcontext
+
         from cosim.controller_factory import build_controller
 
         results = []
-        for i, t in enumerate(tasks):
-            cfg = replace(t.config, record_frames=bool(args.video) and i == 0)
-            ep = Episode(world, t.key, build_controller(t.key, world, dict(t.controller_options)), cfg)
-            r = ep.run()
-            if args.out:
-                append_result(args.out, r)
-            line(r)
-            results.append(r)
-            if cfg.record_frames:
-                from cosim.video import write_episode_video
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with results_lock(args.out) if args.out else nullcontext():
+                for i, t in enumerate(tasks):
+                    cfg = replace(t.config, record_frames=bool(args.video) and i == 0)
+                    controller = build_controller(t.key, world, dict(t.controller_options))
+                    ep = Episode(world, t.key, controller, cfg)
+                    r = ep.run()
+                    if args.out:
+                        save_result(args.out, r)
+                    line(r)
+                    results.append(r)
+                    if cfg.record_frames:
+                        from cosim.video import write_episode_video
 
-                title = (f"{t.key.slot} vehicle {t.key.vehicle_id}: {t.key.controller} | traffic "
-                         f"{t.key.traffic}")
-                write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every)
-                print(f"  video: {args.video}")
+                        title = (f"{t.key.slot} vehicle {t.key.vehicle_id}: {t.key.controller} | traffic "
+                                 f"{t.key.traffic}")
+                        write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every)
+                        print(f"  video: {args.video}")
+        except KeyboardInterrupt:
+            raise BatchInterrupted(len(results), len(tasks), args.out) from None
     else:
         backend = args.backend or ("process" if args.workers > 1 else "sequential")
         results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
@@ -181,4 +193,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main_exit(main))

@@ -32,7 +32,8 @@ the episodes cut at the cap.
 
 Records are appended to --out as they finish; a rerun resumes (runs only what is missing, retries error
 records).  The table and plot count only the records of the grid asked for.  Exit status: 0 ok, 1 an
-episode failed, 2 bad input (one line, before anything runs).
+episode failed or a record could not be written, 2 bad input (one line, before anything runs), 130
+interrupted (Ctrl-C; 143 SIGTERM of a --workers run: one line, records kept, a rerun resumes).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError  # noqa: E402
+from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings  # noqa: E402
 
 POLICIES = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
 """Learned ego methods with shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
@@ -202,7 +203,7 @@ def build_tasks(runs: list[Run], data: str | None):
             identity[r.slot] = world.identity(r.slot)
         key = EpisodeKey(r.slot, r.vehicle_id, spec.name, traffic_spec(r.traffic, r.seed), r.seed,
                          r.start_frame, checkpoint=spec.checkpoint, predictor=spec.predictor,
-                         options=spec.options, **identity[r.slot])
+                         options=spec.options, max_steps=r.max_steps, **identity[r.slot])
         tasks.append(Task(key, EpisodeConfig(max_steps=r.max_steps), data, spec.factory_options()))
         cells[key.id()] = (METHODS[r.method][0], r.traffic, r.seed, r.max_steps if r.capped else None)
     return tasks, cells
@@ -354,6 +355,7 @@ def prepare(args):
 
 
 def main(argv=None) -> int:
+    one_line_warnings()  # data warnings as one line each, like the error: line
     args = parse_args(argv)
     try:
         tasks, cells, methods, traffic = prepare(args)
@@ -364,15 +366,16 @@ def main(argv=None) -> int:
     from cosim.tables import markdown_table
 
     errors = 0
-    latest = latest_results(args.out)
+    # With the tasks' keys: records from before the step cap was in the key are found under them.
+    latest = latest_results(args.out, [t.key for t in tasks])
     if not args.report:
         done = usable(latest, tasks)
         todo = [t for t in tasks if t.key.id() not in done]
         print(f"{len(tasks)} episodes in the grid, {len(todo)} to run")
         backend = args.backend or ("process" if args.workers > 1 else "sequential")
-        # resume=False: `todo` already leaves out what is done, and a record of another step cap with the
-        # same key must be rerun (the newer record wins in latest_results).
-        results = run_batch(todo, backend=backend, workers=args.workers, out=args.out, resume=False,
+        # resume=True although `todo` leaves out what is done: run_batch reads the file again under its
+        # lock, so a second run on the same --out waits and then skips what the first one ran.
+        results = run_batch(todo, backend=backend, workers=args.workers, out=args.out, resume=True,
                             ray_address=args.ray_address, progress=not args.no_progress)
         errors = sum(r.outcome == "error" for r in results)
         latest.update({r.key_id(): r for r in results})  # appended to --out: the newest record wins
@@ -395,4 +398,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from cosim.evaluate import main_exit
+
+    sys.exit(main_exit(main))

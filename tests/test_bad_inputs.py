@@ -242,3 +242,94 @@ def test_a_results_file_with_a_bad_last_line_still_resumes(tmp_path):
     with open(out, "ab") as fh:
         fh.write(b'{"slot": "\xff\xfe')  # a kill mid-write, or a stray byte
     assert completed_ids(out) == {EpisodeResult.failed(key, "x").key_id()}
+
+
+def _fifo(d: Path) -> Path:
+    import os
+
+    os.mkfifo(d / "fifo")
+    return d / "fifo"
+
+
+def _socket(d: Path) -> Path:
+    import socket
+
+    s = socket.socket(socket.AF_UNIX)
+    s.bind(str(d / "sock"))  # the file stays after the socket closes
+    s.close()
+    return d / "sock"
+
+
+def _link(d: Path, target: str, name: str = "link") -> Path:
+    (d / name).symlink_to(target)
+    return d / name
+
+
+def _loop(d: Path) -> Path:
+    _link(d, str(d / "b"), "a")
+    return _link(d, str(d / "a"), "b")
+
+
+OUT_CASES = {
+    # Issue 16 item 1: each of these passed the check; /dev/full was then read without end (21.6 GB),
+    # a FIFO hung the run, the links failed with a traceback after the episode had run.
+    "device": (lambda d: Path("/dev/full"), "is a character device"),
+    "fifo": (_fifo, "is a FIFO"),
+    "socket": (_socket, "is a socket"),
+    "dangling_symlink": (lambda d: _link(d, str(d / "nowhere.jsonl")), "a dangling symlink"),
+    "symlink_loop": (_loop, "a symlink loop"),
+    "dir_through_a_dangling_link": (lambda d: _link(d, str(d / "nowhere")) / "r.jsonl", "dangling symlink"),
+    "parent_is_a_file": (lambda d: _write(d, "x", "plain") / "r.jsonl", "not a directory"),
+    "directory": (lambda d: d, "is a directory"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(OUT_CASES))
+def test_out_must_be_a_regular_file_or_absent(name, tmp_path, monkeypatch, capsys):
+    make, expected = OUT_CASES[name]
+    out = make(tmp_path)
+    spec = importlib.util.spec_from_file_location("run_cosim_out", REPO / "scripts" / "run_cosim.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "run_batch", lambda *a, **k: pytest.fail("ran before checking --out"))
+    assert module.main(["--controller", "idm", "--out", str(out), "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"error: --out {out}: ") and expected in line, line
+
+
+def test_out_may_be_a_symlink_to_a_regular_file_or_in_a_new_directory(tmp_path):
+    from cosim.specs import check_out
+
+    _write(tmp_path, "", "r.jsonl")
+    check_out(str(_link(tmp_path, str(tmp_path / "r.jsonl"))))
+    check_out(str(tmp_path / "new" / "sub" / "r.jsonl"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "r.jsonl"]  # probes removed, nothing made
+
+
+def test_out_on_a_full_disk_is_refused_before_anything_runs(tmp_path):
+    # Issue 16 item 1: on a full disk the episode ran, then the write failed with a traceback (exit 1).
+    # A 64 KiB tmpfs, filled; needs the right to mount (root in a container), else skipped.
+    from cosim.errors import InputError
+    from cosim.specs import check_out
+
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        import os
+
+        fd = os.open(mnt / "fill", os.O_WRONLY | os.O_CREAT)
+        try:
+            while os.write(fd, b"\0" * 4096):
+                pass
+        except OSError:
+            pass  # full
+        finally:
+            os.close(fd)
+        for out in (mnt / "r.jsonl", mnt / "fill"):
+            with pytest.raises(InputError, match="No space left on device"):
+                check_out(str(out))
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict
+from pathlib import Path
 
 import pytest
 
@@ -84,3 +85,83 @@ def test_error_records_are_retried_on_rerun(world, slot_dir, tmp_path):
     again = run_batch([task], out=out, progress=False,
                       on_result=lambda r: (_ for _ in ()).throw(AssertionError("ran again")))
     assert again[0].outcome == res[0].outcome and len(read_results(out)) == 2
+
+
+def test_a_record_of_another_step_cap_is_not_reused(world, slot_dir, tmp_path):
+    # Review: max_steps was not in the key, so a rerun with another --max-steps reused the old records.
+    from dataclasses import replace
+
+    from cosim.episode import EpisodeConfig
+
+    (task,) = _tasks(world, slot_dir, n=1)
+    key = replace(task.key, max_steps=None)  # as the scripts build it: the Task takes the config's cap
+    short = Task(key, EpisodeConfig(max_steps=20), task.data_dir)
+    longer = Task(key, EpisodeConfig(max_steps=30), task.data_dir)
+    assert short.key.max_steps == 20 and short.key.id() != longer.key.id()
+    out = tmp_path / "r.jsonl"
+    (a,) = run_batch([short], out=out, progress=False)
+    (b,) = run_batch([longer], out=out, progress=False)
+    assert (a.outcome, a.steps, a.max_steps) == ("timeout", 20, 20)
+    assert (b.outcome, b.steps, b.max_steps) == ("timeout", 30, 30)
+    assert len(read_results(out)) == 2
+    with pytest.raises(ValueError, match="max_steps 20 is not the config's 30"):
+        Task(short.key, EpisodeConfig(max_steps=30))
+
+
+def test_an_old_record_without_a_cap_resumes_where_it_fits(world, slot_dir, tmp_path):
+    """A record from before max_steps was in the key stands for a key of any cap it ended within (the
+    cap only decides when an episode times out), so committed records keep resuming."""
+    import json
+
+    from cosim.episode import EpisodeConfig
+    from cosim.results import EpisodeResult
+
+    (task,) = _tasks(world, slot_dir, n=1)
+    fake = EpisodeResult.from_key(task.key, outcome="collision", success=False, collision="ahead",
+                                  collision_with="7", off_road=False, steps=12, time_s=1.2, distance_m=9.0,
+                                  mean_speed=7.5, cost_proximity=0.0, cost_lane=0.0, cost_offroad=0.0,
+                                  ms_per_step=1.0, ms_controller=0.1, sumo_collisions=1, final_x=50.0)
+    d = json.loads(fake.to_json())
+    del d["max_steps"]
+    out = tmp_path / "r.jsonl"
+    out.write_text(json.dumps(d) + "\n")
+    (r,) = run_batch([task], out=out, progress=False,
+                     on_result=lambda r: (_ for _ in ()).throw(AssertionError("ran again")))
+    assert r.outcome == "collision" and r.max_steps == task.config.max_steps and r.key_id() == task.key.id()
+    # Under a cap below the step it crashed at, it is not the result: the episode runs.
+    from dataclasses import replace
+
+    five = Task(replace(task.key, max_steps=None), EpisodeConfig(max_steps=5), task.data_dir)
+    (capped,) = run_batch([five], out=out, progress=False)
+    assert (capped.outcome, capped.steps) == ("timeout", 5)
+
+
+def test_a_record_that_cannot_be_written_stops_the_batch_with_one_line(world, slot_dir, tmp_path,
+                                                                       monkeypatch, capsys):
+    # Issue 16 item 1: on a full disk the episode ran, then the write failed with a traceback and the
+    # result was lost.  Now: one line, exit 1, the record kept in TMPDIR.
+    import errno
+    import tempfile
+
+    import cosim.results as results
+    from cosim.evaluate import main_exit
+
+    out = tmp_path / "r.jsonl"
+    real = results.append_result
+
+    def full(path, result):
+        if Path(path) == out:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, result)
+
+    monkeypatch.setattr(results, "append_result", full)
+    (tmp_path / "spare").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "spare"))
+    tasks = _tasks(world, slot_dir, n=2)
+    ran = []
+    rc = main_exit(lambda argv: run_batch(tasks, out=out, progress=False, on_result=ran.append) and 0)
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "\n" not in err and err.startswith("error: cannot write the record of"), err
+    assert "No space left on device" in err and "kept in" in err
+    (spare,) = (tmp_path / "spare").iterdir()
+    assert len(read_results(spare)) == 1 and not ran  # the batch stopped at the first lost write

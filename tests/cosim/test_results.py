@@ -28,7 +28,7 @@ OUTCOME = dict(outcome="success", success=True, collision="", collision_with="",
 def _other_value(f: dataclasses.Field, value):
     if f.name == "vehicle_id":
         return value + 1
-    if f.name in ("seed", "start_frame"):
+    if f.name in ("seed", "start_frame", "max_steps"):
         return (value or 0) + 7
     return str(value) + "x"
 
@@ -172,3 +172,113 @@ def test_the_world_tells_data_sets_and_nets_apart(tmp_path):
     assert a.identity("scenario")["data_hash"] != b.identity("scenario")["data_hash"]
     a.add_log("named", a.log("0500-0515"), sha256="f" * 64)
     assert a.identity("named")["data_hash"] == "f" * 16
+
+
+def _legacy(key: EpisodeKey, **outcome) -> EpisodeResult:
+    """A record as written before max_steps was in the key: its JSON without the field, read back."""
+    d = json.loads(EpisodeResult.from_key(key, **{**OUTCOME, **outcome}).to_json())
+    del d["max_steps"]
+    return EpisodeResult.from_dict(d)
+
+
+def test_the_step_cap_is_in_the_key():
+    # Review: resume reused a record run with another --max-steps (the cap was not in the key).
+    a = dataclasses.replace(KEY, max_steps=50)
+    b = dataclasses.replace(KEY, max_steps=60)
+    assert a.id() != b.id() and "max_steps" in KEY_FIELDS
+    assert EpisodeResult.from_key(a, **OUTCOME).max_steps == 50
+
+
+def test_an_old_record_reads_as_its_cap_where_it_shows_it():
+    key = dataclasses.replace(KEY, max_steps=None)
+    timed_out = _legacy(key, outcome="timeout", success=False, steps=60)
+    assert timed_out.max_steps == 60  # a timeout stops at the cap
+    assert _legacy(key).max_steps is None  # ended at step 100 under some cap >= 100: unknown
+
+
+def test_with_caps_finds_an_old_record_under_every_cap_it_fits():
+    from cosim.results import with_caps
+
+    old = _legacy(dataclasses.replace(KEY, max_steps=None))  # a success at step 100
+    records = {old.key_id(): old}
+    k1500, k100, k99 = (dataclasses.replace(KEY, max_steps=n) for n in (1500, 100, 99))
+    found = with_caps(records, [k1500, k100, k99])
+    assert found[k1500.id()] == dataclasses.replace(old, max_steps=1500)
+    assert found[k1500.id()].key_id() == k1500.id() and k100.id() in found
+    assert k99.id() not in found  # it ran past 99 steps: not what a run capped at 99 gives
+    # A timeout fits only its own cap, and a record of the key's own cap wins over an old one.
+    tout = _legacy(dataclasses.replace(KEY, max_steps=None), outcome="timeout", success=False, steps=60)
+    assert set(with_caps({tout.key_id(): tout}, [k1500, dataclasses.replace(KEY, max_steps=60)])) == {
+        tout.key_id()}
+    own = EpisodeResult.from_key(k1500, **{**OUTCOME, "steps": 7})
+    assert with_caps({**records, own.key_id(): own}, [k1500])[k1500.id()] is own
+
+
+def test_committed_records_all_load_with_a_cap_only_where_they_show_it():
+    for path in sorted((REPO / "docs" / "data").rglob("*.jsonl")):
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+        try:
+            records = read_results(path)
+        except TypeError:
+            continue  # not an episode-record file (e.g. scenario outputs)
+        if not records:
+            continue
+        assert len(records) == len(lines), path
+        for r in records:
+            assert r.max_steps == (r.steps if r.outcome == "timeout" else None), path
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_results_files_that_are_not_regular_files_are_never_read_or_appended_to(tmp_path, kind):
+    # Issue 16 item 1: /dev/full as --out was read without end (21.6 GB); a FIFO hung forever.
+    import os
+
+    from cosim.errors import InputError
+
+    if kind == "fifo":
+        path = tmp_path / "r.jsonl"
+        os.mkfifo(path)
+    else:
+        path = Path("/dev/full")
+    with pytest.raises(InputError, match="not a regular file"):
+        read_results(path)
+    with pytest.raises(OSError):  # at once: 'not a regular file', or ENXIO for a FIFO nobody reads
+        append_result(path, EpisodeResult.from_key(KEY, **OUTCOME))
+
+
+def test_results_lock_is_exclusive_across_open_files(tmp_path):
+    import fcntl
+
+    from cosim.results import results_lock
+
+    out = tmp_path / "r.jsonl"
+    with results_lock(out):
+        with open(out, "a") as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with open(out, "a") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # released with the block
+    assert out.read_bytes() == b""  # the lock writes nothing
+
+
+def test_a_record_that_cannot_be_written_is_kept_and_named(tmp_path, monkeypatch):
+    import errno
+    import tempfile
+
+    import cosim.results as results
+
+    out = tmp_path / "r.jsonl"
+    real = results.append_result
+
+    def full(path, result):
+        if Path(path) == out:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, result)
+
+    monkeypatch.setattr(results, "append_result", full)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "spare"))
+    (tmp_path / "spare").mkdir()
+    r = EpisodeResult.from_key(KEY, **OUTCOME)
+    with pytest.raises(results.ResultsWriteError, match="No space left on device") as exc:
+        results.save_result(out, r)
+    (spare,) = (tmp_path / "spare").iterdir()
+    assert read_results(spare) == [r] and str(spare) in str(exc.value) and "\n" not in str(exc.value)

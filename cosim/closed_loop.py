@@ -36,6 +36,9 @@ from cosim.errors import InputError
 from cosim.results import EpisodeKey, EpisodeResult
 
 FAILURES = ("collision", "off_road")
+TIMEOUTS = ("timeout", "log_exhausted")
+"""Neither success nor failure: cut at the step cap, or the log ran out first (as `cosim.tables.TIMEOUTS`
+and `cosim.reporting.rates` count them: at a step cap only collisions and off-road are failures)."""
 
 
 @dataclass(frozen=True)
@@ -65,8 +68,9 @@ class ClosedLoopConfig:
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
-    """Fractions of the outcomes (success, failure = collision or off-road, timeout) and the mean
-    distance driven [m]; an errored episode is counted and named, never silently dropped."""
+    """Fractions of the outcomes (success, failure = collision or off-road, timeout = the step cap or the
+    end of the log, `TIMEOUTS`) and the mean distance driven [m]; an errored episode is counted and named,
+    never silently dropped.  Every outcome but an error is in exactly one of success, failure, timeout."""
     n = len(results)
     out = {
         "closed_loop_episodes": n,
@@ -74,7 +78,7 @@ def summarise(results: list[EpisodeResult]) -> dict:
         "closed_loop_failure": sum(r.outcome in FAILURES for r in results) / n,
         "closed_loop_collision": sum(r.outcome == "collision" for r in results) / n,
         "closed_loop_off_road": sum(r.outcome == "off_road" for r in results) / n,
-        "closed_loop_timeout": sum(r.outcome == "timeout" for r in results) / n,
+        "closed_loop_timeout": sum(r.outcome in TIMEOUTS for r in results) / n,
         "closed_loop_distance_m": sum(r.distance_m for r in results) / n,
     }
     errors = [r.error for r in results if r.outcome == "error"]

@@ -13,10 +13,12 @@ step's cost terms and, at the end, the episode's result record (`info["result"]`
 
 traffic: the grammar of `run_cosim.py --traffic` (`replay`, `sumo`, `idm`, `replay:0.5,idm:0.5`, ...;
 checked when the env is made).  reset(seed=..., options={"vehicle_id": ID, "start_frame": F}) picks the
-ego; without options the env's seeded generator draws one of the slot's episode vehicles.
+ego; without options the env's seeded generator draws one of the slot's episode vehicles.  Both values
+must be integers (31 or 31.0, not 31.7); any other option key is a ValueError naming the known ones.
 
-After an error inside a step (a non-finite action, a failed simulation) the episode is over: every
-further `step` raises until `reset()`.  Several envs in one process work (the first simulation runs on
+After an error inside a step (a non-finite action, a failed simulation) or a failed `reset` (bad options,
+a vehicle logged too briefly, a start frame without context) no episode is running: every further `step`
+raises until a `reset()` succeeds.  Several envs in one process work (the first simulation runs on
 libsumo, the others over TraCI: `cosim.sumo`); `AsyncVectorEnv` works with every start method.
 """
 
@@ -63,6 +65,22 @@ class _External:
         pass
 
 
+RESET_OPTIONS = ("vehicle_id", "start_frame")
+"""The keys `reset(options=...)` understands."""
+
+
+def _integer(options: dict, name: str) -> int | None:
+    """options[name] as an int (None if absent); ValueError for a non-integer (31.7, '31', True)."""
+    value = options.get(name)
+    if value is None:
+        return None
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"reset options: {name} must be an integer, got {value!r}")
+    if isinstance(value, float | np.floating) and not (np.isfinite(value) and float(value).is_integer()):
+        raise ValueError(f"reset options: {name} must be an integer, got {value!r}")
+    return int(value)
+
+
 class I80Env(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -103,14 +121,27 @@ class I80Env(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.close()
+        self._episode = None
         self._failed = ""
-        options = options or {}
-        vid = options.get("vehicle_id")
+        try:
+            return self._start(dict(options or {}))
+        except BaseException as exc:  # no episode runs after a failed reset: step() says so
+            self.close()
+            self._episode = None
+            self._failed = f"reset() failed: {type(exc).__name__}: {exc}"
+            raise
+
+    def _start(self, options: dict):
+        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
+        if unknown:
+            raise ValueError(f"reset options: unknown key(s) {', '.join(map(repr, unknown))}; known: "
+                             f"{', '.join(RESET_OPTIONS)}")
+        vid = _integer(options, "vehicle_id")
+        start = _integer(options, "start_frame")
         if vid is None:
             vid = int(self._vehicles[self.np_random.integers(len(self._vehicles))])
         sumo_seed = int(self.np_random.integers(2**31 - 1))
-        key = EpisodeKey(self.slot, int(vid), "external", self.traffic, sumo_seed, options.get("start_frame"),
-                         **self._identity)
+        key = EpisodeKey(self.slot, vid, "external", self.traffic, sumo_seed, start, **self._identity)
         self._episode = Episode(self.world, key, _External(), self.config,
                                 traffic_controllers=self._traffic_controllers)
         self._loop = self._episode.steps()
@@ -119,10 +150,12 @@ class I80Env(gym.Env):
         except StopIteration as stop:
             self._loop = None
             raise RuntimeError(f"episode {key.id()} ended before the ego took over ({stop.value})") from None
-        return self._take(obs), {"vehicle_id": int(vid)}
+        return self._take(obs), {"vehicle_id": vid}
 
     def step(self, action):
         if self._loop is None:
+            if self._failed.startswith("reset() failed"):
+                raise RuntimeError(f"no episode is running: {self._failed}; call reset() first")
             if self._failed:
                 raise RuntimeError(f"the episode ended with an error ({self._failed}); call reset() to "
                                    f"start a new one")

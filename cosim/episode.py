@@ -18,7 +18,10 @@ vehicles are traffic providers that the loop only places and observes.  Per step
 4. one batched render of every agent's raster (`Rasteriser.render` with each agent excluded from its own
    view; with the ego alone, the NumPy single-ego path), written into the groups' context ring buffers;
 5. one `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
-   whoever drives it (`Episode.run`: the episode's controller; the gymnasium env: the agent).
+   whoever drives it (`Episode.run`: the episode's controller; the gymnasium env: the agent).  A traffic
+   agent whose action is not finite (NaN, inf) is removed as a crashed agent, counted in
+   `traffic_collisions` and named in `traffic_events` ('bad_action'); the episode goes on.  A bad action
+   of the ego, or actions of the wrong shape, end the episode with an error.
 
 Success line: the evaluated section ends where the log no longer fills the raster ahead: the log covers
 x <= 503 m (the study area), the raster looks `RasterSpec.length / 2` = 36.1 m ahead of the ego's centre,
@@ -238,8 +241,9 @@ class Episode:
         self._traffic_collisions = 0
         self._traffic_off_road = 0
         self.traffic_events: list[tuple] = []
-        """(frame, 'collision' | 'off_road', vehicle id(s), front x [m], front y [m]) of every controlled
-        traffic vehicle removed by the judge, for inspection (the record keeps the counts)."""
+        """(frame, 'collision' | 'off_road' | 'bad_action', vehicle id(s), front x [m], front y [m]) of
+        every controlled traffic vehicle removed (by the judge, or for a non-finite action), for inspection
+        (the record keeps the counts)."""
         self._vehicles: dict[str, int] = {}
         self._groups: list[AgentGroup] = []
         self._providers: list = []
@@ -474,14 +478,31 @@ class Episode:
             t1 = time.perf_counter()
             actions = np.asarray(g.controller.act(obs), dtype=np.float64)
             t2 = time.perf_counter()
-            if actions.shape != (k, 2) or not np.all(np.isfinite(actions)):
-                bad = "non-finite values" if actions.shape == (k, 2) else f"shape {actions.shape}"
-                raise ValueError(f"traffic controller {g.name!r} returned bad actions ({bad}; expected a "
-                                 f"finite array of shape ({k}, 2))")
+            if actions.shape != (k, 2):
+                raise ValueError(f"traffic controller {g.name!r} returned actions of shape {actions.shape} "
+                                 f"for its {k} acting agents (expected ({k}, 2))")
+            n_before = g.n
+            finite = np.isfinite(actions).all(axis=1)
+            if not finite.all():
+                actions = self._drop_bad_actions(g, actions, finite, frame)
             g.set_actions(actions)
             self.timings.observe += (t1 - t0) * 1e3
             self.timings.traffic_act += (t2 - t1) * 1e3
-            offset += g.n
+            offset += n_before  # `everyone` still holds the rows removed just now
+
+    def _drop_bad_actions(self, g: AgentGroup, actions: np.ndarray, finite: np.ndarray,
+                          frame: int) -> np.ndarray:
+        """Remove group `g`'s acting agents whose action row is not finite, as crashed agents (counted in
+        `traffic_collisions`, each named in `traffic_events`); -> the actions (k', 2) of the rows left, in
+        their new row order."""
+        by_id = {g.ids[r]: actions[r] for r in np.flatnonzero(finite).tolist()}
+        bad = np.flatnonzero(~finite).tolist()
+        for r in bad:
+            front = shift(g.state[r, :2], g.state[r, 2:4], g.length[r], REAR, FRONT)
+            self._traffic_collisions += 1
+            self.traffic_events.append((frame, "bad_action", g.ids[r], *np.asarray(front, float).tolist()))
+        g.remove(bad)
+        return np.array([by_id[g.ids[r]] for r in range(g.k)], dtype=np.float64).reshape(g.k, 2)
 
     def _judge(self, ego: AgentGroup, others: VehicleStates, session: SumoSession, controlled: bool):
         """The ego's outcome of the step just simulated, or None to go on."""

@@ -5,9 +5,15 @@ The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env
 
 * controller: `NAME` or `NAME@CHECKPOINT` (a registered controller; the checkpoint file must exist and
   the controller must take one), its `--options` (fields of the config dataclasses the controller
-  declares, values readable as the field's type, numbers finite) and its predictor;
-* traffic: `NAME[:SHARE],...` with NAME replay, sumo or a controller spec, shares finite and >= 0
-  (`cosim.traffic.base.TrafficMix.parse`); traffic controllers must not need the log's future;
+  declares, values readable as the field's type, numbers finite and inside the field's declared range,
+  `ppuu.bounds`) and its predictor;
+* traffic: `NAME[:SHARE],...` with NAME replay, sumo or a controller spec, shares plain decimal numbers
+  >= 0 (`cosim.traffic.base.TrafficMix.parse`); traffic controllers must not need the log's future;
+* checkpoints: every checkpoint a run will load (named by `--controller`, `--predictor` or `--traffic`,
+  and the shipped default of a controller given without one) is loaded here once, as the episode will
+  load it: JSON, weights, the model built from the config and the weights checked against it
+  (`check_checkpoint`).  A config that disagrees with its weights, a truncated or unreadable file, a
+  symlink loop, bad JSON: one line naming the flag and the file, before any episode;
 * SUMO overrides (`--sumo`, `cosim.sumo.parse_sumo_overrides`);
 * counts (`--episodes`, `--workers`, `--max-steps`, `--seed`);
 * data: the `--data` directory, the slot (a known slot name, or a trajectories file in `--data`), the
@@ -35,7 +41,9 @@ class ControllerSpec:
     checkpoint_path: str = ""
     """The checkpoint file of a `name@path` spec ('' for none)."""
     checkpoint: str = ""
-    """Its sha256, first 16 hex digits (what the episode key holds; '' for none)."""
+    """The sha256 of the weights it loads, first 16 hex digits (what the episode key holds): of the
+    `name@path` file, or of the shipped default of a controller given without a path (so `cfm-km-pl` and
+    `cfm-km-pl@<its shipped file>` are one key); '' for a controller without a checkpoint."""
     options: str = ""
     """Controller overrides 'name=value,...' (validated)."""
     predictor: str = ""
@@ -53,14 +61,69 @@ def file_hash(path: str | Path, digits: int = 16) -> str:
     return sha256_file(path)[:digits]
 
 
+_CHECKED: set[tuple] = set()
+"""(controller, weights file id, JSON file id) of every checkpoint `check_checkpoint` loaded in this
+process: a file named twice (by two flags, or by table1's grid for every cell) is loaded once."""
+
+_LOAD_ERRORS = (ValueError, OSError, RuntimeError, KeyError, TypeError, AttributeError)
+"""What a bad checkpoint raises while it loads (CheckpointError is a ValueError; torch's state-dict
+errors are RuntimeErrors); safetensors' own error class is added where it is importable."""
+
+
+def _file_id(path: Path) -> tuple | None:
+    """(resolved path, mtime, size) of a file, None if it does not exist (its loader says so); other
+    OSErrors (a symlink loop, no permission) propagate."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return (str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    text = " ".join(str(exc).split())
+    return text if isinstance(exc, ValueError) else f"{type(exc).__name__}: {text}"
+
+
+def check_checkpoint(flag: str, spec: str, name: str, path: str | Path) -> None:
+    """Load controller `name`'s checkpoint `path` as an episode will (the controller's factory: the JSON,
+    the weights, the model its config builds and the weights' fit to it), once per file per process.
+    InputError '{flag} {spec!r}: checkpoint PATH: why' for anything that fails."""
+    from ppuu import checkpoints
+    from ppuu.controllers import make_controller
+
+    errors = _LOAD_ERRORS
+    try:
+        from safetensors import SafetensorError
+
+        errors = (*errors, SafetensorError)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        wpath, jpath = checkpoints.paths(path)
+        ident = (name, _file_id(wpath), _file_id(jpath))
+        if ident in _CHECKED:
+            return
+        make_controller(name, checkpoint=str(path))
+    except errors as exc:
+        why = _one_line(exc)
+        where = "" if str(Path(path).with_suffix("")) in why else f"checkpoint {path}: "
+        raise InputError(f"{flag} {spec!r}: {where}{why}") from None
+    _CHECKED.add(ident)
+
+
 def validate_controller(spec: str, options: str = "", predictor: str = "", flag: str = "--controller"
                         ) -> ControllerSpec:
     """Parse and check `NAME[@CHECKPOINT]` with its options and predictor (predictor: applied only where
-    the controller takes one)."""
+    the controller takes one).  The checkpoint (given, or the controller's shipped default) and a learned
+    predictor's forward model are loaded and checked here (`check_checkpoint`)."""
     import inspect
 
     from cosim.controller_factory import parse_options
-    from ppuu.controllers import all_controllers, configure, takes_checkpoint
+    from ppuu.checkpoints import CheckpointError, paths
+    from ppuu.controllers import all_controllers, configure, default_checkpoint, takes_checkpoint
 
     registry = all_controllers()
     name, at, path = spec.strip().partition("@")
@@ -72,7 +135,16 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
             raise InputError(f"{flag} {spec!r}: controller {name!r} takes no checkpoint")
         if not Path(path).is_file():
             raise InputError(f"{flag} {spec!r}: checkpoint {path!r} is not a file")
-        checkpoint = file_hash(path)
+        check_checkpoint(flag, spec, name, path)
+        checkpoint = file_hash(paths(path)[0])
+    elif takes_checkpoint(name):
+        try:
+            default = default_checkpoint(name)
+        except CheckpointError as exc:
+            raise InputError(f"{flag} {spec!r}: {exc}") from None
+        if default is not None:  # the key names the weights the default loads (review item a)
+            check_checkpoint(flag, spec, name, default)
+            checkpoint = file_hash(paths(default)[0])
     parsed = parse_options(options)
     try:
         configure(name, parsed)
@@ -83,12 +155,13 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
         predictor = predictor or "constant-velocity"
         known = _predictors()
         if predictor.startswith(("dfm-km@", "dfm-km+map@")):  # a learned DFM-KM model: must resolve
-            from ppuu.models.predictor import canonical
+            from ppuu.models.predictor import canonical, load_checked
 
             try:
+                load_checked(predictor)  # built and its weights checked (cached for the episodes)
                 predictor = canonical(predictor)  # NAME#HASH: records of other weights never mix
-            except ValueError as exc:
-                raise InputError(f"--predictor {predictor!r}: {exc}") from None
+            except _LOAD_ERRORS as exc:
+                raise InputError(f"--predictor {predictor!r}: {_one_line(exc)}") from None
         elif predictor not in known:
             raise InputError(f"--predictor {predictor!r}: unknown; available: {', '.join(known)}")
     else:
@@ -120,14 +193,14 @@ def validate_traffic(text: str) -> str:
         name = head.strip() if sep else item
         base, _, ref = name.partition("@")
         if base in METHODS:
-            from ppuu.checkpoints import CheckpointError
-            from ppuu.policies import canonical_policy
+            from ppuu.policies import canonical_policy, policy_path
 
             try:
                 name = canonical_policy(base, ref)
-            except CheckpointError as exc:
-                raise InputError(f"--traffic {item!r}: {exc}") from None
-            validate_controller(base, flag="--traffic")  # the controller itself (its checkpoint: above)
+                path = policy_path(base, ref)
+            except _LOAD_ERRORS as exc:
+                raise InputError(f"--traffic {item!r}: {_one_line(exc)}") from None
+            check_checkpoint("--traffic", item, base, path)  # loaded and checked, once per file
         elif name not in PROVIDERS:
             validate_controller(name, flag="--traffic")
         items.append(f"{name}:{share.strip()}" if sep else name)
@@ -197,35 +270,78 @@ def check_vehicles(world, slot: str, vehicles) -> None:
 
 
 def check_out(path: str | None, flag: str = "--out") -> None:
-    """`path` must be a file we can append to: not a directory, in a directory we can write (tried
-    with a temporary file, since permission bits say nothing for root or a read-only file system)."""
+    """`path` must be a regular file we can append to, or absent, in a directory that accepts a write.
+
+    Refused (InputError, one line): anything that exists and is not a regular file (a directory, a
+    device such as /dev/full, whose reads never end; a FIFO, whose open blocks until a reader comes; a
+    socket), a dangling symlink or a symlink loop, a parent that is not a writable directory, and a
+    directory that takes no bytes (a full disk: a probe file of 64 KiB is written, synced and
+    removed, since an empty file is still created on a full disk and permission bits say nothing for
+    root or a read-only file system).  Missing parent directories are fine (they are made)."""
+    import errno
+    import stat
+
+    probe_bytes = 64 * 1024  # some records' worth: a full disk refuses them, an empty file it still makes
+
+    def probe(directory: Path, tolerate: tuple[int, ...] = ()) -> None:
+        tmp = None
+        try:
+            fd, tmp = tempfile.mkstemp(dir=directory, prefix=".write-test-")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(b"\0" * probe_bytes)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            if exc.errno not in tolerate:
+                raise InputError(f"{flag} {path}: cannot write there ({exc.strerror})") from None
+        finally:
+            if tmp is not None:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+
     if path is None:
         return
     p = Path(path)
-    if p.is_dir():
-        raise InputError(f"{flag} {path}: is a directory (expected a JSONL file)")
-    if p.exists():
+    try:
+        st = os.stat(p)  # follows symlinks: a loop or a dangling link fails here
+    except FileNotFoundError:
+        st = None
+        if p.is_symlink():
+            raise InputError(f"{flag} {path}: a dangling symlink (to {os.readlink(p)})") from None
+    except OSError as exc:
+        why = "a symlink loop" if exc.errno == errno.ELOOP else exc.strerror
+        if exc.errno == errno.ENOTDIR:
+            up = next((a for a in reversed(p.parents) if a.exists() and not a.is_dir()), p.parent)
+            why = f"{up} is not a directory"
+        raise InputError(f"{flag} {path}: {why}") from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"{flag} {path}: is a directory (expected a JSONL file)")
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a character device" if stat.S_ISCHR(st.st_mode) else "a block device"
+                    if stat.S_ISBLK(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket"
+                    if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise InputError(f"{flag} {path}: is {kind} (expected a regular file)")
         try:
             with open(p, "a", encoding="utf-8"):
                 pass
         except OSError as exc:
             raise InputError(f"{flag} {path}: cannot append ({exc.strerror})") from None
+        # Where the file can be appended to but no file can be made beside it (a directory without
+        # write permission), the probe below is not possible; a full disk still shows as ENOSPC.
+        probe(p.resolve().parent, tolerate=(errno.EACCES, errno.EPERM))
         return
     parent = p.parent
-    while not parent.exists():
+    while not os.path.lexists(parent):
         parent = parent.parent
+    try:
+        os.stat(parent)
+    except OSError as exc:
+        why = "a symlink loop" if exc.errno == errno.ELOOP else "a dangling symlink" \
+            if parent.is_symlink() else exc.strerror
+        raise InputError(f"{flag} {path}: {parent} is {why}") from None
     if not parent.is_dir():
         raise InputError(f"{flag} {path}: {parent} is not a directory")
-    try:
-        if p.parent.exists():
-            fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".write-test-")
-            os.close(fd)
-            os.unlink(tmp)
-        elif not os.access(parent, os.W_OK):
-            raise PermissionError(13, "Permission denied")
-        else:
-            fd, tmp = tempfile.mkstemp(dir=parent, prefix=".write-test-")
-            os.close(fd)
-            os.unlink(tmp)
-    except OSError as exc:
-        raise InputError(f"{flag} {path}: cannot write there ({exc.strerror})") from None
+    probe(parent)

@@ -10,9 +10,9 @@ A checkpoint is a pair ``NAME.safetensors`` + ``NAME.json``.  The JSON holds:
 * ``tensors``: name -> {shape, dtype} of every stored tensor, and ``weights_sha256`` of the file.
 
 Loading never unpickles (safetensors holds raw tensors only) and refuses, with one line naming the file:
-a missing or malformed JSON, weights that are not the ones the JSON describes (hash, names, shapes,
-dtypes), and weights that do not fit the module the config builds (`load_state`).  The module is generic:
-policies use it as the forward models do.
+a missing, unreadable or malformed JSON, weights that are not the ones the JSON describes (hash, names,
+shapes, dtypes), and weights that do not fit the module the config builds (`load_state`).  The module is
+generic: policies use it as the forward models do.
 """
 
 from __future__ import annotations
@@ -95,6 +95,10 @@ def read_meta(path: str | os.PathLike, kind: str | None = None) -> dict:
         raise CheckpointError(f"{jpath}: checkpoint description not found") from exc
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{jpath}:{exc.lineno}: not valid JSON ({exc.msg})") from exc
+    except UnicodeDecodeError as exc:
+        raise CheckpointError(f"{jpath}: not valid JSON (not UTF-8 text at byte {exc.start})") from exc
+    except OSError as exc:  # a directory, a symlink loop, no permission, an I/O error
+        raise CheckpointError(f"{jpath}: cannot read ({exc.strerror or exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise CheckpointError(f"{jpath}: format: expected {FORMAT!r}, got {got!r}")
@@ -113,7 +117,10 @@ def load(path: str | os.PathLike, kind: str | None = None,
     meta = read_meta(path, kind)
     if not wpath.exists():
         raise CheckpointError(f"{wpath}: weights file not found (described by {jpath.name})")
-    digest = sha256_file(wpath)
+    try:
+        digest = sha256_file(wpath)
+    except OSError as exc:
+        raise CheckpointError(f"{wpath}: cannot read ({exc.strerror or exc})") from exc
     if digest != meta["weights_sha256"]:
         raise CheckpointError(f"{wpath}: sha256 {digest[:12]}... does not match weights_sha256 "
                               f"{str(meta['weights_sha256'])[:12]}... in {jpath.name} (weights and "

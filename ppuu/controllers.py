@@ -31,6 +31,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ppuu.bounds import KEY as BOUNDS_KEY
+from ppuu.bounds import Bounds, bounded, check
 from ppuu.kinematics import ACTION_HIGH, ACTION_LOW
 from ppuu.observation import CENTRE, REAR, Observation, shift
 
@@ -58,9 +60,9 @@ def _angle(v: np.ndarray) -> np.ndarray:
 class LaneKeepingConfig:
     """A critically damped lateral controller on the lane centre line."""
 
-    omega: float = 0.6
+    omega: float = bounded(0.6, 0.0, 10.0)
     """Natural frequency of the lateral response [rad/s]."""
-    min_speed: float = 3.0
+    min_speed: float = bounded(3.0, 0.0, 60.0, lo_open=True)
     """Speed floor [m/s] in the offset gain (the gain ~ 1/v explodes at standstill)."""
 
 
@@ -109,19 +111,19 @@ class KeepLaneController:
 class IdmConfig:
     """Intelligent Driver Model parameters (Treiber et al.), highway values."""
 
-    desired_speed: float = 29.0
-    """v0 [m/s] (65 mph is the I-80 limit)."""
-    time_headway: float = 1.2
+    desired_speed: float = bounded(29.0, 0.0, 60.0, lo_open=True)
+    """v0 [m/s] (65 mph is the I-80 limit); > 0 (the free-road term divides by it)."""
+    time_headway: float = bounded(1.2, 0.0, 10.0)
     """T [s]."""
-    min_gap: float = 2.0
+    min_gap: float = bounded(2.0, 0.0, 50.0)
     """s0 [m], bumper to bumper."""
-    max_accel: float = 1.5
+    max_accel: float = bounded(1.5, 0.0, 10.0, lo_open=True)
     """a [m/s^2]."""
-    comfort_decel: float = 2.0
+    comfort_decel: float = bounded(2.0, 0.0, 10.0, lo_open=True)
     """b [m/s^2]."""
-    lane_band: float = 1.6
+    lane_band: float = bounded(1.6, 0.0, 10.0, lo_open=True)
     """A vehicle whose centre is within this lateral distance [m] of the agent's axis is in its lane."""
-    lookahead: float = 100.0
+    lookahead: float = bounded(100.0, 0.0, 1000.0, lo_open=True)
     """Leaders farther than this [m] are ignored."""
 
 
@@ -176,8 +178,27 @@ CONTROLLERS: dict[str, Callable[..., Controller]] = {
 }
 
 
-def register(name: str, factory: Callable[..., Controller]) -> None:
+DEFAULT_CHECKPOINTS: dict[str, Callable[[], object]] = {}
+"""Controller name -> a function returning the path of the checkpoint its factory loads when given none
+(a shipped one), for controllers that take a checkpoint."""
+
+
+def register(name: str, factory: Callable[..., Controller],
+             default_checkpoint: Callable[[], object] | None = None) -> None:
+    """Register `factory` under `name`; `default_checkpoint`: for a factory that takes a `checkpoint`,
+    the function giving the path it loads without one (so that a key names those weights)."""
     CONTROLLERS[name] = factory
+    if default_checkpoint is not None:
+        DEFAULT_CHECKPOINTS[name] = default_checkpoint
+
+
+def default_checkpoint(name: str):
+    """The checkpoint path (a `pathlib.Path`) controller `name` loads when its spec names none; None for
+    a controller without a checkpoint or without a default.  `ppuu.checkpoints.CheckpointError` if the
+    shipped file is missing."""
+    all_controllers()
+    fn = DEFAULT_CHECKPOINTS.get(name)
+    return None if fn is None else fn()
 
 
 def all_controllers() -> dict[str, Callable[..., Controller]]:
@@ -211,6 +232,8 @@ class ConfigField:
     """bool, int, float or str."""
     default: object
     """The default value."""
+    bounds: Bounds | None = None
+    """The allowed range of a number (declared with the field, `ppuu.bounds.bounded`; None: any)."""
 
 
 def _config_type(param: inspect.Parameter, hints: dict) -> type | None:
@@ -255,7 +278,7 @@ def _fields_of(cls: type, default, kwarg: str, prefix: tuple) -> list[ConfigFiel
             if not prefix:
                 out += _fields_of(type(value), value, kwarg, prefix + (f.name,))
         elif isinstance(value, bool | int | float | str):
-            out.append(ConfigField(kwarg, prefix + (f.name,), type(value), value))
+            out.append(ConfigField(kwarg, prefix + (f.name,), type(value), value, f.metadata.get(BOUNDS_KEY)))
     return out
 
 
@@ -292,7 +315,7 @@ def coerce(text: str, kind: type, what: str):
 def configure(name: str, options: dict[str, str]) -> dict[str, object]:
     """Keyword arguments of controller `name`'s factory for 'name=value' overrides: one config dataclass
     per keyword, the defaults with the overrides applied.  ValueError for an unknown option (listing the
-    known ones) or an unreadable value."""
+    known ones), an unreadable value, or a number outside the field's declared range (`ppuu.bounds`)."""
     if not options:
         return {}
     known = config_fields(name)
@@ -304,7 +327,8 @@ def configure(name: str, options: dict[str, str]) -> dict[str, object]:
             listed = ", ".join(sorted(k for k in known if "." not in k))
             raise ValueError(f"unknown {name} option {opt!r}; options: {listed}")
         f = known[opt]
-        values.setdefault(f.kwarg, {})[f.path] = coerce(text, f.type, f"{name} option {opt}")
+        value = check(coerce(text, f.type, f"{name} option {opt}"), f.bounds, f"{name} option {opt}")
+        values.setdefault(f.kwarg, {})[f.path] = value
     kwargs = {}
     for kwarg, cls in config_kwargs(name).items():
         if kwarg in values:

@@ -84,6 +84,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ppuu.bounds import bounded
 from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC, LANE_WIDTH, RasterSpec
 
 PPUU_SAFE_TIME = 1.5
@@ -103,33 +104,33 @@ KM_TERMS = ("proximity", "lane", "offroad", "jerk", "destination")
 class KmCostConfig:
     """Weights and shape of the paper's differentiable cost C^km (defaults: DFM-KM MPC, appendix)."""
 
-    proximity_weight: float = 91.2
-    """Weight of C_proximity (vehicles channel under M^car)."""
-    offroad_weight: float = 2.88
+    proximity_weight: float = bounded(91.2, 0.0)
+    """Weight of C_proximity (vehicles channel under M^car); the weights are >= 0."""
+    offroad_weight: float = bounded(2.88, 0.0)
     """Weight of C_offroad (off-road channel under M^side)."""
-    lane_weight: float = 3.06
+    lane_weight: float = bounded(3.06, 0.0)
     """Weight of C_lane (lane-marking channel under M^side)."""
-    jerk_weight: float = 0.1
+    jerk_weight: float = bounded(0.1, 0.0)
     """Weight of C_jerk, (1/T) sum |a_t - a_{t-1}|^2 on the actions given (z-scored in the planner)."""
-    destination_weight: float = 0.001
+    destination_weight: float = bounded(0.001, 0.0)
     """Weight of C_destination = -(x_{T-1} - x_0) [m]."""
-    alpha: float = 2.0
+    alpha: float = bounded(2.0, 1.0, 100.0)
     """Mask exponent (>= 1); higher values make the cost grow faster as objects come closer."""
-    gamma: float = 0.99
+    gamma: float = bounded(0.99, 0.0, 1.0, lo_open=True)
     """Per-step discount of the mask terms: step t (0-based) is weighted gamma^(t+1)."""
-    safe_time: float = 1.5
+    safe_time: float = bounded(1.5, 0.0, 10.0, lo_open=True)
     """d_x = safe_time * (max(min_speed, v) + l) + safe_margin [s]."""
-    min_speed: float = 10.0
+    min_speed: float = bounded(10.0, 0.0, 60.0, lo_open=True)
     """Speed floor in d_x [m/s]."""
-    safe_margin: float = 1.0
+    safe_margin: float = bounded(1.0, 0.0, 50.0, lo_open=True)
     """Constant part of d_x [m]."""
-    lane_width: float = LANE_WIDTH
+    lane_width: float = bounded(LANE_WIDTH, 0.0, 10.0, lo_open=True)
     """d_y = w/2 + lane_width [m]."""
-    image_power: float = 2.0
+    image_power: float = bounded(2.0, 0.0, 10.0, lo_open=True)
     """The channels enter as I^p (the reference squares them to suppress blur of predicted frames)."""
     normalise: bool = True
     """Divide each mask term by the mask's area in pixels (closed form, pose-independent)."""
-    mask_scale: float = 10.0
+    mask_scale: float = bounded(10.0, 0.0, 1000.0)
     """Factor k on the mask terms (the reference's 10)."""
     raster: RasterSpec = field(default_factory=lambda: DEFAULT_SPEC)
     """Geometry of the frames."""

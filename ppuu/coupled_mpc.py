@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from ppuu import kinematics
+from ppuu.bounds import bounded
 from ppuu.controllers import register
 from ppuu.costs import ppuu_cost
 from ppuu.models import ForwardModel, load_forward_model
@@ -55,23 +56,23 @@ DEFAULT_FM = "cfm-km-cpu"
 class CfmKmMpcConfig:
     """Hyper-parameters of CFM-KM MPC (paper appendix: found by random search)."""
 
-    horizon: int = 20
-    """Plan length T [frames of 0.1 s] (paper: 20, 2 s)."""
-    iterations: int = 11
+    horizon: int = bounded(20, 1, 200)
+    """Plan length T [frames of 0.1 s] (paper: 20, 2 s; options: 1..200)."""
+    iterations: int = bounded(11, 0, 1000)
     """Gradient-descent iterations N per control step (paper: 11)."""
-    lr: float = 0.31
+    lr: float = bounded(0.31, 0.0, 100.0, lo_open=True)
     """Learning rate of the plain gradient step, in z-scored action units (paper: 0.31)."""
-    proximity_weight: float = 1.0
-    """Weight of C_proximity (paper: 1)."""
-    lane_weight: float = 0.32
+    proximity_weight: float = bounded(1.0, 0.0)
+    """Weight of C_proximity (paper: 1); the weights are >= 0."""
+    lane_weight: float = bounded(0.32, 0.0)
     """Weight of C_lane (paper: 0.32)."""
-    offroad_weight: float = 0.32
+    offroad_weight: float = bounded(0.32, 0.0)
     """Weight of C_offroad (paper: 0.32)."""
-    gamma: float = 0.99
+    gamma: float = bounded(0.99, 0.0, 1.0, lo_open=True)
     """Per-step discount: step t (0-based) weighted gamma^(t+1)."""
-    grad_clip: float = 1.0
+    grad_clip: float = bounded(1.0, 0.0, None, lo_open=True)
     """Inf-norm clip of each agent's gradient per iteration (reference: 1); inf disables."""
-    action_clip: float = 3.0
+    action_clip: float = bounded(3.0, 0.0, 100.0, lo_open=True)
     """The executed action is clamped to mean +- action_clip * std."""
     action_mean: tuple[float, float] = (0.0, 0.0)
     """Mean of (a0 [m/s^2], a1 [rad/s]) of the z-scoring of the plan."""
@@ -194,7 +195,7 @@ def make_cfm_km_mpc(checkpoint: str = "", config: CfmKmMpcConfig = CfmKmMpcConfi
     return CfmKmMpcController(checkpoint, config)
 
 
-register("cfm-km-mpc", make_cfm_km_mpc)
+register("cfm-km-mpc", make_cfm_km_mpc, default_checkpoint=lambda: resolve_fm(DEFAULT_FM))
 
 
 class ZeroActionPredictor:

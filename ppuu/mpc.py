@@ -71,6 +71,7 @@ import numpy as np
 import torch
 
 from ppuu import kinematics
+from ppuu.bounds import bounded
 from ppuu.costs import (
     KM_TERMS,
     KmCostConfig,
@@ -86,15 +87,15 @@ from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, RasterSpec
 class DfmKmMpcConfig:
     """Hyper-parameters of the DFM-KM MPC (paper appendix) and of its implementation."""
 
-    horizon: int = 30
-    """Planning horizon T [steps of dt]; the frames must cover it."""
-    iterations: int = 27
+    horizon: int = bounded(30, 2, 200)
+    """Planning horizon T [steps of dt]; the frames must cover it (options: 2..200, 20 s)."""
+    iterations: int = bounded(27, 0, 1000)
     """Gradient-descent iterations N per planning step."""
-    lr: float = 0.48
+    lr: float = bounded(0.48, 0.0, 100.0, lo_open=True)
     """Learning rate of the plain gradient step, in z-scored action units."""
     cost: KmCostConfig = field(default_factory=KmCostConfig)
     """C^km weights (91.2 / 2.88 / 3.06 / 0.1 / 0.001), mask exponent, discount gamma = 0.99."""
-    grad_clip: float = 1.0
+    grad_clip: float = bounded(1.0, 0.0, None, lo_open=True)
     """Inf-norm clip of each ego's gradient per iteration (scaled so max |g| <= clip); inf disables."""
     warm_start: bool = False
     """Start from the previous plan shifted by one step (zero action appended) instead of zeros."""
@@ -102,18 +103,18 @@ class DfmKmMpcConfig:
     """Mean of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (see the module docstring)."""
     action_std: tuple[float, float] = (1.0, 0.05)
     """Std of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (chosen, not fitted: module docstring)."""
-    action_clip: float = 3.0
+    action_clip: float = bounded(3.0, 0.0, 100.0, lo_open=True)
     """The returned plan is clamped to mean +- action_clip * std."""
-    dt: float = kinematics.DT
+    dt: float = bounded(kinematics.DT, 0.0, 1.0, lo_open=True)
     """Time step [s]."""
     backend: str = "sparse"
     """'sparse' (hand-written gradient at the non-zero pixels) or 'autograd' (slow reference)."""
-    chunk_egos: int = 1
+    chunk_egos: int = bounded(1, 1, 4096)
     """Egos optimised together by the sparse backend.  Their pixel lists share one padded length;
     on a CPU one ego at a time is fastest (measured: 9.1 / 9.6 / 11.2 ms per ego at B = 150 for
     1 / 2 / 4), since its lists stay in cache and need no padding to other egos' lengths.  Results
     do not depend on it beyond float rounding."""
-    min_pixel: float = 0.0
+    min_pixel: float = bounded(0.0, 0.0, 1.0, hi_open=True)
     """Opt-in approximation: frame values <= min_pixel count as 0.  0 (the default): the exact C^km.
     A learned model's frames are dense (its sigmoid never gives an exact 0, so every pixel of every
     channel is an entry of the sparse backend: ~5,600 per step against ~1,300 for a rendered frame);

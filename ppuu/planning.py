@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from ppuu import kinematics
+from ppuu.bounds import bounded
 from ppuu.controllers import register
 from ppuu.mpc import DfmKmMpc, DfmKmMpcConfig
 from ppuu.observation import Neighbours, Observation
@@ -137,9 +138,9 @@ class PlanSchedule:
 
     At most one of the two is > 1."""
 
-    replan_every: int = 1
+    replan_every: int = bounded(1, 1, 100)
     """k >= 1: each agent re-plans every k-th step (1: every step, the paper)."""
-    predict_every: int = 1
+    predict_every: int = bounded(1, 1, 100)
     """k >= 1: each agent's environment is re-predicted every k-th step (1: every step, the paper)."""
 
     def __post_init__(self):
@@ -159,7 +160,7 @@ class TrafficSchedule(PlanSchedule):
     (replay traffic) re-planning every 4th or 5th step gave the every-step outcomes.  K is not part of
     the traffic name: change it only together with the name, or episodes recorded with it change."""
 
-    replan_every: int = 5
+    replan_every: int = bounded(5, 1, 100)
     """k: each agent re-plans every 5th step (open loop for the 4 steps in between, 0.4 s)."""
 
 

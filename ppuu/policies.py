@@ -354,6 +354,6 @@ def make_dfm_km_pl(checkpoint: str = "") -> PolicyController:
     return PolicyController("dfm-km-pl", checkpoint)
 
 
-register("cfm-pl", make_cfm_pl)
-register("cfm-km-pl", make_cfm_km_pl)
-register("dfm-km-pl", make_dfm_km_pl)
+register("cfm-pl", make_cfm_pl, default_checkpoint=lambda: shipped_policy("cfm-pl", 1))
+register("cfm-km-pl", make_cfm_km_pl, default_checkpoint=lambda: shipped_policy("cfm-km-pl", 1))
+register("dfm-km-pl", make_dfm_km_pl, default_checkpoint=lambda: shipped_policy("dfm-km-pl", 1))

@@ -51,6 +51,23 @@ RUN_COSIM_CASES = [
     ("options-type", ["--controller", "dfm-km-mpc", "--options", "iterations=x"], "cannot read 'x' as int"),
     ("options-malformed", ["--controller", "dfm-km-mpc", "--options", "oops"], "expected name=value"),
     ("options-invalid-config", ["--controller", "dfm-km-mpc", "--options", "lr=-1"], "lr"),
+    # Issue 16 item 8: values outside each field's declared range (ppuu.bounds).
+    ("options-horizon-huge", ["--controller", "dfm-km-mpc", "--options", "horizon=100000"],
+     "dfm-km-mpc option horizon: 100000 is outside the allowed range [2, 200]"),
+    ("options-cfm-horizon-huge", ["--controller", "cfm-km-mpc", "--options", "horizon=100000"],
+     "cfm-km-mpc option horizon: 100000 is outside the allowed range [1, 200]"),
+    ("options-speed-negative", ["--controller", "idm", "--options", "desired_speed=-5"],
+     "idm option desired_speed: -5.0 is outside the allowed range (0, 60]"),
+    ("options-speed-zero", ["--traffic", "idm", "--controller", "idm", "--options", "desired_speed=0"],
+     "idm option desired_speed: 0.0 is outside"),
+    ("options-weight-negative", ["--controller", "dfm-km-mpc", "--options", "offroad_weight=-1"],
+     "dfm-km-mpc option offroad_weight: -1.0 is outside the allowed range >= 0"),
+    ("options-cfm-weight-negative", ["--controller", "cfm-km-mpc", "--options", "offroad_weight=-0.1"],
+     "offroad_weight: -0.1 is outside"),
+    ("options-schedule-zero", ["--controller", "dfm-km-mpc", "--options", "replan_every=0"], "replan_every"),
+    ("traffic-underscore-share", ["--traffic", "replay:1_0,idm"], "share '1_0' of 'replay': write a plain"),
+    ("traffic-inf-share", ["--traffic", "replay:inf,idm"], "must be a finite number >= 0"),
+    ("traffic-unicode-share", ["--traffic", "replay:\u0661,idm"], "write a plain decimal number"),
     ("predictor-unknown", ["--controller", "dfm-km-mpc", "--predictor", "nope"], "--predictor 'nope'"),
     ("predictor-oracle-sumo", ["--controller", "dfm-km-mpc", "--predictor", "oracle", "--traffic", "sumo"],
      "needs --traffic replay"),
@@ -91,6 +108,105 @@ def test_run_cosim_bad_input_is_one_line_and_exit_2(case, slot_dir, tmp_path, ca
     err = capsys.readouterr().err.strip()
     assert rc == 2, err
     assert "\n" not in err and err.startswith("error: ") and expected in err, err
+    assert not out.exists()
+
+
+def _copy_checkpoint(src: Path, dst: Path) -> Path:
+    """A copy of checkpoint `src` (stem) as `dst` (stem) -> the weights path."""
+    import shutil
+
+    for suffix in (".safetensors", ".json"):
+        shutil.copyfile(src.with_name(src.name + suffix), dst.with_name(dst.name + suffix))
+    return dst.with_name(dst.name + ".safetensors")
+
+
+def _bad_checkpoint(kind: str, what: str, root: Path) -> Path:
+    """A checkpoint of `what` ('policy': the shipped cfm-km-pl s1; 'forward': dfm-km-cpu / cfm-km-cpu)
+    spoilt as `kind` says, under `root` -> its weights path."""
+    import hashlib
+    import json
+
+    from ppuu.models import ASSETS as FM_ASSETS
+    from ppuu.models.policy import ASSETS as POLICY_ASSETS
+
+    src = {"policy": POLICY_ASSETS / "cfm-km-pl-cpu-s1", "forward": FM_ASSETS / "dfm-km-cpu",
+           "cfm-km": FM_ASSETS / "cfm-km-cpu", "cfm-policy": POLICY_ASSETS / "cfm-pl-cpu-s1"}[what]
+    wpath = _copy_checkpoint(src, root / f"{kind}-{what}")
+    jpath = wpath.with_suffix(".json")
+    meta = json.loads(jpath.read_text())
+    if kind == "config-mismatch":  # a config that disagrees with its weights
+        key = "hidden" if "hidden" in meta["config"] else "nfeature"
+        meta["config"][key] //= 2
+        jpath.write_text(json.dumps(meta))
+    elif kind == "truncated":  # cut short, the JSON's hash of the cut file (only safetensors notices)
+        data = wpath.read_bytes()[: wpath.stat().st_size // 2]
+        wpath.write_bytes(data)
+        meta["weights_sha256"] = hashlib.sha256(data).hexdigest()
+        jpath.write_text(json.dumps(meta))
+    elif kind == "truncated-stale-hash":
+        wpath.write_bytes(wpath.read_bytes()[:1000])
+    elif kind == "bad-json":
+        jpath.write_text(jpath.read_text()[:200])
+    elif kind == "json-directory":  # unreadable (as root, a mode-000 file is still readable)
+        jpath.unlink()
+        jpath.mkdir()
+    elif kind == "json-symlink-loop":
+        jpath.unlink()
+        jpath.symlink_to(jpath.name)
+    elif kind != "wrong-method":
+        raise ValueError(kind)
+    return wpath
+
+
+BAD_CHECKPOINT_CASES = [
+    # (id, kind, what, argv with @CKPT for the checkpoint path, what the line must say besides the path)
+    ("controller-config-mismatch", "config-mismatch", "policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "config/weights mismatch"),
+    ("controller-truncated", "truncated", "policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "unreadable safetensors"),
+    ("controller-stale-hash", "truncated-stale-hash", "policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "does not match weights_sha256"),
+    ("controller-bad-json", "bad-json", "policy", ["--controller", "cfm-km-pl@@CKPT"], "not valid JSON"),
+    ("controller-json-unreadable", "json-directory", "policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "cannot read"),
+    ("controller-json-symlink-loop", "json-symlink-loop", "policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "Too many levels of symbolic links"),
+    ("controller-wrong-method", "wrong-method", "cfm-policy", ["--controller", "cfm-km-pl@@CKPT"],
+     "a cfm-pl policy, not cfm-km-pl"),
+    ("cfm-km-mpc-config-mismatch", "config-mismatch", "cfm-km", ["--controller", "cfm-km-mpc@@CKPT"],
+     "config/weights mismatch"),
+    ("traffic-config-mismatch", "config-mismatch", "policy", ["--traffic", "replay:0.5,cfm-km-pl@@CKPT:0.5"],
+     "config/weights mismatch"),
+    ("traffic-truncated", "truncated", "policy", ["--traffic", "cfm-km-pl@@CKPT"], "unreadable safetensors"),
+    ("traffic-json-unreadable", "json-directory", "policy", ["--traffic", "cfm-km-pl@@CKPT"], "cannot read"),
+    ("traffic-json-symlink-loop", "json-symlink-loop", "policy", ["--traffic", "cfm-km-pl@@CKPT"],
+     "Too many levels of symbolic links"),
+    ("predictor-config-mismatch", "config-mismatch", "forward",
+     ["--controller", "dfm-km-mpc", "--predictor", "dfm-km@@CKPT"], "config/weights mismatch"),
+    ("predictor-truncated", "truncated", "forward",
+     ["--controller", "dfm-km-mpc", "--predictor", "dfm-km@@CKPT"], "unreadable safetensors"),
+    ("predictor-json-symlink-loop", "json-symlink-loop", "forward",
+     ["--controller", "dfm-km-mpc", "--predictor", "dfm-km@@CKPT"], "Too many levels of symbolic links"),
+]
+
+
+@pytest.mark.parametrize("case", BAD_CHECKPOINT_CASES, ids=[c[0] for c in BAD_CHECKPOINT_CASES])
+def test_bad_checkpoints_are_refused_before_the_first_episode(case, tmp_path, capsys, monkeypatch):
+    """Issue 16 item 5: each of these became an `outcome: error` record (exit 1, retried on every rerun;
+    two printed tracebacks).  Now every checkpoint a flag names is loaded and checked up front: one line
+    naming the flag and the file, exit 2, no record."""
+    _, kind, what, argv, expected = case
+    ckpt = _bad_checkpoint(kind, what, tmp_path)
+    module = _script("run_cosim")
+    monkeypatch.setattr(module, "run_batch", _never)
+    out = tmp_path / "r.jsonl"
+    argv = [a.replace("@CKPT", str(ckpt)) for a in argv]
+    rc = module.main(argv + ["--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert "\n" not in err and err.startswith("error: ") and expected in err, err
+    flag = argv[[i for i, a in enumerate(argv) if str(ckpt) in a][0] - 1]
+    assert err.startswith(f"error: {flag} ") and ckpt.stem in err, err  # names the flag and the file
     assert not out.exists()
 
 

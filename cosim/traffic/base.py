@@ -14,6 +14,7 @@ vehicle is decided per vehicle (`TrafficMix`), so replayed, SUMO-driven and cont
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -32,6 +33,11 @@ RAMP_GORE_X = 140.0
 """x [m] where the ramp joins the auxiliary lane; a vehicle logged in lane 7 before it is on the ramp."""
 
 VCLASS_TYPES = {1: "moto", 2: "car", 3: "truck"}
+
+SHARE_PATTERN = re.compile(r"\+?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", re.ASCII)
+"""A traffic share as a user writes it: ASCII digits with an optional point and exponent ('1', '0.25',
+'.5', '2e-1').  Python's float() also reads '1_0' (= 10), 'inf', 'nan', ' 1 ' and non-ASCII digits; those
+are refused."""
 
 
 class TrafficProvider(Protocol):
@@ -87,8 +93,8 @@ class TrafficMix:
     @staticmethod
     def parse(text: str, seed: int = 0) -> TrafficMix:
         """Grammar `NAME[:SHARE],...`: NAME is replay, sumo or a controller name (optionally
-        name@checkpoint); SHARE a non-negative number (default 1); shares are normalised.  One clear
-        `InputError` for anything else."""
+        name@checkpoint); SHARE a non-negative decimal number (default 1; `SHARE_PATTERN`: no '1_0',
+        'inf', 'nan'); shares are normalised.  One clear `InputError` for anything else."""
         from ppuu.controllers import all_controllers
 
         CONTROLLERS = all_controllers()  # every registered controller: baselines, planners, policies
@@ -108,6 +114,9 @@ class TrafficMix:
                 if not math.isfinite(share) or share < 0:
                     raise InputError(f"--traffic {text!r}: share of {name!r} must be a finite number >= 0, "
                                      f"got {tail!r}")
+                if not SHARE_PATTERN.fullmatch(tail.strip()):
+                    raise InputError(f"--traffic {text!r}: share {tail!r} of {name!r}: write a plain decimal "
+                                     f"number (digits, an optional point and exponent, e.g. 0.5)")
             base = name.partition("@")[0]
             if not name or (base not in PROVIDERS and base not in CONTROLLERS):
                 raise InputError(f"--traffic {text!r}: unknown traffic {name!r} (expected replay, sumo or a "

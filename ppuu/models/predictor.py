@@ -146,6 +146,19 @@ def canonical(spec: str) -> str:
     return f"{_prefix(spec)}{name}#{have}"
 
 
+def load_checked(spec: str) -> ForwardModel:
+    """The forward model of 'dfm-km@CHECKPOINT[#HASH]', loaded (config, weights, state dict checked) through
+    the same per-process cache the predictor uses, so a check before the first episode is not a second
+    load in that process.  `CheckpointError` (one line naming the file) for anything unusable."""
+    canonical(spec)  # exists, a dfm-km model, a given hash matches
+    path = resolve(spec)
+    model = _load(str(path), path.stat().st_mtime_ns)
+    if model.config.variant != "dfm-km":
+        raise checkpoints.CheckpointError(f"predictor {spec!r}: {path.name} is a {model.config.variant} "
+                                          f"model; the predictor needs a dfm-km one")
+    return model
+
+
 def learned_predictor(spec: str, static_map=None) -> LearnedDfmKmPredictor:
     """A predictor for 'dfm-km@CHECKPOINT[#HASH]' (module docstring); the model is loaded once per
     process.  With a hash, the checkpoint must still hold those weights.  A 'dfm-km+map@' name needs

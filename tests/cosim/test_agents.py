@@ -188,3 +188,43 @@ def test_gym_env_with_controlled_traffic(slot_dir, traffic):
             break
     assert done and "idm=" in info["result"]["vehicles"]
     env.close()
+
+
+class _NanForOne(IdmController):
+    """IDM that returns a NaN action for one traffic car (the first it drives for a while), every step."""
+
+    def __init__(self):
+        super().__init__()
+        self.victim: str | None = None
+        self.seen_after: list[str] = []
+        self.calls = 0
+
+    def act(self, obs):
+        a = super().act(obs)
+        self.calls += 1
+        if self.victim is None and self.calls >= 3:
+            self.victim = obs.ids[len(obs) // 2]
+        if self.victim in obs.ids:
+            if self.calls > 3:
+                self.seen_after.append(self.victim)
+            a[obs.ids.index(self.victim)] = np.nan
+        return a
+
+
+def test_a_nan_action_of_one_traffic_car_removes_that_car_only(world):
+    """Issue 16 item 10: one traffic car's NaN action ended the whole episode with an error record that
+    did not name the car; now that car is removed as a crashed agent (counted, named) and the episode
+    goes on."""
+    vid = world.pick_vehicles(SLOT, 3)[1]
+    bad = _NanForOne()
+    key = _key(world, vid)
+    ep = Episode(world, key, build_controller(key, world), EpisodeConfig(max_steps=60),
+                 traffic_controllers={"idm": bad})
+    r = ep.run()
+    assert r.outcome != "error", r.error
+    assert bad.victim is not None and bad.seen_after == []  # removed at once, never asked again
+    events = [e for e in ep.traffic_events if e[1] == "bad_action"]
+    assert [e[2] for e in events] == [bad.victim]
+    assert r.traffic_collisions >= 1
+    assert r.steps == 60 or r.outcome in ("success", "collision", "off_road")
+    assert bad.victim not in ep._groups[0].ids

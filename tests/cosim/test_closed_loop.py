@@ -97,3 +97,19 @@ def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_fil
     assert out["shadow_turn_bias"] == pytest.approx(const[1] - mean[1], abs=1e-9)
     assert out["shadow_accel_rmse"] >= abs(out["shadow_accel_bias"])
     assert set(validator(0, policy, final=True)) >= {"closed_loop_success", "shadow_accel_bias"}
+
+
+def test_summary_counts_every_outcome_in_one_bucket():
+    """Review item (b): `log_exhausted` was in no bucket (success + failure + timeout < 1 without an
+    error).  It is a timeout, as in cosim.tables / cosim.reporting: the episode was not failed."""
+    import dataclasses
+
+    from cosim.results import OUTCOMES
+
+    key = EpisodeKey(SLOT, 1, "cfm-pl")
+    base = EpisodeResult.failed(key, "")
+    results = [dataclasses.replace(base, outcome=o, error="") for o in OUTCOMES if o != "error"]
+    s = summarise(results)
+    assert s["closed_loop_success"] + s["closed_loop_failure"] + s["closed_loop_timeout"] == pytest.approx(1)
+    ex = summarise([dataclasses.replace(base, outcome="log_exhausted", error="")])
+    assert ex["closed_loop_timeout"] == 1 and ex["closed_loop_failure"] == 0

@@ -141,3 +141,47 @@ def test_rgb_render(slot_dir):
     assert img.dtype == np.uint8 and img.shape == (117 * 3, 24 * 3, 3)
     assert (img == 255).all(axis=-1).any()  # the ego footprint in white
     env.close()
+
+
+def _vehicle(env) -> tuple[int, int]:
+    """(id, last logged frame) of one of the slot's episode vehicles."""
+    u = env.unwrapped
+    vid = int(u._vehicles[0])
+    return vid, int(u.world.log(u.slot).track(vid).frames[-1])
+
+
+def test_after_a_failed_reset_step_says_call_reset_first(slot_dir):
+    """Issue 16 item 7: a reset that fails (a start frame without context) leaves no half-made episode;
+    step() then says to reset (it raised an internal 'outcome must be one of ..., got None')."""
+    env = _env(slot_dir)
+    vid, last = _vehicle(env)
+    env.reset(seed=1)  # (gymnasium's own checker wrapper cannot step after a failed *first* reset)
+    with pytest.raises(ValueError, match="leaves no context"):
+        env.reset(seed=1, options={"vehicle_id": vid, "start_frame": last})
+    with pytest.raises(RuntimeError, match=r"reset\(\) failed.*call reset\(\) first"):
+        env.step(np.array([0.0, 0.0], dtype=np.float32))
+    obs, info = env.reset(seed=1, options={"vehicle_id": vid})  # and a good reset recovers
+    assert info["vehicle_id"] == vid and obs["states"].shape == (20, 5)
+    env.step(np.array([0.0, 0.0], dtype=np.float32))
+    env.close()
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"vehicle": 31}, "unknown key.*'vehicle'.*known: vehicle_id, start_frame"),
+    ({"vehicle_id": "@VID+0.7"}, "vehicle_id must be an integer"),
+    ({"vehicle_id": "@VID", "start_frame": 12.5}, "start_frame must be an integer"),
+    ({"vehicle_id": True}, "vehicle_id must be an integer"),
+])
+def test_reset_options_are_checked(slot_dir, options, match):
+    """Issue 16 item 7: unknown option keys were ignored and vehicle_id=31.7 became 31."""
+    env = _env(slot_dir)
+    vid, _ = _vehicle(env)
+    env.reset(seed=1)
+    options = {k: (vid + 0.7 if v == "@VID+0.7" else vid if v == "@VID" else v) for k, v in options.items()}
+    with pytest.raises(ValueError, match=match):
+        env.reset(seed=1, options=options)
+    with pytest.raises(RuntimeError, match=r"call reset\(\) first"):
+        env.step(np.array([0.0, 0.0], dtype=np.float32))
+    _, info = env.reset(seed=1, options={"vehicle_id": float(vid)})  # an integral float is an integer
+    assert info["vehicle_id"] == vid
+    env.close()

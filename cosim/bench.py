@@ -31,7 +31,7 @@ from cosim.results import EpisodeKey
 from cosim.sumo import SumoSession
 from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.sumo_driven import SumoProvider
-from ppuu.controllers import IdmController
+from ppuu.control.baselines import IdmController
 from ppuu.observation import Neighbours, Observation
 
 
@@ -115,7 +115,7 @@ class _Counting:
         self.ms: list[float] = []
         """Wall time of each `act` [ms]."""
 
-    def __getattr__(self, name):  # needs_log, horizon, name, ... of the wrapped controller
+    def __getattr__(self, name):  # requirements, name, ... of the wrapped controller
         return getattr(self.inner, name)
 
     def reset(self, *args, **kwargs):
@@ -245,7 +245,7 @@ def bench_policy_interleaved(paper_checkpoint: str, batch: int = 150, rounds: in
     threads, channels-last with 1) and the shipped cpu preset (warm feature cache: consecutive windows),
     beside MKL's sgemm 2048^3 on 1 thread (what a core delivers now, GFLOP/s).  -> per variant the ms of
     each round and their median; GFLOP/s of the paper pass and of sgemm."""
-    from ppuu.policies import PolicyController, observations_from_batch
+    from ppuu.control.policy import PolicyController, observations_from_batch
     from ppuu.train.synthetic import synthetic_batch
 
     data = synthetic_batch(batch, 20, rounds + 1, torch.Generator().manual_seed(0))
@@ -312,7 +312,7 @@ def bench_learned_traffic(world, slot: str, quick: bool = False) -> dict:
         paper["weights"] = f"random initialisation, torch seed {PAPER_POLICY_SEED} (timing only, untrained)"
         paper["traffic"] = paper["traffic"].replace(str(Path(tmp)), "TMP")
         out["cfm_km_pl_paper"] = paper
-        from ppuu.policies import PolicyController
+        from ppuu.control.policy import PolicyController
 
         fast = PolicyController("cfm-km-pl", ckpt, channels_last=True)
         cl = bench_agents(world, slot, vid, 2 if quick else 20, f"cfm-km-pl@{ckpt}", controller=fast)
@@ -344,7 +344,7 @@ class _Recorder:
     name = "recorder"
 
     def __init__(self):
-        from ppuu.controllers import IdmController
+        from ppuu.control.baselines import IdmController
 
         self.inner = IdmController()
         self.seen: list[Observation] = []
@@ -375,7 +375,7 @@ def stack_observations(obs: list[Observation]) -> Observation:
 
 
 def bench_planner(world, slot: str, vid: int, batch_sizes=(1, 150), repeats: int = 5) -> dict:
-    from ppuu.planning import make_dfm_km_mpc
+    from ppuu.control.dfm_km_mpc import make_dfm_km_mpc
 
     start = int(world.log(slot).track(vid).frames[0])
     rec = _Recorder()

@@ -10,7 +10,7 @@ co-simulation, where its own actions decide the frames it sees next.  `ClosedLoo
 
 Egos come from the **val** split (`cosim.test_egos.split_egos`): the test egos of the crash tables stay
 unseen by every choice made during training.  The policy is written to a temporary checkpoint and driven
-by the same `ppuu.policies.PolicyController` that evaluation uses, so the numbers mean what the crash
+by the same `ppuu.control.policy.PolicyController` that evaluation uses, so the numbers mean what the crash
 tables' numbers mean, on shorter episodes (`max_steps`; an episode still running at the cap counts as a
 timeout, neither success nor failure).  Deterministic: replay traffic and a deterministic policy give the
 same outcomes for the same weights.
@@ -94,11 +94,11 @@ class ClosedLoopValidator:
         from cosim import specs
         from cosim.test_egos import DEFAULT_PATH, EgoList, split_egos
         from cosim.world import get_world
-        from ppuu.models.policy import METHODS
+        from ppuu.control.catalog import names
 
-        if method not in METHODS:
+        if method not in names("policy"):
             raise InputError(f"closed-loop validation: {method!r} is not a policy method "
-                             f"({', '.join(METHODS)})")
+                             f"({', '.join(names('policy'))})")
         self.method = method
         self.config = config
         specs.validate_traffic(config.traffic)
@@ -129,8 +129,8 @@ class ClosedLoopValidator:
                     for ego in self.egos]
 
     def _controller(self, policy, tmp: str):
+        from ppuu.control.policy import PolicyController
         from ppuu.models.policy import save_policy
-        from ppuu.policies import PolicyController
 
         path = Path(tmp) / "policy"
         save_policy(path, policy, provenance={"method": self.method})
@@ -143,7 +143,7 @@ class ClosedLoopValidator:
     def shadow(self, policy) -> dict:
         """The policy's actions against the expert's along the expert's drive of every ego: mean and RMS
         of (policy - expert) per component, pooled over all steps (a0 [m/s^2], a1 [rad/s])."""
-        from ppuu.controllers import ExpertController
+        from ppuu.control.baselines import ExpertController
 
         gaps = []
         with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:

@@ -81,3 +81,40 @@ def classify_many(centre, heading, length, other_centre) -> list[str]:
     forward = np.einsum("pk,pk->p", d, np.asarray(heading, dtype=float))
     half = 0.5 * np.asarray(length, dtype=float)
     return np.where(forward >= half, "ahead", np.where(forward <= -half, "behind", "side")).tolist()
+
+
+def pixel_collisions(ego_centre, ego_heading, ego_length, ego_width, ego_speed, centres, headings, lengths,
+                     widths) -> np.ndarray:
+    """The reference's pixel collision (protocols 'ppuu' and 'v', `cosim.protocols`): which of n boxes
+    reach into the region where PPUU's proximity mask exceeds the 0.99 threshold, the ego footprint shrunk
+    by alpha = 1 m in length and width (0.5 m on every side) and grown by the 1 % of the mask's ramp that
+    stays above the threshold (longitudinally 0.01 (1.5 s |v| + 1 m); laterally 0.01 (W + alpha) / 2, the
+    ramp running to one car width from the centre line).  This is the limit of the reference's raster
+    test (ref. §2 A `count_collisions`, §4) for fully covered pixels; a car overlapping the ego by a
+    sliver (< ~0.5 m) is no collision.  ego_speed [m/s]; the rest as in `overlaps`.  -> (n,) bool."""
+    from cosim.protocols import PIXEL_ALPHA, PIXEL_THRESHOLD, SAFE_MARGIN, SAFE_TIME
+
+    slack = 1.0 - PIXEL_THRESHOLD
+    safe = SAFE_TIME * abs(float(ego_speed)) + SAFE_MARGIN
+    length = max(float(ego_length) - PIXEL_ALPHA, 0.0) + 2 * slack * safe
+    width = max(float(ego_width) - PIXEL_ALPHA, 0.0) + slack * (float(ego_width) + PIXEL_ALPHA)
+    return overlaps(ego_centre, ego_heading, length, width, centres, headings, lengths, widths)
+
+
+def ahead_collisions(ego_rear, ego_length, ego_width, rears, lengths, widths) -> np.ndarray:
+    """V's geometric collision with a car ahead (protocol 'v', ref. §2 V `count_collisions`): the other
+    car's rear is ahead of the ego's, the two overlap by more than AHEAD_OVERLAP (1 m) along x, and
+    |dy| + 1 m < (w_ego + w_other) / 2 across; positions are rear centres (n, 2) [m] in the world frame
+    (the reference tests along the road's axes, not the cars' headings).  -> (n,) bool."""
+    from cosim.protocols import AHEAD_OVERLAP
+
+    rears = np.atleast_2d(np.asarray(rears, dtype=float))
+    if len(rears) == 0:
+        return np.zeros(0, dtype=bool)
+    ego_rear = np.asarray(ego_rear, dtype=float)
+    lengths, widths = np.asarray(lengths, dtype=float), np.asarray(widths, dtype=float)
+    ahead = rears[:, 0] > ego_rear[0]
+    overlap_x = np.minimum(ego_rear[0] + ego_length, rears[:, 0] + lengths) - np.maximum(ego_rear[0],
+                                                                                         rears[:, 0])
+    lateral = np.abs(rears[:, 1] - ego_rear[1]) + AHEAD_OVERLAP < 0.5 * (ego_width + widths)
+    return ahead & (overlap_x > AHEAD_OVERLAP) & lateral

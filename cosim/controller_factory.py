@@ -1,12 +1,12 @@
 """Builds the controllers an episode names, with what they need from the world (the static map).
 
-Every controller is built the same way (`ppuu.controllers.configure`): 'name=value' options set fields
-of the frozen config dataclasses its factory declares (DFM-KM MPC: any `DfmKmMpcConfig` or
-`KmCostConfig` field; IDM: any `IdmConfig` or `LaneKeepingConfig` field; ...), a factory that takes a
-`static_map` gets the world's, one that takes a `predictor` gets the key's, and one that takes a
-`checkpoint` gets the path of a `name@path` spec.  Specs are validated once before any episode runs
-(`cosim.specs`); the errors raised here are `InputError`s for the same reasons, in case a key is built
-by hand.
+Every controller (by its name in `ppuu.control.catalog`) is built the same way
+(`ppuu.control.base.configure`): 'name=value' options set fields of the frozen config dataclasses its
+factory declares (DFM-KM MPC: any `DfmKmMpcConfig` or `KmCostConfig` field; IDM: any `IdmConfig` or
+`LaneKeepingConfig` field; ...), a factory that takes a `static_map` gets the world's, one that takes a
+`predictor` gets the key's, and one that takes a `checkpoint` gets the path of a `name@path` spec. Specs
+are validated once before any episode runs (`cosim.specs`); the errors raised here are `InputError`s for
+the same reasons, in case a key is built by hand.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ from __future__ import annotations
 import inspect
 
 from cosim.errors import InputError
-from ppuu.controllers import all_controllers, configure, make_controller, takes_checkpoint
+from ppuu.control.base import configure, takes_checkpoint
+from ppuu.control.catalog import CATALOG, make_controller, names
 
 
 def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
@@ -35,16 +36,16 @@ def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "
                       checkpoint: str = "") -> dict:
     """Keyword arguments of controller `name`'s factory: its configs with `options` applied, the world's
     static map, the predictor and the checkpoint path where the factory takes them."""
-    registry = all_controllers()
-    if name not in registry:
-        raise InputError(f"unknown controller {name!r}; available: {', '.join(sorted(registry))}")
+    if name not in CATALOG:
+        raise InputError(f"unknown controller {name!r}; available: {', '.join(sorted(CATALOG))}")
+    factory = CATALOG[name].factory
     try:
-        kwargs = configure(name, parse_options(options))
+        kwargs = configure(factory, parse_options(options), name)
     except InputError:
         raise
     except ValueError as exc:
         raise InputError(f"--options: {exc}") from None
-    params = inspect.signature(registry[name]).parameters
+    params = inspect.signature(factory).parameters
     if "static_map" in params:
         kwargs["static_map"] = world.static_map
     if predictor and "predictor" not in params:
@@ -52,7 +53,7 @@ def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "
     if "predictor" in params:
         kwargs["predictor"] = predictor or "constant-velocity"
     if checkpoint:
-        if not takes_checkpoint(name):
+        if not takes_checkpoint(factory):
             raise InputError(f"controller {name!r} takes no checkpoint (got {name}@{checkpoint})")
         kwargs["checkpoint"] = checkpoint
     return kwargs
@@ -74,12 +75,11 @@ def build_controller(key, world, options: dict | None = None):
 
 def build_traffic_controller(spec: str, world):
     """The controller of a traffic spec 'name' or 'name@checkpoint' (default options)."""
-    from ppuu.models.policy import METHODS
-
     name, _, checkpoint = spec.partition("@")
-    if name in METHODS and checkpoint:  # 'REF#HASH' (cosim.specs.validate_traffic): the same checkpoint
+    # 'REF#HASH' (cosim.specs.validate_traffic): the same checkpoint
+    if name in names("policy") and checkpoint:
         from ppuu.checkpoints import CheckpointError
-        from ppuu.policies import resolve_policy
+        from ppuu.control.policy import resolve_policy
 
         try:
             checkpoint = str(resolve_policy(name, checkpoint))

@@ -12,9 +12,11 @@ vehicles are traffic providers that the loop only places and observes.  Per step
 3. one judge for all agents: oriented-box collisions of every controlled agent with every other vehicle
    (agent-agent and agent-other; SUMO's list is logged as a cross-check for the ego), off-road (a
    footprint corner outside the drivable area), success (the ego's front passes `success_x`), the log's
-   end.  Only the ego's outcome ends the episode: controlled traffic that crashes (into anything) or
-   leaves the road is removed and counted (`traffic_collisions`, `traffic_off_road`), and traffic leaves
-   at the end of the road;
+   end; that is the 'strict' protocol, and the key's `protocol` may name the reference code's instead
+   (`cosim.protocols`: a later take-over, the rear at 323.8 m as the success line, pixel collisions of
+   a shrunk footprint, reference-point off-road, no step cap).  Only the ego's outcome ends the
+   episode: controlled traffic that crashes (into anything) or leaves the road is removed and counted
+   (`traffic_collisions`, `traffic_off_road`), and traffic leaves at the end of the road;
 4. one batched render of every agent's raster (`Rasteriser.render` with each agent excluded from its own
    view; with the ego alone, the NumPy single-ego path), written into the groups' context ring buffers;
 5. one `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
@@ -27,7 +29,11 @@ Success line: the evaluated section ends where the log no longer fills the raste
 x <= 503 m (the study area), the raster looks `RasterSpec.length / 2` = 36.1 m ahead of the ego's centre,
 so beyond x = 503 - 36.1 = 466.9 m the ego would see empty road where the log has cars (PPUU uses the same
 rule on its screen).  An episode ends at the first of: collision, off-road, success, `max_steps`
-(timeout), or the log running out of frames (log_exhausted).
+(timeout), or the log running out of frames (log_exhausted).  Under the reference protocols ('ppuu',
+'v') the take-over, the success line, the collision and off-road tests and the cap are theirs
+(`cosim.protocols`, whose docstring defines them); under 'v' a pixel collision that is not also an
+ahead collision does not end the episode, but makes its outcome 'collision' (V's success_rate) while
+`success_alt` says whether it arrived without an ahead collision.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from cosim import collision
+from cosim import collision, protocols
 from cosim.ego import EGO_ID
 from cosim.results import EpisodeKey, EpisodeResult
 from cosim.sumo import SumoConfig, SumoSession, VehicleStates, parse_sumo_overrides
@@ -47,6 +53,7 @@ from cosim.traffic.controlled import AgentGroup, ControlledTraffic
 from cosim.traffic.log import LogIndex
 from cosim.traffic.replay import ReplayProvider
 from cosim.traffic.sumo_driven import SumoProvider
+from ppuu.control.base import requirements_of
 from ppuu.kinematics import DT
 from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, Neighbours, Observation, shift
 from ppuu.raster_spec import DEFAULT_SPEC
@@ -70,8 +77,9 @@ CRASH_WINDOW_Y = 5.0
 class EpisodeConfig:
     """How an episode runs, beyond its key."""
 
-    max_steps: int = 1500
-    """Controlled steps before a timeout (150 s)."""
+    max_steps: int | None = 1500
+    """Controlled steps before a timeout (150 s); None: no cap, the log's end only (the reference
+    protocols' rule, `cosim.protocols.default_max_steps`)."""
     collision_tolerance: float = 0.0
     """Boxes must overlap by more than this [m] on every axis to count as a crash."""
     sumo: SumoConfig = field(default_factory=SumoConfig)
@@ -80,10 +88,15 @@ class EpisodeConfig:
     """moveToXY keepRoute for externally driven vehicles (6 on nets with an HOV restriction)."""
     gui: bool = False
     """Run sumo-gui (through traci) to watch the episode."""
-    success_x: float = SUCCESS_X
-    """The ego succeeds when its front passes this x [m] (scenarios may set inf: survive the timeout)."""
+    success_x: float | None = None
+    """The ego succeeds when its front passes this x [m] (scenarios may set inf: survive the timeout);
+    None: the protocol's line (strict: the front at SUCCESS_X; 'ppuu' and 'v': the rear at
+    `cosim.protocols.SUCCESS_REAR_X`)."""
     record_frames: bool = False
     """Keep every step's raster and the vehicle boxes (for videos); costs memory."""
+    protocol_takeover: bool = True
+    """Take over where the key's protocol says; False: after CONTEXT frames whatever the protocol (a
+    scripted scenario, whose timing is its definition, keeps only the protocol's judge)."""
 
 
 LOG_CONTEXT = " (log context)"
@@ -227,6 +240,17 @@ class Episode:
         self.log: LogIndex = world.log(key.slot)
         self.track = self.log.track(key.vehicle_id)
         self.start_frame = int(self.track.frames[0] if key.start_frame is None else key.start_frame)
+        self.protocol = protocols.check_protocol(key.protocol, "protocol")
+        self.takeover_step = self._takeover_step()
+        """Steps from the start frame the ego follows its log before its controller drives (CONTEXT, or
+        under a reference protocol until 20 frames after its rear passed VALID_REAR_X)."""
+        self.arrival = ""
+        """The outcome the judge reached (under 'v' the record's outcome is 'collision' instead where a
+        pixel collision happened on the way, `_result`)."""
+        self.pixel_collision = False
+        """A pixel collision happened (protocol 'v', where it need not end the episode)."""
+        self.ahead_collision = False
+        """V's geometric ahead collision happened (protocol 'v': success_alt is then False)."""
         self.trace = EpisodeTrace() if config.record_frames else None
         self.timings = StepTimings()
         self._steps = 0
@@ -302,12 +326,13 @@ class Episode:
         key, cfg, log, track = self.key, self.config, self.log, self.track
         first = int(track.frames[0])
         k0 = self.start_frame - first
-        if k0 < 0 or k0 + CONTEXT + 1 >= len(track.frames):
-            raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}")
+        if k0 < 0 or k0 + self.takeover_step + 1 >= len(track.frames):
+            raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}"
+                             f" (protocol {self.protocol}: take-over {self.takeover_step} frames later)")
         assign = self._assignment()
         sumo_cfg = replace(parse_sumo_overrides(key.sumo, cfg.sumo), seed=key.seed)
-        horizon = int(getattr(self.controller, "horizon", 0))
-        needs_oracle = bool(getattr(self.controller, "needs_oracle", False))
+        need = requirements_of(self.controller)
+        horizon, needs_oracle = need.horizon, need.needs_oracle
         if needs_oracle and any(p != "replay" for p in assign.values()):
             raise ValueError("the oracle predictor needs replay traffic (the log's future)")
         exit_x = float(self.world.roadmap.bounds[2]) - EXIT_MARGIN
@@ -327,11 +352,12 @@ class Episode:
             ego = AgentGroup(EGO_ID, session, None, keep_route=cfg.keep_route, capacity=1)
             ego.add(EGO_ID, log.agent_log(key.vehicle_id), self.start_frame, track.length, track.width)
             ego.entered = 0
+            ego.handover_age = self.takeover_step
             frame = self.start_frame
             step = 0
             while True:
                 t_step = time.perf_counter()
-                controlled = step >= CONTEXT
+                controlled = step >= self.takeover_step
                 if ego.advance(frame):
                     return "log_exhausted"
                 if frame >= log.last_frame - 1:
@@ -373,7 +399,7 @@ class Episode:
                     # Costs are computed in one batch at the end (or on demand, `last_costs`).
                     self._cost_inputs.append((raster, float(ego.state[0, 4])))
                     self._final_x = ego_front_x
-                if outcome is not None or self._steps >= cfg.max_steps:
+                if outcome is not None or (cfg.max_steps is not None and self._steps >= cfg.max_steps):
                     if controlled:
                         self._ms_loop += (time.perf_counter() - t_step) * 1e3
                     return outcome if outcome is not None else "timeout"
@@ -504,12 +530,26 @@ class Episode:
         g.remove(bad)
         return np.array([by_id[g.ids[r]] for r in range(g.k)], dtype=np.float64).reshape(g.k, 2)
 
+    def _takeover_step(self) -> int:
+        """`takeover_step` of the key's protocol (ValueError where the ego's rear never gets there)."""
+        if self.protocol == "strict" or not self.config.protocol_takeover:
+            return CONTEXT
+        k0 = self.start_frame - int(self.track.frames[0])
+        first_valid = protocols.takeover_index(self.track.rear[:, 0], max(k0, 0))
+        if first_valid is None:
+            raise ValueError(f"vehicle {self.key.vehicle_id}: its rear never passes x = "
+                             f"{protocols.VALID_REAR_X:.1f} m, where protocol {self.protocol} starts "
+                             f"counting its {CONTEXT} context frames")
+        return max(CONTEXT, first_valid - k0 + CONTEXT)
+
     def _judge(self, ego: AgentGroup, others: VehicleStates, session: SumoSession, controlled: bool):
         """The ego's outcome of the step just simulated, or None to go on."""
         if not controlled:
             return None
         if any(EGO_ID in pair for pair in session.collisions()):
             self._sumo_collisions += 1
+        if self.protocol != "strict":
+            return self._judge_reference(ego, others)
         centre = self._ego_centre(ego)
         heading = ego.state[0, 2:4]
         length, width = float(ego.length[0]), float(ego.width[0])
@@ -535,7 +575,59 @@ class Episode:
         corners = collision.box_corners(centre[None], heading[None], length, width)[0]
         if not self.world.roadmap.contains(corners).all():
             return "off_road"
-        if shift(ego.state[0, :2], heading, length, REAR, FRONT)[0] >= self.config.success_x:
+        line = SUCCESS_X if self.config.success_x is None else self.config.success_x
+        if shift(ego.state[0, :2], heading, length, REAR, FRONT)[0] >= line:
+            return "success"
+        return None
+
+    def _near(self, centre: np.ndarray, length: float, width: float, others: VehicleStates) -> np.ndarray:
+        """Indices of `others` that could touch a box of this size at `centre` (the judge's broad phase)."""
+        if not len(others):
+            return np.zeros(0, dtype=np.int64)
+        d = others.centre - centre
+        near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * length + CRASH_WINDOW_X)
+                              & (np.abs(d[:, 1]) < CRASH_WINDOW_Y))
+        if len(near):
+            reach = 0.5 * (np.hypot(others.length[near], others.width[near]) + np.hypot(length, width))
+            dn = d[near]
+            near = near[dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1] < reach * reach]
+        return near
+
+    def _judge_reference(self, ego: AgentGroup, others: VehicleStates):
+        """The judge of the reference protocols ('ppuu', 'v'; `cosim.protocols`): pixel collisions of the
+        shrunk footprint (under 'v' ending the episode only together with an ahead collision),
+        reference-point off-road, the rear at SUCCESS_REAR_X."""
+        state = ego.state[0]
+        centre = self._ego_centre(ego)
+        heading = state[2:4]
+        length, width = float(ego.length[0]), float(ego.width[0])
+        near = self._near(centre, length, width, others)
+        if len(near):
+            pixel = collision.pixel_collisions(centre, heading, length, width, float(state[4]),
+                                               others.centre[near], others.heading[near],
+                                               others.length[near], others.width[near])
+            if pixel.any():
+                j = near[np.flatnonzero(pixel)[0]]
+                if not self.pixel_collision:
+                    self._collision = (collision.classify(centre, heading, length, others.centre[j]),
+                                       others.ids[j])
+                self.pixel_collision = True
+                if self.protocol == "ppuu":
+                    return "collision"
+            rears = shift(others.front[near], others.heading[near], others.length[near], FRONT, REAR)
+            ahead = collision.ahead_collisions(state[:2], length, width, rears, others.length[near],
+                                               others.width[near])
+            if ahead.any():
+                self.ahead_collision = True
+                if pixel.any():
+                    self._collision = ("ahead", others.ids[near[np.flatnonzero(ahead)[0]]])
+                    return "collision"
+        if not self.world.roadmap.contains(state[None, :2]).all():
+            return "off_road"
+        if self.config.success_x is None:
+            if state[0] > protocols.SUCCESS_REAR_X:
+                return "success"
+        elif shift(state[:2], heading, length, REAR, FRONT)[0] >= self.config.success_x:
             return "success"
         return None
 
@@ -610,6 +702,13 @@ class Episode:
         else:
             mean = lambda k: 0.0  # noqa: E731
         x0, final_x = self._x_takeover, self._final_x
+        self.arrival = outcome
+        success_alt = outcome == "success"
+        if self.protocol == "v":
+            # V: success_rate needs no pixel collision at any step, success_rate_alt no ahead collision.
+            success_alt = outcome == "success" and not self.ahead_collision
+            if self.pixel_collision and outcome != "error":
+                outcome = "collision"
         kind, other = self._collision
         vehicles = {p.name: p.entered for p in self._providers}
         for g in self._groups:
@@ -617,7 +716,7 @@ class Episode:
         return EpisodeResult.from_key(
             self.key, start_frame=self.start_frame,
             outcome=outcome, success=outcome == "success", collision=kind, collision_with=str(other),
-            off_road=outcome == "off_road", steps=steps, time_s=round(steps * DT, 1),
+            off_road=self.arrival == "off_road", steps=steps, time_s=round(steps * DT, 1),
             distance_m=float(final_x - x0) if x0 is not None and steps else 0.0,
             mean_speed=float(np.mean(self._speeds)) if steps else 0.0,
             cost_proximity=mean("proximity"), cost_lane=mean("lane"), cost_offroad=mean("offroad"),
@@ -626,4 +725,5 @@ class Episode:
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
             traffic_collisions=self._traffic_collisions, traffic_off_road=self._traffic_off_road,
             vehicles=",".join(f"{k}={v}" for k, v in sorted(vehicles.items())),
+            success_alt=success_alt,
         )

@@ -1,4 +1,9 @@
-"""Summaries of episode results: rates, means, Markdown tables."""
+"""Summaries of episode results: rates, means, Markdown tables.
+
+Records of several evaluation protocols (`cosim.protocols`) are never pooled: the summary has a line per
+protocol and the table a `protocol` column (rows of one setting side by side) and `success alt %` (V's
+success_rate_alt) as soon as any record is not 'strict'; records of 'strict' alone give the table as
+before."""
 
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ def rates(results: Sequence[EpisodeResult]) -> dict:
     return {
         "episodes": n,
         "success": frac(lambda r: r.success),
+        "success_alt": frac(lambda r: r.success_alt_of),
         "collision": frac(lambda r: r.outcome == "collision"),
         "collision_ahead": frac(lambda r: r.collision == "ahead"),
         "collision_behind": frac(lambda r: r.collision == "behind"),
@@ -33,7 +39,30 @@ def rates(results: Sequence[EpisodeResult]) -> dict:
     }
 
 
+def protocols_of(results: Sequence[EpisodeResult]) -> list[str]:
+    """The protocols of `results`, in `cosim.protocols.PROTOCOLS` order."""
+    from cosim.protocols import PROTOCOLS
+
+    present = {r.protocol for r in results}
+    return [p for p in PROTOCOLS if p in present] + sorted(present - set(PROTOCOLS))
+
+
 def summary_lines(results: Sequence[EpisodeResult]) -> list[str]:
+    """Two lines of rates; with records of several protocols (or of a reference one), two per protocol,
+    each named (V's success_rate_alt beside the success rate)."""
+    names = protocols_of(results)
+    if names and names != ["strict"]:
+        out = []
+        for name in names:
+            lines = _summary([r for r in results if r.protocol == name])
+            alt = rates([r for r in results if r.protocol == name])["success_alt"]
+            out += [lines[0].replace("summary:", f"summary [{name}]:", 1) + f" | success_alt {alt:.1f}%",
+                    lines[1]]
+        return out
+    return _summary(results)
+
+
+def _summary(results: Sequence[EpisodeResult]) -> list[str]:
     s = rates(results)
     if not s["episodes"]:
         return ["no episodes"]
@@ -48,17 +77,21 @@ def summary_lines(results: Sequence[EpisodeResult]) -> list[str]:
 
 def markdown_table(results: Sequence[EpisodeResult],
                    by=("controller", "predictor", "options", "traffic", "sumo")) -> str:
-    """A crash-rate table grouped by the given result fields."""
+    """A crash-rate table grouped by the given result fields (and by protocol, with a `success alt %`
+    column, where any record is not of the 'strict' protocol: the protocols side by side)."""
+    several = protocols_of(results) not in ([], ["strict"])
+    if several and "protocol" not in by:
+        by = (*by, "protocol")
     groups = defaultdict(list)
     for r in results:
         groups[tuple(getattr(r, f) for f in by)].append(r)
-    head = [*by, "episodes", "success %", "collision %", "ahead / behind / side", "off-road %",
-            "timeout %", "distance m", "ms/step"]
+    head = [*by, "episodes", "success %", *(["success alt %"] if several else []), "collision %",
+            "ahead / behind / side", "off-road %", "timeout %", "distance m", "ms/step"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for g in sorted(groups):
         s = rates(groups[g])
         lines.append("| " + " | ".join([*(str(v) or "-" for v in g), str(s["episodes"]),
-            f"{s['success']:.1f}", f"{s['collision']:.1f}",
+            f"{s['success']:.1f}", *([f"{s['success_alt']:.1f}"] if several else []), f"{s['collision']:.1f}",
             f"{s['collision_ahead']:.0f} / {s['collision_behind']:.0f} / {s['collision_side']:.0f}",
             f"{s['off_road']:.1f}", f"{s['timeout']:.1f}", f"{s['distance_m']:.0f}",
             f"{s['ms_per_step']:.1f}"]) + " |")

@@ -80,7 +80,7 @@ class EpisodeKey:
     vehicle_id: int
     """The logged vehicle that becomes the ego."""
     controller: str
-    """Controller name (ppuu.controllers registry)."""
+    """Controller name (ppuu.control.catalog)."""
     traffic: str = "replay"
     """Traffic mix: 'replay', 'sumo', or shares such as 'replay:0.5,sumo:0.5'."""
     seed: int = 0
@@ -105,11 +105,21 @@ class EpisodeKey:
     """Step cap of the episode (`EpisodeConfig.max_steps`: a timeout after this many controlled steps);
     `cosim.evaluate.Task` fills it from its config.  None = not recorded: a record written before this
     field existed reads as its cap where the record shows it (a timeout stops at the cap: max_steps =
-    steps), else None, and `with_caps` lets it stand for a key whose cap it ended within."""
+    steps), else None, and `with_caps` lets it stand for a key whose cap it ended within.  Under the
+    reference protocols ('ppuu', 'v') None is their rule: no cap, the log's end only."""
+    protocol: str = "strict"
+    """Evaluation protocol (`cosim.protocols`): 'strict' (ours), 'ppuu' (the PPUU evaluator's), 'v' (the
+    paper author's newer evaluator's).  Records written before this field are 'strict'."""
 
     def id(self) -> str:
-        """The key as one string, every field in declaration order, '/'-separated (resume matches it)."""
-        return "/".join(str(getattr(self, f.name)) for f in fields(EpisodeKey))
+        """The key as one string, every field in declaration order, '/'-separated (resume matches it).
+        The protocol, the last field, is left out where it is the default 'strict', so the ids of every
+        record written before it existed stay what they were; any other protocol adds one more part (an
+        id of 'ppuu' or 'v' has one part more than a strict one and never equals it)."""
+        parts = [str(getattr(self, f.name)) for f in fields(EpisodeKey)]
+        if self.protocol == "strict":
+            parts.pop()
+        return "/".join(parts)
 
     def key(self) -> EpisodeKey:
         """The key alone (for an `EpisodeResult`, its key fields)."""
@@ -132,8 +142,10 @@ class EpisodeResult(EpisodeKey):
     outcome: str
     """One of OUTCOMES."""
     success: bool
+    """The protocol's success (under 'v': arrived with no pixel collision, V's success_rate)."""
     collision: str
-    """'ahead', 'behind', 'side' or '' (our oriented-box test)."""
+    """'ahead', 'behind', 'side' or '' (where the first counted collision was, from the other car's centre
+    in the ego's frame; the protocol decides what counts, `cosim.protocols`)."""
     collision_with: str
     """SUMO id of the vehicle hit, '' for none."""
     off_road: bool
@@ -166,10 +178,19 @@ class EpisodeResult(EpisodeKey):
     """Controller-driven traffic vehicles that left the road (removed)."""
     vehicles: str = ""
     """How many vehicles each traffic provider drove, 'name=count,...' (e.g. 'idm=120,replay=95')."""
+    success_alt: bool | None = None
+    """V's success_rate_alt (protocol 'v'): the ego arrived with no *ahead* collision (pixel collisions
+    behind or beside allowed).  Where the first collision ends the episode ('strict', 'ppuu') it equals
+    `success`; None in a record written before the field (read as `success`, `success_alt_of`)."""
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {self.outcome!r}")
+
+    @property
+    def success_alt_of(self) -> bool:
+        """`success_alt`, or `success` for a record without it."""
+        return self.success if self.success_alt is None else bool(self.success_alt)
 
     @classmethod
     def from_key(cls, key: EpisodeKey, *, start_frame: int | None = None, **outcome) -> EpisodeResult:

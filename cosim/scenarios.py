@@ -6,6 +6,12 @@ replayed, the follower is SUMO-driven (Krauss: it sees and reacts to the ego) or
 constant speed (it then rams an ego that stops), and the ego follows its log for the 2 s context, then
 the controller drives.  The neighbouring lanes are free, so braking and swerving are both open.
 Pass = no collision and no off-road for `duration` seconds after the start.
+
+Protocols (`cosim.protocols`): the stress test runs under any of them, but only their judge applies
+(what counts as a collision and as off-road, and under 'v' that only an ahead collision ends the
+episode); the take-over stays at 2 s and the success is surviving `duration`, since the scenario's
+timing is what it tests and its synthetic road has no reference take-over or success line.  Under 'v'
+the line also says `pass_alt` (survived without an ahead collision, V's success_rate_alt).
 """
 
 from __future__ import annotations
@@ -95,7 +101,7 @@ def stress_log(cfg: StressConfig) -> LogIndex:
 
 def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str = "", seed: int = 0,
                options: str = "", controller_options: dict | None = None, record_frames: bool = False,
-               checkpoint: str = ""):
+               checkpoint: str = "", protocol: str = "strict"):
     """Run one stress setting -> (passed, EpisodeResult, Episode).  checkpoint: the hash of the
     controller's checkpoint (`ControllerSpec.checkpoint`), so that records of different weights differ."""
     from cosim.controller_factory import build_controller
@@ -105,10 +111,11 @@ def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str
     if predictor == "oracle" and cfg.follower != "replay":
         raise InputError("the oracle predictor needs replayed traffic (use follower='replay')")
     key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, checkpoint=checkpoint,
-                     predictor=predictor, options=options, **world.identity(cfg.name))
+                     predictor=predictor, options=options, protocol=protocol, **world.identity(cfg.name))
     controller = build_controller(key, world, controller_options or {})
     steps = int(round(cfg.duration / DT)) - CONTEXT
-    ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames)
+    ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames,
+                           protocol_takeover=False)
     assignment = {LEADER_ID: "replay", FOLLOWER_ID: cfg.follower}
     episode = Episode(world, key, controller, ep_cfg, assignment=assignment)
     result = episode.run()
@@ -145,6 +152,7 @@ def main_stress(args) -> int:
     from cosim.world import get_world
 
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
+    protocol = specs.validate_protocols(getattr(args, "protocol", "strict"))[0]
     specs.check_out(args.out)
     specs.check_data_dir(args.data)
     world = get_world(args.data)
@@ -159,17 +167,22 @@ def main_stress(args) -> int:
     if predictor == "oracle" and settings[0].follower != "replay":
         raise InputError("--predictor oracle in the stress test needs --stress-follower replay")
     print(f"stress test: controller {args.controller}{' (' + predictor + ')' if predictor else ''}, "
-          f"{len(settings)} setting(s)")
-    n_pass = 0
+          f"{len(settings)} setting(s), protocol {protocol}")
+    n_pass = n_alt = 0
     any_error = False
     for i, cfg in enumerate(settings):
         passed, r, ep = run_stress(world, spec.name, cfg, predictor=predictor, seed=args.seed,
                                    options=spec.options, controller_options=dict(spec.factory_options()),
-                                   record_frames=bool(args.video) and i == 0, checkpoint=spec.checkpoint)
+                                   record_frames=bool(args.video) and i == 0, checkpoint=spec.checkpoint,
+                                   protocol=protocol)
         n_pass += passed
         any_error |= r.outcome == "error"
         what = "PASS" if passed else "FAIL"
         detail = f"{r.outcome}" + (f" ({r.collision} with {r.collision_with})" if r.collision else "")
+        if protocol == "v":
+            passed_alt = ep.arrival in ("timeout", "success") and not ep.ahead_collision
+            n_alt += passed_alt
+            detail += f", pass_alt {'yes' if passed_alt else 'no'}"
         print(f"  {what}  speed {cfg.speed:4.1f} m/s  gap {cfg.gap_front:4.1f} m  decel {cfg.decel:3.1f} m/s2"
               f"  follower {cfg.follower:<6}  {detail:<28} {r.ms_per_step:6.1f} ms/step"
               + (f"  error: {r.error}" if r.error else ""), flush=True)
@@ -181,7 +194,8 @@ def main_stress(args) -> int:
             from cosim.video import write_episode_video
 
             write_episode_video(ep.trace, world, args.video, title=cfg.name)
-    print(f"passed {n_pass}/{len(settings)}")
+    print(f"passed {n_pass}/{len(settings)} (protocol {protocol})"
+          + (f", pass_alt {n_alt}/{len(settings)}" if protocol == "v" else ""))
     return 1 if any_error else 0
 
 

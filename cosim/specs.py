@@ -16,6 +16,7 @@ The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env
   symlink loop, bad JSON: one line naming the flag and the file, before any episode;
 * SUMO overrides (`--sumo`, `cosim.sumo.parse_sumo_overrides`);
 * counts (`--episodes`, `--workers`, `--max-steps`, `--seed`);
+* the evaluation protocol (`--protocol strict|ppuu|v`, `cosim.protocols`) and the step cap it implies;
 * data: the `--data` directory, the slot (a known slot name, or a trajectories file in `--data`), the
   `--vehicle` ids (in the slot's log, with enough frames for the context);
 * output: `--out` must be a writable file (not a directory; its directory writable).
@@ -92,7 +93,7 @@ def check_checkpoint(flag: str, spec: str, name: str, path: str | Path) -> None:
     the weights, the model its config builds and the weights' fit to it), once per file per process.
     InputError '{flag} {spec!r}: checkpoint PATH: why' for anything that fails."""
     from ppuu import checkpoints
-    from ppuu.controllers import make_controller
+    from ppuu.control.catalog import make_controller
 
     errors = _LOAD_ERRORS
     try:
@@ -123,21 +124,22 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
 
     from cosim.controller_factory import parse_options
     from ppuu.checkpoints import CheckpointError, paths
-    from ppuu.controllers import all_controllers, configure, default_checkpoint, takes_checkpoint
+    from ppuu.control.base import configure, takes_checkpoint
+    from ppuu.control.catalog import CATALOG, default_checkpoint
 
-    registry = all_controllers()
     name, at, path = spec.strip().partition("@")
-    if name not in registry:
-        raise InputError(f"{flag} {spec!r}: unknown controller; available: {', '.join(sorted(registry))}")
+    if name not in CATALOG:
+        raise InputError(f"{flag} {spec!r}: unknown controller; available: {', '.join(sorted(CATALOG))}")
+    factory = CATALOG[name].factory
     checkpoint = ""
     if at:
-        if not takes_checkpoint(name):
+        if not takes_checkpoint(factory):
             raise InputError(f"{flag} {spec!r}: controller {name!r} takes no checkpoint")
         if not Path(path).is_file():
             raise InputError(f"{flag} {spec!r}: checkpoint {path!r} is not a file")
         check_checkpoint(flag, spec, name, path)
         checkpoint = file_hash(paths(path)[0])
-    elif takes_checkpoint(name):
+    elif takes_checkpoint(factory):
         try:
             default = default_checkpoint(name)
         except CheckpointError as exc:
@@ -147,15 +149,15 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
             checkpoint = file_hash(paths(default)[0])
     parsed = parse_options(options)
     try:
-        configure(name, parsed)
+        configure(factory, parsed, name)
     except ValueError as exc:
         raise InputError(f"--options {options!r}: {exc}") from None
-    params = inspect.signature(registry[name]).parameters
+    params = inspect.signature(factory).parameters
     if "predictor" in params:
         predictor = predictor or "constant-velocity"
         known = _predictors()
         if predictor.startswith(("dfm-km@", "dfm-km+map@")):  # a learned DFM-KM model: must resolve
-            from ppuu.models.predictor import canonical, load_checked
+            from ppuu.control.predictors import canonical, load_checked
 
             try:
                 load_checked(predictor)  # built and its weights checked (cached for the episodes)
@@ -171,20 +173,20 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
 
 
 def _predictors() -> tuple[str, ...]:
-    """The planners' environment predictors (`ppuu.planning.PREDICTORS` where it is defined)."""
-    import ppuu.planning
+    """The planners' environment predictors (`ppuu.control.predictors.PREDICTORS`)."""
+    from ppuu.control.predictors import PREDICTORS
 
-    return tuple(getattr(ppuu.planning, "PREDICTORS", ("constant-velocity", "oracle")))
+    return PREDICTORS
 
 
 def validate_traffic(text: str) -> str:
     """The traffic mix text, checked (`TrafficMix.parse`); traffic controller specs are checked like
     `--controller` (checkpoints exist, no oracle).  Learned-policy items are made canonical,
-    'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH' (`ppuu.policies.canonical_policy`), so the episode
+    'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH' (`ppuu.control.policy.canonical_policy`), so the episode
     key (and each record) names the checkpoint and its weights: results of a retrained checkpoint never
     mix with the old ones on resume."""
     from cosim.traffic.base import PROVIDERS, TrafficMix
-    from ppuu.models.policy import METHODS
+    from ppuu.control.catalog import names
 
     TrafficMix.parse(text)
     items = []
@@ -192,8 +194,8 @@ def validate_traffic(text: str) -> str:
         head, sep, share = item.rpartition(":")
         name = head.strip() if sep else item
         base, _, ref = name.partition("@")
-        if base in METHODS:
-            from ppuu.policies import canonical_policy, policy_path
+        if base in names("policy"):
+            from ppuu.control.policy import canonical_policy, policy_path
 
             try:
                 name = canonical_policy(base, ref)
@@ -220,6 +222,28 @@ def check_oracle(spec: ControllerSpec, traffic: str) -> None:
         names = [n for n, s in TrafficMix.parse(traffic).fractions if s > 0]
         if names != ["replay"]:
             raise InputError(f"--predictor oracle needs --traffic replay (the log's future), got {traffic!r}")
+
+
+def validate_protocols(text: str, flag: str = "--protocol", many: bool = False) -> list[str]:
+    """`--protocol`: one of `cosim.protocols.PROTOCOLS` (strict, ppuu, v), or with `many` a comma list of
+    them (table1, evaluate: run each).  -> the names."""
+    from cosim.protocols import parse_protocols
+
+    names = parse_protocols(text, flag)
+    if len(names) > 1 and not many:
+        raise InputError(f"{flag} {text!r}: one protocol here (expected one of strict, ppuu, v)")
+    return names
+
+
+def check_max_steps(value: int | None, protocols: list[str], flag: str = "--max-steps"
+                    ) -> dict[str, int | None]:
+    """The step cap per protocol: `value` where given (>= 1), else the protocol's own
+    (`cosim.protocols.default_max_steps`: 1500 for strict, none for ppuu and v)."""
+    from cosim.protocols import default_max_steps
+
+    if value is not None:
+        check_count(flag, value)
+    return {p: value if value is not None else default_max_steps(p) for p in protocols}
 
 
 def validate_sumo(text: str) -> str:

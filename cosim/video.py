@@ -42,15 +42,11 @@ COUNT_NAMES = {"ego": "ego", "policy": "learned", "policy-log": "learned on log"
                "controller": "controller", "replay": "replayed", "sumo": "SUMO", "other": "unknown"}
 """Short names of the kinds in each frame's counts."""
 
-PLANNERS = ("dfm-km-mpc", "cfm-km-mpc")
-"""Controller names that plan (MPC) rather than map observations to actions."""
-
-
 def controller_kind(label: str) -> str:
     """The colour class of an `EpisodeTrace.labels` entry: 'replay', 'sumo', 'policy' (a learned
-    policy: ppuu.models.policy.METHODS, 'METHOD@CHECKPOINT#HASH'), 'policy-log' (one still on its log),
-    'planner', 'controller' (any other registered controller) or 'other' ('?': not known)."""
-    from ppuu.models.policy import METHODS
+    policy, 'METHOD@CHECKPOINT#HASH'), 'policy-log' (one still on its log), 'planner' (MPC), 'controller'
+    (any other controller) or 'other' ('?': not known): the kinds of ppuu.control.catalog."""
+    from ppuu.control.catalog import CATALOG
 
     if label in ("replay", "sumo"):
         return label
@@ -58,9 +54,10 @@ def controller_kind(label: str) -> str:
         return "other"
     base = label.removesuffix(LOG_CONTEXT)
     name = base.partition("@")[0].partition("=")[0]
-    if name in METHODS:
+    kind = CATALOG[name].kind if name in CATALOG else ""
+    if kind == "policy":
         return "policy-log" if base != label else "policy"
-    if name in PLANNERS:
+    if kind == "planner":
         return "planner"
     return "controller"
 

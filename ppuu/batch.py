@@ -90,3 +90,8 @@ class Batch:
 
     def to(self, device: torch.device | str) -> Batch:
         return Batch(**{k: v.to(device, non_blocking=True) for k, v in self.__dict__.items()})
+
+
+def with_ego(frames: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    """frames (B, T, 3, H, W) + ego footprint (B, 1, H, W) -> (B, T, 4, H, W): a policy's input."""
+    return torch.cat([frames, ego[:, None].expand(-1, frames.shape[1], -1, -1, -1)], dim=2)

@@ -7,7 +7,7 @@ A config dataclass declares a field's range with `bounded` instead of a plain de
     desired_speed: float = bounded(29.0, 0.0, 60.0, lo_open=True)   # (0, 60]
 
 The range lives in the field's metadata (`dataclasses.field(metadata={"bounds": Bounds(...)})`), so it is
-seen by everything that walks the fields; `ppuu.controllers.configure` checks every '--options' value
+seen by everything that walks the fields; `ppuu.control.base.configure` checks every '--options' value
 against it (one error naming the option, the value and the range).  Constructing a config directly in
 code is not range-checked here (a test may need a horizon of 1000); each config's own `__post_init__`
 still refuses values that cannot work at all.

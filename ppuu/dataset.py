@@ -64,7 +64,7 @@ CULL_RADIUS = 50.0
 raster (36.1 m half length + half a 20 m truck + slack)."""
 TARGET_MODES = ("actual", "reference")
 """Ego poses of target frames: the logged states, or the zero-action reference trajectory from the last
-context state (`ppuu.planning.reference_trajectory`: keep speed and heading)."""
+context state (`ppuu.kinematics.reference_trajectory`: keep speed and heading)."""
 EPISODE_COLUMNS = ("slot", "vehicle_id", "first_frame", "frames", "offset")
 """Columns of episodes.npy."""
 

@@ -91,6 +91,14 @@ def rollout(state: torch.Tensor, actions: torch.Tensor, dt: float = DT) -> torch
     return torch.stack([x, y, ux_a, uy_a, v_after], dim=-1)
 
 
+def reference_trajectory(state: torch.Tensor, horizon: int) -> torch.Tensor:
+    """(n, T, 5) zero-action rollout of (n, 5) states: keep speed and heading.  The poses the planners'
+    predicted frames are centred on (ppuu.control.predictors) and the learning data's target frames
+    (target_frames="reference")."""
+    zeros = torch.zeros(state.shape[0], horizon, 2, dtype=state.dtype)
+    return rollout(state, zeros)
+
+
 def rollout_stepwise(state: torch.Tensor, actions: torch.Tensor, dt: float = DT) -> torch.Tensor:
     """Reference implementation of `rollout` by repeated `step` (used in tests)."""
     out = []

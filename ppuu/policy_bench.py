@@ -1,5 +1,5 @@
-"""Timing of the policy controllers (ppuu.policies): one controller step on consecutive synthetic windows
-(`bench_policy`, the paper's Table 2 policy rows) and where one batched forward pass spends its time,
+"""Timing of the policy controllers (ppuu.control.policy): one controller step on consecutive synthetic
+windows (`bench_policy`, the paper's Table 2 policy rows) and where one batched forward pass spends its time,
 part by part (`profile_policy`, `scripts/bench.py --suite agents`).  Timings only; nothing here is on a
 controller's path.
 """
@@ -12,8 +12,8 @@ import torch
 from torch import nn
 
 from ppuu import checkpoints
+from ppuu.control.policy import PolicyController, observations_from_batch
 from ppuu.models.policy import PolicyNet
-from ppuu.policies import PolicyController, observations_from_batch
 
 
 def bench_policy(checkpoint: str | os.PathLike, batch: int = 1, steps: int = 20, threads: int = 1,

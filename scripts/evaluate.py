@@ -49,7 +49,11 @@ def main(argv=None) -> int:
     p.add_argument("--traffic", default="replay,sumo", help="comma-separated traffic modes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sumo", default="", help="SUMO overrides for every episode, e.g. sublane_resolution=0.8")
-    p.add_argument("--max-steps", type=int, default=1500)
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="step cap (default: the protocol's: 1500 for strict, none for ppuu and v)")
+    p.add_argument("--protocol", default="strict",
+                   help="evaluation protocol(s), comma-separated: strict, ppuu, v (cosim.protocols); the "
+                        "table shows them side by side")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
     p.add_argument("--ray-address", default=None)
@@ -82,7 +86,8 @@ def prepare(args) -> list[Task]:
 
     specs.check_count("--episodes", args.episodes)
     specs.check_count("--workers", args.workers)
-    specs.check_count("--max-steps", args.max_steps)
+    protocols = specs.validate_protocols(args.protocol, many=True)
+    caps = specs.check_max_steps(args.max_steps, protocols)
     specs.check_count("--seed", args.seed, 0)
     specs.validate_sumo(args.sumo)
     specs.check_out(args.out)
@@ -106,11 +111,12 @@ def prepare(args) -> list[Task]:
                 for traffic in modes:
                     if (spec.name == "expert" or spec.predictor == "oracle") and traffic != "replay":
                         continue
-                    key = EpisodeKey(slot, vid, spec.name, traffic, args.seed, start,
-                                     checkpoint=spec.checkpoint, predictor=spec.predictor,
-                                     options=spec.options, sumo=args.sumo, **identity)
-                    tasks.append(Task(key, EpisodeConfig(max_steps=args.max_steps), data,
-                                      spec.factory_options()))
+                    for protocol in protocols:
+                        key = EpisodeKey(slot, vid, spec.name, traffic, args.seed, start,
+                                         checkpoint=spec.checkpoint, predictor=spec.predictor,
+                                         options=spec.options, sumo=args.sumo, protocol=protocol, **identity)
+                        tasks.append(Task(key, EpisodeConfig(max_steps=caps[protocol]), data,
+                                          spec.factory_options()))
     return tasks
 
 

@@ -8,6 +8,7 @@ Examples:
   python scripts/run_cosim.py --traffic idm --controller idm    # every other car IDM-driven
   python scripts/run_cosim.py --traffic replay:0.5,idm:0.5      # half replayed, half IDM-driven
   python scripts/run_cosim.py --scenario stress --controller dfm-km-mpc
+  python scripts/run_cosim.py --protocol ppuu --controller idm  # the PPUU evaluator's replay test
   python scripts/run_cosim.py --vehicle 123 --video episode.gif
   python scripts/run_cosim.py --episodes 1 --traffic cfm-km-pl --video learned.gif --video-every 2
 
@@ -54,7 +55,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--vehicle", type=int, action="append", help="ego vehicle id (repeatable)")
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of SUMO and the traffic assignment")
-    p.add_argument("--max-steps", type=int, default=1500, help="controlled steps before a timeout")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="controlled steps before a timeout (default: the protocol's, 1500 for strict, none "
+                        "for ppuu and v: the log's end)")
+    p.add_argument("--protocol", default="strict",
+                   help="evaluation protocol: strict (ours: whole study area, any overlap), ppuu (the PPUU "
+                        "evaluator's) or v (the paper author's newer one); cosim.protocols, in every key")
     p.add_argument("--sublane", type=float, default=None, metavar="RES",
                    help="SUMO sublane model with this lateral resolution [m] (slower; SUMO drivers then "
                         "see a straddling ego)")
@@ -90,7 +96,8 @@ def prepare(args) -> tuple:
 
     specs.check_count("--episodes", args.episodes)
     specs.check_count("--workers", args.workers)
-    specs.check_count("--max-steps", args.max_steps)
+    protocol = specs.validate_protocols(args.protocol)[0]
+    max_steps = specs.check_max_steps(args.max_steps, [protocol])[protocol]
     specs.check_count("--seed", args.seed, 0)
     specs.check_count("--video-every", args.video_every)
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
@@ -108,13 +115,13 @@ def prepare(args) -> tuple:
         specs.check_vehicles(world, args.slot, args.vehicle)
     vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
     identity = world.identity(args.slot)
-    config = EpisodeConfig(max_steps=args.max_steps, gui=args.gui)
+    config = EpisodeConfig(max_steps=max_steps, gui=args.gui)
     tasks = []
     for vid in vehicles:
         start = int(world.log(args.slot).track(vid).frames[0])
         key = EpisodeKey(args.slot, int(vid), spec.name, traffic, args.seed, start,
                          checkpoint=spec.checkpoint, predictor=spec.predictor, options=spec.options,
-                         sumo=sumo, **identity)
+                         sumo=sumo, protocol=protocol, **identity)
         tasks.append(Task(key, config, args.data, spec.factory_options()))
     return world, tasks, spec
 
@@ -140,7 +147,7 @@ def main(argv=None) -> int:
     print(f"{len(tasks)} episode(s): controller {args.controller}"
           f"{' (' + predictor + ' predictor)' if predictor else ''}"
           f"{' [' + spec.options + ']' if spec.options else ''}, traffic {tasks[0].key.traffic}, "
-          f"slot {args.slot}, seed {args.seed}")
+          f"slot {args.slot}, seed {args.seed}, protocol {tasks[0].key.protocol}")
 
     def line(r) -> None:
         extra = f" ({r.collision} with {r.collision_with})" if r.collision else ""

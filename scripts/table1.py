@@ -46,25 +46,26 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings  # noqa: E402
+from ppuu.control.catalog import CATALOG, names  # noqa: E402
 
-POLICIES = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
-"""Learned ego methods with shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
+POLICIES = names("policy")
+"""Learned ego methods (the catalog's policies), shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
 LEARNED_PREDICTOR = "dfm-km@dfm-km-cpu"
 METHODS = {
     # option name: (table label, controller, predictor)
-    "cfm-pl": ("cfm-pl", "cfm-pl", ""),
-    "cfm-km-pl": ("cfm-km-pl", "cfm-km-pl", ""),
-    "dfm-km-pl": ("dfm-km-pl", "dfm-km-pl", ""),
+    **{m: (m, m, "") for m in POLICIES},
     "cfm-km-mpc": ("cfm-km-mpc", "cfm-km-mpc", ""),
     "dfm-km-mpc": ("dfm-km-mpc (cv)", "dfm-km-mpc", "constant-velocity"),
     "dfm-km-mpc:dfm-km": ("dfm-km-mpc (dfm-km)", "dfm-km-mpc", LEARNED_PREDICTOR),
     "expert": ("expert", "expert", ""),
     "idm": ("idm", "idm", ""),
 }
-"""Ego methods: --methods name -> (label in the table, controller, predictor)."""
+"""Ego methods: --methods name -> (label in the table, controller of ppuu.control.catalog, predictor)."""
+assert all(c in CATALOG for _, c, _ in METHODS.values()), "a table1 method names no catalog controller"
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
 TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
-"""Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step, ppuu.planning)."""
+"""Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,
+ppuu.control.dfm_km_mpc)."""
 DEFAULT_TRAFFIC = "replay,sumo,cfm-km-pl,cfm-pl,dfm-km-mpc"
 SEEDED_TRAFFIC = ("sumo", "cfm-km-pl", "cfm-pl")
 """Traffic whose episodes depend on the seed (SUMO's seed, the traffic policy's seed)."""
@@ -89,6 +90,15 @@ class Run:
     capped: bool
     """max_steps is below FULL_STEPS (--max-steps or the column's --scale cap): a timeout there is an
     episode cut short, not a failure."""
+    protocol: str = "strict"
+    """Evaluation protocol (`cosim.protocols`); a reference protocol's uncapped run has max_steps None."""
+
+
+def label_of(method: str, protocol: str = "strict") -> str:
+    """The table's method label: the method's, with ' [protocol]' for a protocol other than strict (so
+    the protocols of one method stand side by side)."""
+    label = METHODS[method][0]
+    return label if protocol == "strict" else f"{label} [{protocol}]"
 
 
 @dataclass(frozen=True)
@@ -136,7 +146,7 @@ def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, Scal
 
 
 def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[str, list[tuple[int, int]]],
-         max_steps: int, scale: dict[str, Scale]) -> list[Run]:
+         max_steps: int, scale: dict[str, Scale], protocols: tuple[str, ...] = ("strict",)) -> list[Run]:
     """Every run of the table, cheap columns first (traffic in TRAFFIC order, then seed, ego, method).
 
     egos: per slot, (vehicle id, start frame) in list order.  scale: `parse_scale`'s, keys '*/TRAFFIC',
@@ -165,7 +175,9 @@ def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[st
                         continue
                     if m == "expert" and t != "replay":
                         continue  # the expert needs the log
-                    runs.append(Run(m, t, seed, slot, vid, start, steps, steps < FULL_STEPS))
+                    for p in protocols:
+                        cap = steps if p == "strict" or steps < FULL_STEPS else None  # theirs: the log's end
+                        runs.append(Run(m, t, seed, slot, vid, start, cap, steps < FULL_STEPS, p))
     return runs
 
 
@@ -203,16 +215,19 @@ def build_tasks(runs: list[Run], data: str | None):
             identity[r.slot] = world.identity(r.slot)
         key = EpisodeKey(r.slot, r.vehicle_id, spec.name, traffic_spec(r.traffic, r.seed), r.seed,
                          r.start_frame, checkpoint=spec.checkpoint, predictor=spec.predictor,
-                         options=spec.options, max_steps=r.max_steps, **identity[r.slot])
+                         options=spec.options, max_steps=r.max_steps, protocol=r.protocol, **identity[r.slot])
         tasks.append(Task(key, EpisodeConfig(max_steps=r.max_steps), data, spec.factory_options()))
-        cells[key.id()] = (METHODS[r.method][0], r.traffic, r.seed, r.max_steps if r.capped else None)
+        cap = r.max_steps if r.capped else None
+        cells[key.id()] = (label_of(r.method, r.protocol), r.traffic, r.seed, cap)
     return tasks, cells
 
 
-def fits(r, max_steps: int) -> bool:
+def fits(r, max_steps: int | None) -> bool:
     """Whether a record is an episode run with at most `max_steps` steps: it ended (not a timeout) within
     them, or timed out exactly there.  The step cap is not part of the episode key, so a record of a run
     with another --max-steps / --scale cap must not stand in for this one."""
+    if max_steps is None:  # a reference protocol's uncapped run: the log's end is its only limit
+        return r.outcome != "timeout"
     return r.steps <= max_steps and (r.outcome != "timeout" or r.steps == max_steps)
 
 
@@ -226,18 +241,20 @@ def usable(latest: dict, tasks) -> dict:
     return out
 
 
-def report(records, cells: dict, methods: list[str], traffic: list[str]):
-    """The cell summaries of the grid's records, in table order (methods as given, then traffic)."""
+def report(records, cells: dict, methods: list[str], traffic: list[str], protocols=("strict",)):
+    """The cell summaries of the grid's records, in table order (methods as given, each in the given
+    protocols side by side, then traffic)."""
     from cosim.tables import group, summarise
 
     groups = group(records, lambda r: cells[r.key_id()][:3] if r.key_id() in cells else None)
     caps = {(c[0], c[1]): c[3] for c in cells.values()}
     out = []
     for m in methods:
-        label = METHODS[m][0]
-        for t in [t for t in TRAFFIC if t in traffic]:
-            if (label, t) in groups:
-                out.append(summarise(label, t, groups[(label, t)], caps[(label, t)]))
+        for p in protocols:
+            label = label_of(m, p)
+            for t in [t for t in TRAFFIC if t in traffic]:
+                if (label, t) in groups:
+                    out.append(summarise(label, t, groups[(label, t)], caps[(label, t)]))
     return out
 
 
@@ -296,7 +313,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--slots", default=None, help="slots (default: the test-ego list's)")
     p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
     p.add_argument("--data", default=None, help="the list's trajectories directory (default: recordings)")
-    p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode")
+    p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode (strict; the "
+                   "reference protocols run to the log's end unless this or --scale caps below 1500)")
+    p.add_argument("--protocol", default="strict", help="evaluation protocol(s), comma-separated: strict, "
+                   "ppuu, v (cosim.protocols); each method's rows side by side, labelled 'method [protocol]'")
     p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS][:sSEEDS]",
                    help="fewer egos per seed and a step cap for a traffic column (TRAFFIC), a method "
                         "(METHOD/*) or a cell (METHOD/TRAFFIC); repeatable")
@@ -349,7 +369,8 @@ def prepare(args):
         raise InputError(f"--seeds {args.seeds!r}: need seeds >= 1 (shipped policies: 1, 2, 3)")
     scale = parse_scale(args.scale, methods, traffic)
     data, egos = test_egos_grid(args.episodes, args.slots, args.egos_file, args.data)
-    runs = grid(methods, traffic, seeds, egos, args.max_steps, scale)
+    args.protocols = tuple(specs.validate_protocols(args.protocol, many=True))
+    runs = grid(methods, traffic, seeds, egos, args.max_steps, scale, args.protocols)
     tasks, cells = build_tasks(runs, data)
     return tasks, cells, methods, traffic
 
@@ -380,7 +401,7 @@ def main(argv=None) -> int:
         errors = sum(r.outcome == "error" for r in results)
         latest.update({r.key_id(): r for r in results})  # appended to --out: the newest record wins
     records = list(usable(latest, tasks).values())
-    summaries = report(records, cells, methods, traffic)
+    summaries = report(records, cells, methods, traffic, args.protocols)
     missing = len(tasks) - len(records)
     text = markdown_table(summaries, traffic_columns=True)
     if missing:

@@ -7,7 +7,7 @@
 observations of dataset episodes (val split; 20-frame windows sliding by one frame, as in the
 co-simulation), side by side in one run: CFM PL, CFM-KM PL, DFM-KM PL (shipped seed-1 policies; their
 per-agent feature cache is warm after the first call), CFM-KM MPC (shipped CFM-KM forward model, 11
-iterations of a 20-frame plan) and DFM-KM MPC (ppuu.planning's planner, the frames predicted once per
+iterations of a 20-frame plan) and DFM-KM MPC (ppuu.control.dfm_km_mpc, the frames predicted once per
 step by a learned model under zero actions: the shipped DFM-KM, and - "the same forward model" as
 CFM-KM MPC, which is what the paper did - the shipped CFM-KM conditioned on the reference trajectory).
 Medians over the timed steps (the first call of each controller is a warm-up and reported apart).
@@ -24,8 +24,8 @@ cache and cold), and the DFM-KM / CFM-KM MPC time ratio with the same forward mo
 
 *Opt-in speed settings* (rows with a suffix; neither is the paper's method, which predicts every step
 and reads every pixel): the DFM-KM MPC rows once more with `PlanSchedule(predict_every=K)` (--predict-every
-K, default 4; 1 leaves the rows out: ppuu.planning, the plan is optimised every step, the environment
-predicted every K-th step, T + K - 1 frames ahead, and shifted in between), with
+K, default 4; 1 leaves the rows out: ppuu.control.dfm_km_mpc; the plan is optimised every step, the
+environment predicted every K-th step, T + K - 1 frames ahead, and shifted in between), with
 `DfmKmMpcConfig(min_pixel=X)` (--min-pixel X, default 0.01; 0 leaves them out: ppuu.mpc, the learned
 frames' faint haze of pixels <= X is not read), and with both.  A predict-every-K row's time per step is
 the mean over a whole number of K-step cycles (a median would pick a step without a prediction).
@@ -42,13 +42,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from ppuu.control.catalog import names  # noqa: E402
+
 PAPER = {
     "cfm-pl": {"ms": 1.2, "accel": 1.08, "turn": 1.00, "avg": 1.04},
     "cfm-km-pl": {"ms": 1.2, "accel": 1.07, "turn": 0.70, "avg": 0.88},
     "cfm-km-mpc": {"ms": 1162.6, "accel": 1.05, "turn": 0.77, "avg": 0.91},
     "dfm-km-mpc": {"ms": 509.5, "accel": 0.78, "turn": 0.83, "avg": 0.80},
 }
-METHODS = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
+METHODS = names("policy")
+"""The learned-policy rows: the catalog's policies."""
 
 
 def time_controller(ctl, obs_list) -> dict:
@@ -72,7 +75,7 @@ def action_spread(policies, examples, batch_size: int = 100) -> dict:
     """The appendix-A spread of a method's seeds (policies) on ContextExamples."""
     import torch
 
-    from ppuu.train.policy import with_ego
+    from ppuu.batch import with_ego
 
     outs = []
     for pol in policies:
@@ -119,13 +122,13 @@ def main(argv=None) -> int:
     from cosim.errors import EXIT_BAD_INPUT, InputError
     from ppuu.batch import Batch
     from ppuu.checkpoints import CheckpointError
-    from ppuu.coupled_mpc import CfmKmMpcController, ZeroActionPredictor
+    from ppuu.control.cfm_km_mpc import CfmKmMpcController
+    from ppuu.control.dfm_km_mpc import DfmKmMpcController, PlanSchedule
+    from ppuu.control.policy import PolicyController, observations_from_batch, resolve_fm
+    from ppuu.control.predictors import ZeroActionPredictor, learned_predictor
     from ppuu.dataset import open_dataset
     from ppuu.models.policy import ASSETS, load_policy
-    from ppuu.models.predictor import learned_predictor
     from ppuu.mpc import DfmKmMpcConfig
-    from ppuu.planning import DfmKmMpcController, PlanSchedule
-    from ppuu.policies import PolicyController, observations_from_batch, resolve_fm
 
     torch.set_num_threads(args.threads)
     try:

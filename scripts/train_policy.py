@@ -25,8 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main(argv=None) -> int:
+    from ppuu.control.catalog import names
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--method", required=True, choices=("cfm-pl", "cfm-km-pl", "dfm-km-pl"))
+    p.add_argument("--method", required=True, choices=names("policy"))
     p.add_argument("--fm", required=True, help="forward-model checkpoint path, or a shipped model's name")
     p.add_argument("--preset", default="cpu", choices=("tiny", "cpu", "paper"))
     src = p.add_mutually_exclusive_group(required=True)
@@ -44,7 +46,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
     p.add_argument("--stop-after", type=int, default=None, help="end after this many steps of this "
                    "invocation (resumable)")
-    p.add_argument("--check-batch", default=None, help="a check batch (ppuu.policies.save_check_batch) "
+    p.add_argument("--check-batch", default=None, help="a check batch (ppuu.control.policy.save_check_batch) "
                    "on which the final policy's cost is recorded in model.json")
     p.add_argument("--closed-loop", type=int, default=0, metavar="EPISODES",
                    help="closed-loop validation: drive this many val-split egos in the co-simulation "
@@ -67,12 +69,12 @@ def main(argv=None) -> int:
     from cosim.results import code_version
     from ppuu import checkpoints
     from ppuu.checkpoints import CheckpointError
+    from ppuu.control.policy import load_check_batch, resolve_fm
     from ppuu.models import load_forward_model
     from ppuu.models.policy import policy_config
-    from ppuu.policies import check_metrics, load_check_batch, resolve_fm
     from ppuu.train.common import FlagError, training_device
     from ppuu.train.forward import SyntheticSource, open_dataset_source
-    from ppuu.train.policy import FM_VARIANT, train_config, train_policy
+    from ppuu.train.policy import FM_VARIANT, check_metrics, train_config, train_policy
 
     try:
         device = training_device(args.device, args.threads, args.minutes)

@@ -95,9 +95,7 @@ class TrafficMix:
         """Grammar `NAME[:SHARE],...`: NAME is replay, sumo or a controller name (optionally
         name@checkpoint); SHARE a non-negative decimal number (default 1; `SHARE_PATTERN`: no '1_0',
         'inf', 'nan'); shares are normalised.  One clear `InputError` for anything else."""
-        from ppuu.controllers import all_controllers
-
-        CONTROLLERS = all_controllers()  # every registered controller: baselines, planners, policies
+        from ppuu.control.catalog import CATALOG as CONTROLLERS  # baselines, planners, policies
 
         parts: list[tuple[str, float]] = []
         for item in text.split(","):

@@ -30,51 +30,16 @@ evaluate).  The clamp acts only at v + a0·dt < 0, so the log's own actions are 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
-from cosim.ego import log_actions, log_states
 from cosim.sumo import SumoSession, VehicleStates, sumo_angle
 from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
-from cosim.traffic.log import LogIndex
+from cosim.traffic.log import AgentLog, LogIndex
 from ppuu import kinematics
+from ppuu.control.base import requirements_of
 from ppuu.observation import CONTEXT, FRONT, REAR, shift
 from ppuu.raster_spec import DEFAULT_SPEC
-
-
-@dataclass(frozen=True)
-class AgentLog:
-    """What the runtime needs of an agent's logged track."""
-
-    vehicle_id: int
-    """NGSIM id (-1 for none)."""
-    first: int
-    """Frame of `states[0]`."""
-    states: np.ndarray
-    """(T-1, 5) float64 kinematic states consistent with the log (rear centre, unit heading, speed)."""
-    actions: np.ndarray
-    """(T-2, 2) the log's own actions between consecutive states (a0 [m/s^2], a1 [rad/s])."""
-    v_class: int = 2
-    """NGSIM vehicle class (1 motorcycle, 2 car, 3 truck)."""
-    lane: int = 1
-    """NGSIM lane at the first logged frame (the route: ramp or mainline)."""
-
-    @staticmethod
-    def of(track) -> AgentLog:
-        states = log_states(track.rear, track.heading)
-        return AgentLog(int(track.vehicle_id), int(track.frames[0]), states, log_actions(states),
-                        int(track.v_class), int(track.lane[0]))
-
-    def state_at(self, frame: int) -> np.ndarray | None:
-        """The logged state at `frame`, or None outside the log."""
-        i = frame - self.first
-        return self.states[i] if 0 <= i < len(self.states) else None
-
-    def action_at(self, frame: int) -> np.ndarray:
-        """The log's action at `frame` ((2,) NaN outside the log)."""
-        i = frame - self.first
-        return self.actions[i] if 0 <= i < len(self.actions) else np.full(2, np.nan)
 
 
 def states_of(ids: Sequence[str], state: np.ndarray, length: np.ndarray, width: np.ndarray) -> VehicleStates:
@@ -114,6 +79,10 @@ class AgentGroup:
         """Agents that entered so far (the record's count of vehicles this provider drove)."""
         self.handed_over = 0
         """Agents that reached the controller."""
+        self.handover_age = CONTEXT
+        """Frames an agent follows its log before its controller takes over (at least CONTEXT: the
+        context it conditions on is its last CONTEXT of them; the ego of a reference protocol follows
+        its log longer, `cosim.protocols`)."""
         self._added_sumo: set[str] = set()
 
     def _alloc(self, cap: int) -> None:
@@ -267,7 +236,7 @@ class AgentGroup:
         self.age[:n] += 1
         joined = []
         for r in range(self.k, n):
-            if self.age[r] >= CONTEXT:
+            if self.age[r] >= self.handover_age:
                 self._swap(r, self.k)
                 joined.append(self.k)
                 self.k += 1
@@ -286,14 +255,14 @@ class AgentGroup:
 
     def leaving(self, frame: int) -> list[int]:
         """Rows that leave after this step: their front passed `exit_x` (the end of the road), or, for a
-        controller that drives from the log (`needs_log`, the expert), their log has no action at
+        controller that drives from the log (`Requirements.needs_log`, the expert), their log has no action at
         `frame`."""
         n = self.n
         if n == 0:
             return []
         front_x = shift(self.state[:n, :2], self.state[:n, 2:4], self.length[:n], REAR, FRONT)[:, 0]
         out = set(np.flatnonzero(front_x >= self.exit_x).tolist())
-        if getattr(self.controller, "needs_log", False):
+        if requirements_of(self.controller).needs_log:
             out.update(r for r in range(self.k) if not np.isfinite(self.logs[r].action_at(frame)).all())
         return sorted(out)
 

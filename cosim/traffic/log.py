@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cosim.ego import log_actions, log_states
 from cosim.sumo import sumo_angle
 
 
@@ -87,13 +88,11 @@ class LogIndex:
         return FrameSlice(**cols)
 
     def agent_log(self, vehicle_id: int):
-        """The vehicle's `cosim.traffic.controlled.AgentLog` (kinematic states and actions of its track),
+        """The vehicle's `AgentLog` (kinematic states and actions of its track),
         computed once per process: building one costs ~10 ms, and a batch meets each vehicle many times."""
         cache = self.__dict__.setdefault("_agent_logs", {})
         vid = int(vehicle_id)
         if vid not in cache:
-            from cosim.traffic.controlled import AgentLog
-
             cache[vid] = AgentLog.of(self.track(vid))
         return cache[vid]
 
@@ -102,3 +101,37 @@ class LogIndex:
             return self.tracks[int(vehicle_id)]
         except KeyError:
             raise KeyError(f"vehicle {vehicle_id} is not in the log") from None
+
+
+@dataclass(frozen=True)
+class AgentLog:
+    """What the runtime needs of an agent's logged track."""
+
+    vehicle_id: int
+    """NGSIM id (-1 for none)."""
+    first: int
+    """Frame of `states[0]`."""
+    states: np.ndarray
+    """(T-1, 5) float64 kinematic states consistent with the log (rear centre, unit heading, speed)."""
+    actions: np.ndarray
+    """(T-2, 2) the log's own actions between consecutive states (a0 [m/s^2], a1 [rad/s])."""
+    v_class: int = 2
+    """NGSIM vehicle class (1 motorcycle, 2 car, 3 truck)."""
+    lane: int = 1
+    """NGSIM lane at the first logged frame (the route: ramp or mainline)."""
+
+    @staticmethod
+    def of(track) -> AgentLog:
+        states = log_states(track.rear, track.heading)
+        return AgentLog(int(track.vehicle_id), int(track.frames[0]), states, log_actions(states),
+                        int(track.v_class), int(track.lane[0]))
+
+    def state_at(self, frame: int) -> np.ndarray | None:
+        """The logged state at `frame`, or None outside the log."""
+        i = frame - self.first
+        return self.states[i] if 0 <= i < len(self.states) else None
+
+    def action_at(self, frame: int) -> np.ndarray:
+        """The log's action at `frame` ((2,) NaN outside the log)."""
+        i = frame - self.first
+        return self.actions[i] if 0 <= i < len(self.actions) else np.full(2, np.nan)

@@ -23,7 +23,7 @@ lanes, vehicles, off-road, row 0 ahead, column 0 on the ego's left (ppuu.raster_
 t is centred on the ego state after the t+1-th action (predicted by the head for CFM, by the KM for
 CFM-KM), as in the training data (target_frames="actual").  DFM-KM has no ego input: its context frames
 are centred on the ego's past poses and its predicted frame t on the ego's *zero-action reference
-trajectory* from the last context state, `ppuu.planning.reference_trajectory(state, T)[:, t]` (trained on
+trajectory* from the last context state, `ppuu.kinematics.reference_trajectory(state, T)[:, t]` (trained on
 target_frames="reference"); so its prediction does not depend on the ego's actions, and the planner
 places the ego inside it through the KM and C^km's masks shifted relative to those reference poses.
 

@@ -39,9 +39,6 @@ from ppuu.models.config import config_from_dict
 KIND = "policy"
 """The checkpoint kind of policies."""
 
-METHODS = ("cfm-pl", "cfm-km-pl", "dfm-km-pl")
-"""The learned-policy methods (paper: CFM PL, CFM-KM PL; DFM-KM PL is its future work)."""
-
 ASSETS = Path(__file__).resolve().parents[1] / "assets" / "policy"
 """Where the shipped policy checkpoints live (package data)."""
 
@@ -241,9 +238,8 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu") -> 
 
 
 def shipped_policy(method: str, seed: int = 1) -> Path:
-    """ppuu/assets/policy/METHOD-cpu-sSEED.safetensors; a clear error naming what exists."""
-    if method not in METHODS:
-        raise checkpoints.CheckpointError(f"unknown policy method {method!r}; one of {', '.join(METHODS)}")
+    """ppuu/assets/policy/METHOD-cpu-sSEED.safetensors; a clear error naming what exists (the methods
+    themselves are listed in ppuu.control.catalog, which this package does not import)."""
     wpath, _ = checkpoints.paths(ASSETS / f"{method}-cpu-s{seed}")
     if not wpath.exists():
         have = sorted(p.stem for p in ASSETS.glob("*.safetensors")) if ASSETS.exists() else []

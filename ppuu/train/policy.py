@@ -55,11 +55,12 @@ import torch
 from tqdm import tqdm
 
 from ppuu import checkpoints, kinematics
-from ppuu.batch import Batch, Normaliser
+from ppuu.batch import Batch, Normaliser, with_ego
+from ppuu.control.catalog import fm_variants
 from ppuu.costs import KmCostConfig, km_cost, ppuu_cost
 from ppuu.models import ForwardModel
 from ppuu.models.config import config_from_dict
-from ppuu.models.policy import METHODS, PolicyConfig, PolicyNet, load_policy, save_policy
+from ppuu.models.policy import PolicyConfig, PolicyNet, load_policy, save_policy
 from ppuu.train.common import (
     csv_append,
     end_run,
@@ -73,8 +74,10 @@ from ppuu.train.forward import BatchSource
 
 STATE_KIND = "policy-train-state"
 
-FM_VARIANT = {"cfm-pl": "cfm", "cfm-km-pl": "cfm-km", "dfm-km-pl": "dfm-km"}
-"""The forward-model variant each method learns through."""
+FM_VARIANT = fm_variants()
+"""The forward-model variant each policy method learns through (ppuu.control.catalog)."""
+METHODS = tuple(FM_VARIANT)
+"""The learned-policy methods (ppuu.control.catalog's policies)."""
 
 
 @dataclass(frozen=True)
@@ -192,11 +195,6 @@ def train_config(preset: str, **overrides) -> PolicyTrainConfig:
 def _discount(T: int, gamma: float, like: torch.Tensor) -> torch.Tensor:
     t = torch.arange(1, T + 1, dtype=like.dtype, device=like.device)
     return torch.as_tensor(gamma, dtype=like.dtype, device=like.device).pow(t) / T
-
-
-def with_ego(frames: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-    """frames (B, T, 3, H, W) + ego footprint (B, 1, H, W) -> (B, T, 4, H, W)."""
-    return torch.cat([frames, ego[:, None].expand(-1, frames.shape[1], -1, -1, -1)], dim=2)
 
 
 class PolicyWindow:
@@ -587,3 +585,13 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
                        {"method": method, "steps": step, "training_seconds": round(elapsed, 1)})
     final = "last" if reason == "paused" else "model"
     return PolicyTrainResult(step, elapsed, last_val, checkpoints.paths(out / final)[0])
+
+
+def check_metrics(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, cfg) -> dict:
+    """The metrics recorded for a shipped checkpoint: `evaluate_policy` on the check batch
+    (ppuu.control.policy.load_check_batch) plus the policy's raw (clamped, un-normalised) first actions."""
+    m = evaluate_policy(method, policy, fm, batch, cfg)
+    frames = with_ego(batch.context_images, batch.ego_images)
+    a = policy.act(frames, batch.context_states)
+    m["first_actions"] = [[round(float(v), 7) for v in row] for row in a]
+    return m

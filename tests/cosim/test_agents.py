@@ -11,8 +11,9 @@ from cosim.controller_factory import build_controller
 from cosim.episode import Episode, EpisodeConfig
 from cosim.results import EpisodeKey
 from cosim.sumo import SumoSession
-from cosim.traffic.controlled import AgentGroup, AgentLog
-from ppuu.controllers import IdmController
+from cosim.traffic.controlled import AgentGroup
+from cosim.traffic.log import AgentLog
+from ppuu.control.baselines import IdmController
 from ppuu.observation import CONTEXT
 
 SLOT = "0500-0515"

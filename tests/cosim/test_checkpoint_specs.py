@@ -61,12 +61,12 @@ def test_controllers_without_checkpoints_keep_an_empty_identity():
 
 def test_each_checkpoint_is_loaded_once_per_process(tmp_path, monkeypatch):
     """Item 5: --controller, --traffic and a second validation of the same file load it once."""
-    import ppuu.controllers
+    import ppuu.control.catalog
 
     path = _copy(POLICY_ASSETS / "cfm-km-pl-cpu-s3", tmp_path / "once")
     loads = []
-    real = ppuu.controllers.make_controller
-    monkeypatch.setattr(ppuu.controllers, "make_controller",
+    real = ppuu.control.catalog.make_controller
+    monkeypatch.setattr(ppuu.control.catalog, "make_controller",
                         lambda name, **kw: loads.append(kw.get("checkpoint")) or real(name, **kw))
     specs.validate_controller(f"cfm-km-pl@{path}")
     specs.validate_controller(f"cfm-km-pl@{path}")
@@ -136,8 +136,9 @@ def test_options_inside_their_range_are_accepted(controller, options):
 
 def test_every_numeric_option_declares_a_range():
     """Each number a user can set has its bounds next to its field (ppuu.bounds.bounded)."""
-    from ppuu.controllers import all_controllers, config_fields
+    from ppuu.control.base import config_fields
+    from ppuu.control.catalog import CATALOG
 
-    missing = [f"{name}:{opt}" for name in all_controllers() for opt, f in config_fields(name).items()
+    missing = [f"{name}:{opt}" for name, e in CATALOG.items() for opt, f in config_fields(e.factory).items()
                if "." not in opt and f.type in (int, float) and f.bounds is None]
     assert missing == []

@@ -69,7 +69,7 @@ def test_summary_counts_errors_and_names_them():
 
 def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_file, slot_dir):
     from cosim.episode import Episode
-    from ppuu.controllers import ExpertController
+    from ppuu.control.baselines import ExpertController
 
     torch.manual_seed(0)
     policy = PolicyNet(policy_config("tiny"), NORMALISER)

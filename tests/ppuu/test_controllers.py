@@ -5,13 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ppuu.controllers import (
-    ExpertController,
-    IdmController,
-    KeepLaneController,
-    leaders,
-    make_controller,
-)
+from ppuu.control.baselines import ExpertController, IdmController, KeepLaneController, leaders
+from ppuu.control.catalog import factory, make_controller
 from ppuu.observation import Neighbours, Observation
 
 
@@ -66,22 +61,25 @@ def test_registry():
 
 
 def test_options_are_the_fields_of_the_declared_configs():
-    import ppuu.planning  # noqa: F401  (registers dfm-km-mpc)
-    from ppuu.controllers import config_fields, configure
+    from ppuu.control.base import config_fields, configure
 
-    assert {"desired_speed", "omega", "idm.desired_speed", "lane.min_speed"} <= set(config_fields("idm"))
-    kw = configure("idm", {"desired_speed": "20", "lane.omega": "0.4"})
+    def configure_name(name, options):
+        return configure(factory(name), options, name)
+
+    fields = set(config_fields(IdmController))
+    assert {"desired_speed", "omega", "idm.desired_speed", "lane.min_speed"} <= fields
+    kw = configure_name("idm", {"desired_speed": "20", "lane.omega": "0.4"})
     assert kw["idm"].desired_speed == 20.0 and kw["lane"].omega == 0.4
     assert make_controller("idm", **kw).idm.desired_speed == 20.0
-    mpc = configure("dfm-km-mpc", {"offroad_weight": "28.8", "iterations": "3", "warm_start": "true"})
+    mpc = configure_name("dfm-km-mpc", {"offroad_weight": "28.8", "iterations": "3", "warm_start": "true"})
     assert mpc["config"].cost.offroad_weight == 28.8 and mpc["config"].iterations == 3
     assert mpc["config"].warm_start is True
     for bad, match in [({"lr": "1"}, "unknown idm option"), ({"desired_speed": "inf"}, "finite"),
                        ({"desired_speed": "fast"}, "cannot read")]:
         with pytest.raises(ValueError, match=match):
-            configure("idm", bad)
+            configure_name("idm", bad)
     with pytest.raises(ValueError, match="takes no options"):
-        configure("expert", {"x": "1"})
+        configure_name("expert", {"x": "1"})
 
 
 def test_mpc_warm_start_plans_follow_agent_ids():
@@ -89,8 +87,8 @@ def test_mpc_warm_start_plans_follow_agent_ids():
     the action it gets alone with its own history."""
     from dataclasses import replace
 
+    from ppuu.control.dfm_km_mpc import DfmKmMpcController, make_dfm_km_mpc
     from ppuu.mpc import DfmKmMpcConfig
-    from ppuu.planning import DfmKmMpcController, make_dfm_km_mpc
     from ppuu.static_map import straight_road
 
     road = straight_road(lanes=3, x_range=(-50.0, 400.0))

@@ -1,4 +1,4 @@
-"""CFM-KM MPC (ppuu.coupled_mpc) and the zero-action forward-model predictor, on tiny random models."""
+"""CFM-KM MPC (ppuu.control.cfm_km_mpc) and the zero-action forward-model predictor, on tiny random models."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from ppuu import kinematics
-from ppuu.controllers import make_controller
-from ppuu.coupled_mpc import CfmKmMpc, CfmKmMpcConfig, ZeroActionPredictor
+from ppuu.control.catalog import make_controller
+from ppuu.control.cfm_km_mpc import CfmKmMpc, CfmKmMpcConfig
+from ppuu.control.dfm_km_mpc import DfmKmMpcController
+from ppuu.control.predictors import ZeroActionPredictor
 from ppuu.models import ForwardModel, model_config, save_forward_model
 from ppuu.observation import Neighbours, Observation
-from ppuu.planning import DfmKmMpcController
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
 
@@ -102,6 +103,6 @@ def test_zero_action_predictor(variant):
     imgs = torch.from_numpy(obs.rasters[:, :, :3]).float() / 255
     want = fm.unroll(imgs, states, km_states=ref) if variant == "cfm-km" else fm.unroll(imgs, horizon=6)
     assert torch.allclose(frames, want.images.detach())
-    # It drives ppuu.planning's DFM-KM MPC controller.
+    # It drives ppuu.control.dfm_km_mpc's controller.
     ctl = DfmKmMpcController(ZeroActionPredictor(fm))
     assert ctl.act(obs).shape == (2, 2)

@@ -14,7 +14,7 @@ import torch
 from ppuu import kinematics
 from ppuu.batch import Batch
 from ppuu.dataset import SPLITS, EpisodeDataset, open_dataset
-from ppuu.planning import reference_trajectory
+from ppuu.kinematics import reference_trajectory
 
 SLOT = "0500-0515"
 

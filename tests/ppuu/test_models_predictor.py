@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from ppuu.checkpoints import CheckpointError
+from ppuu.control.dfm_km_mpc import DfmKmMpcController, make_dfm_km_mpc
+from ppuu.control.predictors import LearnedDfmKmPredictor, learned_predictor, resolve
+from ppuu.kinematics import reference_trajectory
 from ppuu.models import ForwardModel, model_config, save_forward_model
-from ppuu.models.predictor import LearnedDfmKmPredictor, learned_predictor, resolve
 from ppuu.observation import Neighbours, Observation
-from ppuu.planning import DfmKmMpcController, make_dfm_km_mpc, reference_trajectory
 from ppuu.static_map import straight_road
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
@@ -50,7 +51,7 @@ def test_dfm_km_mpc_runs_on_the_learned_predictor(checkpoint):
     road = straight_road(lanes=3, x_range=(-50.0, 400.0))
     ctrl = make_dfm_km_mpc(road, f"dfm-km@{checkpoint.with_suffix('')}")
     assert isinstance(ctrl, DfmKmMpcController) and isinstance(ctrl.predictor, LearnedDfmKmPredictor)
-    assert not ctrl.needs_oracle
+    assert not ctrl.requirements.needs_oracle
     ctrl.reset(1)
     a = ctrl.act(_obs())
     assert a.shape == (1, 2) and np.isfinite(a).all()
@@ -67,7 +68,7 @@ def test_bad_predictor_names(tmp_path, checkpoint):
     cfm = save_forward_model(tmp_path / "cfm", ForwardModel(model_config("tiny", "cfm"), NORMALISER))
     with pytest.raises(ValueError, match="needs a dfm-km forward model"):
         learned_predictor(f"dfm-km@{cfm}")
-    from ppuu.models.predictor import canonical
+    from ppuu.control.predictors import canonical
 
     with pytest.raises(CheckpointError, match="is a cfm model; the predictor needs a dfm-km one"):
         canonical(f"dfm-km@{cfm}")
@@ -76,7 +77,7 @@ def test_bad_predictor_names(tmp_path, checkpoint):
 
 
 def test_canonical_name_carries_the_weights_hash(tmp_path):
-    from ppuu.models.predictor import canonical
+    from ppuu.control.predictors import canonical
 
     torch.manual_seed(0)
     path = save_forward_model(tmp_path / "d", ForwardModel(model_config("tiny", "dfm-km"), NORMALISER))
@@ -92,7 +93,7 @@ def test_canonical_name_carries_the_weights_hash(tmp_path):
 
 
 def test_map_variant_renders_the_static_channels_from_the_map(checkpoint):
-    from ppuu.planning import ConstantVelocityPredictor
+    from ppuu.control.predictors import ConstantVelocityPredictor
     from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES
 
     road = straight_road(lanes=3, x_range=(-50.0, 400.0))

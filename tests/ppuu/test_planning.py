@@ -8,13 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from ppuu.control.dfm_km_mpc import DfmKmMpcController
+from ppuu.control.predictors import ConstantVelocityPredictor, OraclePredictor
+from ppuu.kinematics import reference_trajectory
 from ppuu.observation import Neighbours, Observation
-from ppuu.planning import (
-    ConstantVelocityPredictor,
-    DfmKmMpcController,
-    OraclePredictor,
-    reference_trajectory,
-)
 from ppuu.raster_spec import CH_VEHICLES
 from ppuu.static_map import straight_road
 
@@ -113,7 +110,7 @@ def _many(n, step=0):
 
 
 def test_stagger_spreads_new_agents_over_the_phases_and_keeps_them():
-    from ppuu.planning import _Stagger
+    from ppuu.control.dfm_km_mpc import _Stagger
 
     s = _Stagger(4)
     ids = tuple(range(8))
@@ -134,7 +131,7 @@ def test_stagger_spreads_new_agents_over_the_phases_and_keeps_them():
 
 
 def test_replan_every_executes_the_stored_plan_between_plans(road):
-    from ppuu.planning import PlanSchedule, take
+    from ppuu.control.dfm_km_mpc import PlanSchedule, take
 
     pred = _Recording(ConstantVelocityPredictor(road))
     ctl = DfmKmMpcController(pred, schedule=PlanSchedule(replan_every=3))
@@ -159,7 +156,7 @@ def test_replan_every_executes_the_stored_plan_between_plans(road):
 
 
 def test_predict_every_optimises_every_step_on_the_shifted_prediction(road):
-    from ppuu.planning import PlanSchedule
+    from ppuu.control.dfm_km_mpc import PlanSchedule
 
     pred = _Recording(ConstantVelocityPredictor(road))
     ctl = DfmKmMpcController(pred, schedule=PlanSchedule(predict_every=3))
@@ -179,7 +176,7 @@ def test_predict_every_optimises_every_step_on_the_shifted_prediction(road):
 
 
 def test_default_schedule_is_the_paper_s(road):
-    from ppuu.planning import PlanSchedule, make_dfm_km_mpc
+    from ppuu.control.dfm_km_mpc import PlanSchedule, make_dfm_km_mpc
 
     obs = _many(3, 1)
     a = DfmKmMpcController(ConstantVelocityPredictor(road)).act(obs)
@@ -187,8 +184,8 @@ def test_default_schedule_is_the_paper_s(road):
     assert np.array_equal(a, b)
     fast = make_dfm_km_mpc(road, schedule=PlanSchedule(replan_every=4))
     assert fast.schedule.replan_every == 4
-    from ppuu.controllers import make_controller
-    from ppuu.planning import TrafficSchedule
+    from ppuu.control.catalog import make_controller
+    from ppuu.control.dfm_km_mpc import TrafficSchedule
 
     fast = make_controller("dfm-km-mpc-fast", static_map=road)
     assert fast.schedule.replan_every == TrafficSchedule().replan_every > 1 and fast.name == "dfm-km-mpc-fast"

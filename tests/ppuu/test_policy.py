@@ -7,11 +7,12 @@ import pytest
 import torch
 
 from ppuu import checkpoints
-from ppuu.controllers import CONTROLLERS, make_controller, takes_checkpoint
+from ppuu.control.base import takes_checkpoint
+from ppuu.control.catalog import CATALOG, make_controller
+from ppuu.control.policy import PolicyController, load_check_batch, resolve_fm, save_check_batch
 from ppuu.models import ForwardModel, model_config, save_forward_model
 from ppuu.models.policy import PolicyNet, load_policy, policy_config, save_policy
 from ppuu.observation import Neighbours, Observation
-from ppuu.policies import PolicyController, load_check_batch, resolve_fm, save_check_batch
 from ppuu.train.policy import PolicyWindow, with_ego
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
@@ -114,10 +115,8 @@ def test_controller_cache_matches_the_uncached_policy(tmp_path):
 
 
 def test_registered_with_checkpoints():
-    import ppuu.coupled_mpc  # noqa: F401  (registers the four controllers)
-
     for name in ("cfm-pl", "cfm-km-pl", "dfm-km-pl", "cfm-km-mpc"):
-        assert name in CONTROLLERS and takes_checkpoint(name)
+        assert name in CATALOG and takes_checkpoint(CATALOG[name].factory)
 
 
 def test_check_batch_round_trip(tmp_path):

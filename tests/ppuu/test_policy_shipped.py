@@ -8,10 +8,13 @@ import pytest
 import torch
 
 from ppuu import checkpoints
+from ppuu.control.catalog import names
+from ppuu.control.policy import CHECK_BATCH, load_check_batch
 from ppuu.models import load_forward_model, shipped_checkpoint
-from ppuu.models.policy import METHODS, load_policy, shipped_policy
-from ppuu.policies import CHECK_BATCH, check_metrics, load_check_batch
-from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig
+from ppuu.models.policy import load_policy, shipped_policy
+from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig, check_metrics
+
+METHODS = names("policy")
 
 SEEDS = (1, 2, 3)
 

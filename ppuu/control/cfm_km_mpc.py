@@ -1,5 +1,4 @@
-"""CFM-KM MPC (paper, appendix "CFM-KM MPC" and its pseudocode), and a learned-model environment predictor
-for DFM-KM MPC.
+"""CFM-KM MPC (paper, appendix "CFM-KM MPC" and its pseudocode).
 
 **CFM-KM MPC.**  Per control step, for each agent, with its 20-frame context and ego state s_0:
 
@@ -22,12 +21,8 @@ unroll per iteration.
 Cost: every iteration re-runs the forward model over the horizon forward and backward - the reason this
 planner is ~20-50x slower per step than DFM-KM MPC, which predicts the frames once (scripts/table2.py).
 
-**ZeroActionPredictor** renders nothing: it unrolls a learned forward model for the zero-action
-reference trajectory (ppuu.planning.reference_trajectory) - the CFM-KM conditioned on the reference
-states, as the paper's DFM-KM MPC does ("we simply use the CFM-KM, but we always run it with
-0-actions"), or the DFM-KM, which takes no ego input (then it is ppuu.models.predictor's
-`LearnedDfmKmPredictor`, the `--predictor dfm-km@...` of run_cosim) - and hands the frames to
-ppuu.planning's DFM-KM MPC controller, so both planners can be timed with the same forward model.
+The zero-action forward-model predictor that times DFM-KM MPC with the same forward model
+(scripts/table2.py) is ppuu.control.predictors.ZeroActionPredictor.
 """
 
 from __future__ import annotations
@@ -36,17 +31,18 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from ppuu import kinematics
 from ppuu.bounds import bounded
-from ppuu.controllers import register
+from ppuu.control.base import Requirements
+from ppuu.control.policy import resolve_fm
 from ppuu.costs import ppuu_cost
 from ppuu.models import ForwardModel, load_forward_model
 from ppuu.observation import Observation
-from ppuu.policies import resolve_fm
 
 DEFAULT_FM = "cfm-km-cpu"
 """The shipped forward model CFM-KM MPC uses without a checkpoint."""
@@ -168,6 +164,8 @@ class CfmKmMpcController:
     """`cfm-km-mpc`: CFM-KM MPC for the n agents of an observation (one batched plan per step)."""
 
     name = "cfm-km-mpc"
+    requirements = Requirements()
+    """It plans on its own forward model's frames: nothing beyond rasters and states."""
 
     def __init__(self, checkpoint: str | os.PathLike = "", config: CfmKmMpcConfig = CfmKmMpcConfig()) -> None:
         self.checkpoint = resolve_fm(checkpoint or DEFAULT_FM)
@@ -195,33 +193,7 @@ def make_cfm_km_mpc(checkpoint: str = "", config: CfmKmMpcConfig = CfmKmMpcConfi
     return CfmKmMpcController(checkpoint, config)
 
 
-register("cfm-km-mpc", make_cfm_km_mpc, default_checkpoint=lambda: resolve_fm(DEFAULT_FM))
-
-
-class ZeroActionPredictor:
-    """Environment frames of a learned forward model for the zero-action reference trajectory (module
-    docstring): an `EnvironmentPredictor` of ppuu.planning for its DFM-KM MPC controller."""
-
-    needs_oracle = False
-
-    def __init__(self, fm: ForwardModel | str | os.PathLike) -> None:
-        if not isinstance(fm, ForwardModel):
-            self.path = resolve_fm(fm)
-            fm = load_forward_model(self.path)
-        if fm.config.variant not in ("cfm-km", "dfm-km"):
-            raise ValueError(f"the zero-action predictor needs a cfm-km or dfm-km model, got "
-                             f"{fm.config.variant}")
-        self.fm = fm.eval()
-        self.label = f"{fm.config.variant}-fm"
-
-    @torch.no_grad()
-    def predict(self, obs: Observation, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
-        states = torch.from_numpy(np.asarray(obs.states, dtype=np.float32))
-        imgs = torch.from_numpy(np.ascontiguousarray(obs.rasters[:, :, :3])).to(torch.float32) / 255.0
-        ref = kinematics.rollout(states[:, -1], torch.zeros(states.shape[0], horizon, 2))
-        if self.fm.config.variant == "cfm-km":
-            r = self.fm.unroll(imgs, states, km_states=ref)
-        else:
-            r = self.fm.unroll(imgs, horizon=horizon)
-        return ref, r.images
+def default_checkpoint() -> Path:
+    """The forward model `cfm-km-mpc` loads without a checkpoint (the shipped DEFAULT_FM)."""
+    return resolve_fm(DEFAULT_FM)
 

@@ -28,17 +28,17 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ppuu import checkpoints
-from ppuu.batch import Batch
-from ppuu.controllers import register
-from ppuu.models import ForwardModel, shipped_checkpoint
-from ppuu.models.policy import ASSETS, PolicyNet, load_policy, shipped_policy
+from ppuu.batch import Batch, with_ego
+from ppuu.control.base import Requirements
+from ppuu.models import shipped_checkpoint
+from ppuu.models.policy import ASSETS, load_policy, shipped_policy
 from ppuu.observation import Observation
 
 CHECK_BATCH = ASSETS / "check-batch.safetensors"
 """The shipped check batch (8 val-split contexts of the learning data, uint8 frames)."""
 
 HASH_DIGITS = 12
-"""Hex digits of the weights' sha256 in a canonical policy spec (as `ppuu.models.predictor`)."""
+"""Hex digits of the weights' sha256 in a canonical policy spec (as `ppuu.control.predictors`)."""
 
 
 def _split_ref(ref: str) -> tuple[str, str]:
@@ -143,7 +143,8 @@ def write_check_batch_json(path: str | os.PathLike, dataset: str = "") -> Path:
     dataset = dataset or meta.get("dataset", "")
     manifest = Path(dataset) / "manifest.json" if dataset else None
     info = {
-        "what": "fixed val-split contexts for the shipped-policy checks (ppuu.policies.save_check_batch)",
+        "what": ("fixed val-split contexts for the shipped-policy checks "
+                 "(ppuu.control.policy.save_check_batch)"),
         "split": meta.get("split"), "seed": int(meta.get("seed", -1)), "n": int(meta.get("n", -1)),
         "dataset": dataset,
         "dataset_manifest_sha256": (hashlib.sha256(manifest.read_bytes()).hexdigest()
@@ -175,26 +176,14 @@ def load_check_batch(path: str | os.PathLike = CHECK_BATCH) -> Batch:
     )
 
 
-def check_metrics(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, cfg) -> dict:
-    """The metrics recorded for a shipped checkpoint: `evaluate_policy` on the check batch plus the
-    policy's raw (clamped, un-normalised) first actions."""
-    from ppuu.train.policy import evaluate_policy
-
-    m = evaluate_policy(method, policy, fm, batch, cfg)
-    from ppuu.train.policy import with_ego
-
-    frames = with_ego(batch.context_images, batch.ego_images)
-    a = policy.act(frames, batch.context_states)
-    m["first_actions"] = [[round(float(v), 7) for v in row] for row in a]
-    return m
-
-
 # ------------------------------------------------------------------------------------------------
 # Controllers
 
 
 class PolicyController:
     """A learned policy driving n agents (module docstring: batched, with a per-agent feature cache)."""
+
+    requirements = Requirements()
 
     def __init__(self, method: str, checkpoint: str | os.PathLike = "", device: str = "cpu",
                  channels_last: bool = False) -> None:
@@ -307,7 +296,6 @@ def observations_from_batch(batch: Batch, k: int) -> list[Observation]:
     ego channel, t = 0..k-1, agent ids 'agent0'..; no neighbours (the learned controllers read rasters
     and states only).  For timing and for tests of the controllers outside the co-simulation."""
     from ppuu.observation import Neighbours
-    from ppuu.train.policy import with_ego
 
     imgs = with_ego(torch.cat([batch.context_images, batch.target_images], 1), batch.ego_images)
     if imgs.shape[1] < 19 + k:
@@ -353,7 +341,3 @@ def make_dfm_km_pl(checkpoint: str = "") -> PolicyController:
     """DFM-KM PL (the paper's future work): learned through the kinematic model and C^km only."""
     return PolicyController("dfm-km-pl", checkpoint)
 
-
-register("cfm-pl", make_cfm_pl, default_checkpoint=lambda: shipped_policy("cfm-pl", 1))
-register("cfm-km-pl", make_cfm_km_pl, default_checkpoint=lambda: shipped_policy("cfm-km-pl", 1))
-register("dfm-km-pl", make_dfm_km_pl, default_checkpoint=lambda: shipped_policy("dfm-km-pl", 1))

@@ -120,14 +120,7 @@ def inverse(states: torch.Tensor, dt: float = DT) -> torch.Tensor:
     u1 = states[..., 1:, 2:4]
     cross = u0[..., 0] * u1[..., 1] - u0[..., 1] * u1[..., 0]
     dot = (u0 * u1).sum(-1)
-    if states.dtype == torch.float64 and not states.requires_grad and bool((dot > 0).all()):
-        # tan(atan2(c, d)) = c / d for d > 0 (a turn of less than 90 degrees a step: every logged one),
-        # exact-rounded instead of two transcendental roundings.  Taken for float64 because torch's
-        # float64 tan and atan cost ~15 us an element on these CPUs (3000x numpy; float32 and
-        # sin/cos/atan2 are fast): it was 60 % of recomputing the dataset split.
-        a1 = cross / dot / dt
-    else:
-        a1 = torch.tan(torch.atan2(cross, dot)) / dt
+    a1 = torch.tan(torch.atan2(cross, dot)) / dt
     return torch.stack([a0, a1], dim=-1)
 
 

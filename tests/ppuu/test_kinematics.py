@@ -128,17 +128,3 @@ def test_turn_limiter_is_bit_identical_to_its_stepwise_definition():
     assert many.shape[0] > km._SCALAR_ROWS
     assert torch.equal(km._limit_turns(many, max_step), want.repeat(2, 1, 1))
 
-
-def test_float64_inverse_turn_rates_equal_the_tangent_formula():
-    # float64 takes a1 = cross / dot / dt (torch's float64 tan is slow here); it must be the same turn
-    # rate as tan(atan2(cross, dot)) / dt to rounding, and a turn past 90 degrees keeps the formula.
-    g = torch.Generator().manual_seed(1)
-    theta = torch.cumsum(torch.randn(2000, generator=g, dtype=torch.float64) * 0.02, 0)
-    states = torch.stack([torch.zeros_like(theta), torch.zeros_like(theta), theta.cos(), theta.sin(),
-                          torch.full_like(theta, 10.0)], -1)
-    a1 = km.inverse(states)[:, 1]
-    want = torch.tan(torch.diff(theta)) / km.DT
-    assert torch.allclose(a1, want, rtol=1e-12, atol=1e-12)
-    flip = _state(theta=0.0).unsqueeze(0).repeat(2, 1)
-    flip[1, 2:4] = torch.tensor([math.cos(2.0), math.sin(2.0)], dtype=torch.float64)
-    assert math.isclose(km.inverse(flip)[0, 1].item(), math.tan(2.0) / km.DT, rel_tol=1e-12)

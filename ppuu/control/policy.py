@@ -9,7 +9,11 @@ controller called every step needs to encode only the newest frame of each agent
 id, the features of its last window and the newest raw frame.  An agent whose window is its previous
 window shifted by one (checked: the second-to-last frame is bit-equal to the frame cached last step) gets
 one new frame encoded; any other agent (new, reset, or a window that does not continue) is encoded from
-scratch.  The actions equal those of the uncached forward pass up to float rounding (tested).
+scratch.  The features live in a sliding store (`_FeatureStore`): a row per agent holding 2 x n_cond
+frames' features, the window a slice of it, so a step writes one frame per agent and gathers the
+windows once, straight into the mixer's input (no per-step shift, gather-then-concatenate copies).  The
+actions are bit-identical to the uncached forward pass on the same windows (the per-frame convolutions
+do not depend on the batch they run in; tested).
 
 Helpers for checkpoints shared by the policy tools: `resolve_fm` (a path or a shipped forward model's
 name) and the *check batch* (`save_check_batch` / `load_check_batch`): a few fixed val-split contexts
@@ -202,12 +206,8 @@ class PolicyController:
         if trained is not None and trained != method:
             raise ValueError(f"{self.checkpoint}: a {trained} policy, not {method}")
         self.device = torch.device(device)
-        self._row: dict = {}
-        """Agent id -> its row in the cached arrays."""
-        self._feats: torch.Tensor | None = None
-        """(n_prev, n_cond, c_f, 14, 3) features of each cached agent's last window."""
-        self._last: torch.Tensor | None = None
-        """(n_prev, 4, 117, 24) uint8: the newest frame of each cached agent's last window."""
+        self._store = _FeatureStore(self.policy.config) if self.policy.per_frame else None
+        """The per-frame policy's feature cache (module docstring)."""
         self._buf: torch.Tensor | None = None
         self._buf_cl: torch.Tensor | None = None
         self.encoded_frames = 0
@@ -216,8 +216,8 @@ class PolicyController:
     def reset(self, ids: Sequence = ()) -> None:
         if isinstance(ids, int):
             ids = range(ids)
-        for i in ids:
-            self._row.pop(i, None)
+        if self._store is not None:
+            self._store.forget(ids)
 
     def _float(self, u8: torch.Tensor) -> torch.Tensor:
         """uint8 -> float32 / 255 (the training data's conversion) through a reused buffer: a fresh
@@ -239,39 +239,25 @@ class PolicyController:
         return out.unflatten(1, (nc, ch))
 
     def _features(self, rasters: np.ndarray, ids: tuple) -> torch.Tensor:
-        """Features (n, n_cond, c_f, 14, 3) of the windows rasters (n, n_cond, 4, H, W) uint8 (NumPy: the
-        co-simulation's ring-buffer views are read where needed, never copied whole)."""
+        """Features (n, n_cond, c_f, 14, 3), contiguous, of the windows rasters (n, n_cond, 4, H, W) uint8
+        (NumPy: the co-simulation's ring-buffer views are read where needed, never copied whole)."""
         pol = self.policy
-        n, nc = rasters.shape[:2]
-        rows = np.array([self._row.get(i, -1) for i in ids], dtype=np.int64)
-        inc = rows >= 0
-        if inc.any():
-            idx = np.flatnonzero(inc)
-            prev = torch.from_numpy(np.ascontiguousarray(rasters[idx, -2]))
-            same = (_words(prev) == _words(self._last[torch.from_numpy(rows[idx])])).all(1).numpy()
-            inc[idx[~same]] = False
-        inc_idx, full_idx = np.flatnonzero(inc), np.flatnonzero(~inc)
-        newest = torch.from_numpy(np.ascontiguousarray(rasters[:, -1]))
-        cf = pol.config.per_frame_channels
-        if len(full_idx) == 0:  # the common case: every agent continues its window
-            new = pol.encode_frames(self._float(newest))
-            feats = torch.cat([self._feats[torch.from_numpy(rows), 1:], new[:, None]], dim=1)
-            self.encoded_frames += n
-        else:
-            feats = torch.empty(n, nc, cf, 14, 3, device=self.device)
-            frames = torch.from_numpy(np.ascontiguousarray(rasters[full_idx]))
-            feats[torch.from_numpy(full_idx)] = pol.encode_frames(self._float(frames))
-            self.encoded_frames += len(full_idx) * nc
-            if len(inc_idx):
-                t_inc = torch.from_numpy(inc_idx)
-                new = pol.encode_frames(self._float(newest[t_inc]))
-                prev_feats = self._feats[torch.from_numpy(rows[inc_idx]), 1:]
-                feats[t_inc] = torch.cat([prev_feats, new[:, None]], dim=1)
-                self.encoded_frames += len(inc_idx)
-        self._feats = feats
-        self._last = newest
-        self._row = {i: k for k, i in enumerate(ids)}
-        return feats
+        store = self._store
+        rows, cont = store.continuing(ids, rasters)
+        q = store.advance(rows[cont])
+        inc_idx, full_idx = np.flatnonzero(cont), np.flatnonzero(~cont)
+        t = _strided_tensor(rasters)
+        if len(full_idx):  # new, reset or discontinued agents: their whole window
+            frames = self._float(torch.from_numpy(rasters[full_idx]))
+            store.feats[torch.from_numpy(rows[full_idx]), q:q + store.n_cond] = pol.encode_frames(frames)
+            self.encoded_frames += len(full_idx) * store.n_cond
+        if len(inc_idx):  # the common case: one new frame per agent
+            newest = t[:, -1] if len(full_idx) == 0 else torch.from_numpy(rasters[inc_idx, -1])
+            store.feats[torch.from_numpy(rows[inc_idx]), q + store.n_cond - 1] = \
+                pol.encode_frames(self._float(newest))
+            self.encoded_frames += len(inc_idx)
+        store.keep(ids, rows, rasters[:, -1])
+        return store.window(rows)
 
     @torch.inference_mode()
     def act(self, obs: Observation) -> np.ndarray:
@@ -320,11 +306,85 @@ def _strided_tensor(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a))
 
 
-def _words(frames: torch.Tensor) -> torch.Tensor:
+class _FeatureStore:
+    """The per-frame features of each agent's recent frames, for `PolicyController`'s cache.
+
+    `feats` (capacity, 2 * n_cond, c_f, 14, 3): row r holds agent r's frame features in time order; the
+    current window of every agent is the slice [q, q + n_cond) (`q` shared by all rows), so a step
+    advances q by one and writes the newest frame at q + n_cond - 1; once the slice reaches the end, the
+    last n_cond - 1 frames move to the front (one copy every n_cond + 1 steps).  `last` (capacity, 4,
+    117, 24) uint8: each row's newest raw frame, to check that a window continues.  Rows of agents absent
+    from a step are freed."""
+
+    def __init__(self, config) -> None:
+        self.n_cond = config.n_cond
+        self.shape = (config.per_frame_channels, 14, 3)
+        self.frame_shape = (config.channels, 117, 24)
+        self.feats = torch.empty(0, 2 * self.n_cond, *self.shape)
+        self.last = np.empty((0, *self.frame_shape), dtype=np.uint8)
+        self.q = 0
+        self.row: dict = {}
+        """Agent id -> its row."""
+
+    def forget(self, ids) -> None:
+        for i in ids:
+            self.row.pop(i, None)
+
+    def continuing(self, ids: tuple, rasters: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """-> (rows (n,) int64: each agent's row, new agents given free ones; continuing (n,) bool: the
+        agent's window is its cached one shifted by one frame) for windows rasters (n, n_cond, 4, H, W)
+        uint8.  Grows the store where needed."""
+        n = len(ids)
+        rows = np.array([self.row.get(i, -1) for i in ids], dtype=np.int64)
+        cont = rows >= 0
+        if cont.any():
+            idx = np.flatnonzero(cont)
+            # NumPy's fancy indexing copies whole frames (torch's gathers element by element).
+            same = (_words(rasters[idx, -2]) == _words(self.last[rows[idx]])).all(1)
+            cont[idx[~same]] = False
+        taken = np.zeros(max(self.feats.shape[0], n), dtype=bool)
+        taken[rows[cont]] = True
+        new = np.flatnonzero(~cont)
+        rows[new] = np.flatnonzero(~taken)[:len(new)]
+        if n > self.feats.shape[0]:
+            self._grow(n)
+        return rows, cont
+
+    def _grow(self, n: int) -> None:
+        cap = max(n, 2 * self.feats.shape[0])
+        feats = torch.empty(cap, *self.feats.shape[1:])
+        feats[:self.feats.shape[0]] = self.feats
+        last = np.zeros((cap, *self.frame_shape), dtype=np.uint8)
+        last[:self.last.shape[0]] = self.last
+        self.feats, self.last = feats, last
+
+    def advance(self, rows: np.ndarray) -> int:
+        """Move the windows on by one frame (rows: the continuing agents' rows, whose last n_cond - 1
+        frames must survive a wrap).  -> the new window start q."""
+        q = self.q + 1
+        if q + self.n_cond > self.feats.shape[1]:
+            if len(rows):
+                t = torch.from_numpy(rows)
+                self.feats[t, :self.n_cond - 1] = self.feats[t, q:q + self.n_cond - 1]
+            q = 0
+        self.q = q
+        return q
+
+    def keep(self, ids: tuple, rows: np.ndarray, newest: np.ndarray) -> None:
+        """Remember this step's agents (rows) and their newest frames (n, 4, 117, 24) uint8."""
+        self.last[rows] = newest
+        self.row = dict(zip(ids, rows.tolist(), strict=True))
+
+    def window(self, rows: np.ndarray) -> torch.Tensor:
+        """(n, n_cond, c_f, 14, 3) contiguous: the current windows of the agents in rows (one gather)."""
+        return self.feats[:, self.q:self.q + self.n_cond].index_select(0, torch.from_numpy(rows))
+
+
+def _words(frames: np.ndarray) -> np.ndarray:
     """(n, ...) uint8 -> (n, k) int64 views (a frame of 4 x 117 x 24 bytes is 1404 words): 8x fewer
     comparisons."""
-    flat = frames.reshape(frames.shape[0], -1)
-    return flat.view(torch.int64) if flat.shape[1] % 8 == 0 else flat
+    flat = np.ascontiguousarray(frames).reshape(frames.shape[0], -1)
+    return flat.view(np.int64) if flat.shape[1] % 8 == 0 else flat
 
 
 def make_cfm_pl(checkpoint: str = "") -> PolicyController:

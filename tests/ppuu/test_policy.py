@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -105,13 +107,57 @@ def test_controller_cache_matches_the_uncached_policy(tmp_path):
         obs = _obs(frames[order, sl], states[order, -20:], [ids[i] for i in order])
         got = ctl.act(obs)
         want = pol.act(frames[order, sl], states[order, -20:]).double().numpy()
-        np.testing.assert_allclose(got, want, atol=1e-5)
+        np.testing.assert_array_equal(got, want)  # bit for bit: the cache changes no float
     # 3 full windows, then one new frame per agent and step, and b's second full window.
     assert ctl.encoded_frames == 3 * 20 + 5 * 3 - 1 + 20
     # A window that does not continue the cached one (another episode under the same id) is re-encoded.
     before = ctl.encoded_frames
     ctl.act(_obs(frames[:, 0:20].flip(0), states[:, -20:], ids))
     assert ctl.encoded_frames - before == 3 * 20
+
+
+def test_shipped_cache_is_bit_identical_to_the_uncached_pass_as_agents_come_and_go():
+    """The shipped cpu-preset policy's feature cache over 45 steps (the store wraps twice) of 24-30
+    agents (the batched convolution path of >= 16): agents leave and enter (freed rows reused), come in
+    another order, are reset, return after a step away, continue a window that does not match; windows
+    are strided ring-buffer views or copies.  Every step's actions equal the from-scratch forward pass
+    on the same windows bit for bit, and only the agents whose window does not continue are encoded in
+    full."""
+    ctl = make_controller("cfm-km-pl")
+    pol = ctl.policy
+    steps, n_all = 45, 32
+    data = synthetic_batch(n_all, 20, steps, torch.Generator().manual_seed(11))
+    frames = with_ego(torch.cat([data.context_images, data.target_images], 1), data.ego_images)
+    u8 = (frames * 255).round().to(torch.uint8).numpy()  # (32, 65, 4, 117, 24)
+    states = torch.cat([data.context_states, data.target_states], 1)
+    present = list(range(24))
+    for t in range(steps):
+        if t == 5:  # three leave, four enter (the freed rows are reused)
+            present = [i for i in present if i not in (2, 7, 11)] + [24, 25, 26, 27]
+        if t == 9:
+            present = present[::-1]
+        if t == 13:
+            ctl.reset(["agent4"])
+        if t == 17:  # agent 3 misses a step, comes back at 18: its window is encoded in full
+            present = [i for i in present if i != 3]
+        if t == 18:
+            present = present + [3, 28, 29]
+        rows = np.array(present)
+        if t % 3 == 0 and rows.tolist() == sorted(rows.tolist()) and rows.tolist() == list(range(len(rows))):
+            win = u8[: len(rows), t:t + 20]  # a strided view, as the co-simulation's ring buffers give
+        else:
+            win = u8[rows, t:t + 20]
+        ids = [f"agent{i}" for i in rows]
+        if t == 30:  # two agents swap ids for a step: neither window continues its cached one
+            ids[0], ids[1] = ids[1], ids[0]
+        st = states[rows, t:t + 20]
+        before = ctl.encoded_frames
+        obs = _obs(torch.zeros(len(rows), 1, 1, 1, 1), st, ids)
+        got = ctl.act(dataclasses.replace(obs, rasters=win if t % 2 == 0 else np.ascontiguousarray(win)))
+        want = pol.act(torch.from_numpy(np.ascontiguousarray(win)).float() / 255.0, st).double().numpy()
+        np.testing.assert_array_equal(got, want, err_msg=f"step {t}")
+        full = {0: 24, 5: 4, 13: 1, 18: 3, 30: 2, 31: 2}.get(t, 0)  # 31: the ids swap back
+        assert ctl.encoded_frames - before == full * 20 + (len(rows) - full), t
 
 
 def test_registered_with_checkpoints():

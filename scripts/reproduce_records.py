@@ -97,6 +97,20 @@ def _data_dir(slot: str, txt: Path, tmp: Path) -> Path:
     return d
 
 
+def _traffic_current(traffic: str, seen: dict[str, bool]) -> bool:
+    """Whether a record's traffic mix still names checkpoints we ship (a 'NAME@REF#HASH' of weights
+    since retrained is refused by `cosim.specs.validate_traffic`)."""
+    if traffic not in seen:
+        from cosim.specs import validate_traffic
+
+        try:
+            validate_traffic(traffic)
+            seen[traffic] = True
+        except InputError:
+            seen[traffic] = False
+    return seen[traffic]
+
+
 def sample(records: list, per_cell: int, total: int) -> list:
     """`per_cell` records of each (controller, traffic) cell, evenly through it, round robin over the
     cells until `total`."""
@@ -134,6 +148,7 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     recordings, checkpoints = _recordings_by_hash(args.data), _checkpoints_by_hash()
     skip = {s for s in args.skip.split(",") if s}
+    traffic_ok: dict[str, bool] = {}
     usable, why = [], defaultdict(int)
     for f in files:
         for r in read_results(f):
@@ -143,6 +158,8 @@ def main(argv=None) -> int:
                 why["data not in the cache"] += 1
             elif r.checkpoint and r.checkpoint not in checkpoints:
                 why["checkpoint not shipped"] += 1
+            elif not _traffic_current(r.traffic, traffic_ok):
+                why["traffic checkpoint not shipped (retrained since)"] += 1
             elif r.steps > args.max_steps:
                 why[f"longer than {args.max_steps} steps"] += 1
             else:

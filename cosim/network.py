@@ -34,9 +34,8 @@ import numpy as np
 from cosim.errors import InputError
 from ppuu.raster_spec import LANE_WIDTH
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-I80_DIR = REPO_ROOT / "sumo_nets" / "i80"
-"""Plain-XML sources and built nets of the I-80 study area."""
+I80_DIR = Path(__file__).resolve().parent / "sumo_nets" / "i80"
+"""Plain-XML sources and built nets of the I-80 study area (package data: shipped in the wheel)."""
 DEFAULT_NET = I80_DIR / "i80.net.xml"
 """The bundled I-80 net (no lane restrictions)."""
 HOV_NET = I80_DIR / "i80_hov.net.xml"
@@ -69,7 +68,8 @@ class NetFileError(NetworkError, InputError):
     SUMO sees the file."""
 
 
-BUILD_NET_HINT = "rebuild the bundled nets with `python scripts/make_dataset.py build-net`"
+BUILD_NET_HINT = ("rebuild the bundled nets with `python scripts/make_dataset.py build-net` "
+                  "(installed: `i80-cosim make-dataset build-net`)")
 
 
 # -- building -------------------------------------------------------------------------------------
@@ -265,7 +265,7 @@ class RoadMap:
 
     @classmethod
     def default(cls) -> RoadMap:
-        """The bundled I-80 net (sumo_nets/i80/i80.net.xml)."""
+        """The bundled I-80 net (cosim/sumo_nets/i80/i80.net.xml)."""
         return cls.load(DEFAULT_NET)
 
     @classmethod

@@ -37,8 +37,11 @@ HASH_DIGITS = 16
 
 @lru_cache(maxsize=1)
 def code_version() -> str:
-    """`git describe` of the checkout, or the package version outside git."""
+    """`git describe` of the checkout, or the package version outside git (an installed wheel: its
+    site-packages is no checkout even where it lies inside one, as a venv in a repository does)."""
     root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return _package_version()
     try:
         out = subprocess.run(
             ["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True, text=True, timeout=5
@@ -47,6 +50,10 @@ def code_version() -> str:
             return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
         pass
+    return _package_version()
+
+
+def _package_version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
     try:

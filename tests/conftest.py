@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import sys
 from pathlib import Path
@@ -17,8 +18,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load_script(name: str):
-    """scripts/NAME.py as a module (scripts/ is not a package), registered in sys.modules under its name
+    """The command behind scripts/NAME.py: cosim.cli.NAME (scripts/NAME.py is a shim that runs it).  A
+    script with no module there is loaded from its file, registered in sys.modules under its name
     (dataclasses defined in it look their module up there)."""
+    if (ROOT / "cosim" / "cli" / f"{name}.py").is_file():
+        return importlib.import_module(f"cosim.cli.{name}")
     spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import gzip
 import hashlib
-import importlib.util
 import json
 import re
 import subprocess
@@ -38,11 +37,10 @@ SLOT_FILE = f"trajectories-{SLOT}.txt"
 
 
 def _make_dataset():
-    """scripts/make_dataset.py as a module (scripts/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("make_dataset", REPO / "scripts" / "make_dataset.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """The command of scripts/make_dataset.py (cosim.cli.make_dataset)."""
+    from cosim.cli import make_dataset
+
+    return make_dataset
 
 
 def _rows(n_vehicles: int = 3, n_frames: int = 30) -> np.ndarray:
@@ -160,7 +158,7 @@ def test_bad_input_is_one_clear_line(name, tmp_path, monkeypatch, capsys):
         line = _one_line(capsys.readouterr().err)
     elif check == "record":
         md = _make_dataset()
-        monkeypatch.setattr(md, "record", lambda *a, **k: pytest.fail("simulated before checking --out"))
+        monkeypatch.setattr("cosim.record.record", lambda *a, **k: pytest.fail("simulated before --out"))
         out = target if target.name in ("plain-file", "sub") else target.parent
         assert md.main(["record", "--slot", SLOT, "--minutes", "0.1", "--out", str(out), "--quiet"]) == 2
         line = _one_line(capsys.readouterr().err)
@@ -213,7 +211,7 @@ def test_a_bad_net_file_names_build_net(tmp_path, content):
 
 def test_record_with_a_bad_net_stops_before_simulating(tmp_path, monkeypatch, capsys):
     md = _make_dataset()
-    monkeypatch.setattr(md, "record", lambda *a, **k: pytest.fail("simulated with a bad net"))
+    monkeypatch.setattr("cosim.record.record", lambda *a, **k: pytest.fail("simulated with a bad net"))
     net = tmp_path / "none.net.xml"
     assert md.main(["record", "--out", str(tmp_path), "--net", str(net), "--quiet"]) == 2
     assert "make_dataset.py build-net" in _one_line(capsys.readouterr().err)
@@ -288,10 +286,9 @@ OUT_CASES = {
 def test_out_must_be_a_regular_file_or_absent(name, tmp_path, monkeypatch, capsys):
     make, expected = OUT_CASES[name]
     out = make(tmp_path)
-    spec = importlib.util.spec_from_file_location("run_cosim_out", REPO / "scripts" / "run_cosim.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    monkeypatch.setattr(module, "run_batch", lambda *a, **k: pytest.fail("ran before checking --out"))
+    from cosim.cli import run_cosim as module
+
+    monkeypatch.setattr("cosim.evaluate.run_batch", lambda *a, **k: pytest.fail("ran before checking --out"))
     assert module.main(["--controller", "idm", "--out", str(out), "--quiet"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith(f"error: --out {out}: ") and expected in line, line

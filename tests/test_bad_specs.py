@@ -21,10 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(f"script_{name}", REPO / "scripts" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """The command of scripts/NAME.py (cosim.cli.NAME)."""
+    return importlib.import_module(f"cosim.cli.{name}")
 
 
 def _never(*args, **kwargs):
@@ -94,7 +92,7 @@ RUN_COSIM_CASES = [
 def test_run_cosim_bad_input_is_one_line_and_exit_2(case, slot_dir, tmp_path, capsys, monkeypatch):
     _, argv, expected = case
     module = _script("run_cosim")
-    monkeypatch.setattr(module, "run_batch", _never)
+    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
     import cosim.scenarios
 
     monkeypatch.setattr(cosim.scenarios, "run_stress", _never)
@@ -198,7 +196,7 @@ def test_bad_checkpoints_are_refused_before_the_first_episode(case, tmp_path, ca
     _, kind, what, argv, expected = case
     ckpt = _bad_checkpoint(kind, what, tmp_path)
     module = _script("run_cosim")
-    monkeypatch.setattr(module, "run_batch", _never)
+    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
     out = tmp_path / "r.jsonl"
     argv = [a.replace("@CKPT", str(ckpt)) for a in argv]
     rc = module.main(argv + ["--out", str(out), "--quiet"])
@@ -236,7 +234,7 @@ EVALUATE_CASES = [
 def test_evaluate_bad_input_is_one_line_and_exit_2(case, slot_dir, tmp_path, capsys, monkeypatch):
     _, argv, expected = case
     module = _script("evaluate")
-    monkeypatch.setattr(module, "run_batch", _never)
+    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
     out = tmp_path / "r.jsonl"
     if "@DATA" in argv:
         argv = [a for a in argv if a != "@DATA"]

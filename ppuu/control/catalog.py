@@ -1,8 +1,9 @@
 """The one list of controllers: name -> factory, kind, and what a name implies (DESIGN.md §5).
 
-It imports the implementations and none of them imports it, so adding a controller is its own module
-plus one `Entry` line below (docs/design-notes.md, "Adding a controller").  Everything that lists or
-builds controllers by name reads this: the co-simulation's spec validator and factory
+It names the implementations ('module:factory', imported when an entry's factory is first used, so
+that the names and kinds cost no torch import) and none of them imports it, so adding a controller is
+its own module plus one `Entry` line below (docs/design-notes.md, "Adding a controller").  Everything
+that lists or builds controllers by name reads this: the co-simulation's spec validator and factory
 (cosim.specs, cosim.controller_factory), the traffic names (cosim.traffic.base), the video's colours
 (cosim.video), the table scripts, `scripts/train_policy.py --method` and the policy trainer
 (ppuu.train.policy: the forward-model variant each policy learns through).
@@ -13,17 +14,12 @@ it learns through), 'planner' (MPC), 'expert' (the log's own actions).
 
 from __future__ import annotations
 
-import functools
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ppuu.control import cfm_km_mpc
 from ppuu.control.base import Controller, Factory
-from ppuu.control.baselines import ExpertController, IdmController, KeepLaneController
-from ppuu.control.dfm_km_mpc import make_dfm_km_mpc, make_dfm_km_mpc_fast
-from ppuu.control.policy import make_cfm_km_pl, make_cfm_pl, make_dfm_km_pl
-from ppuu.models.policy import shipped_policy
 
 KINDS = ("baseline", "policy", "planner", "expert")
 
@@ -34,8 +30,9 @@ class Entry:
 
     name: str
     """What `--controller`, `--traffic` and episode keys call it."""
-    factory: Factory
-    """Builds it; its keyword arguments are its options (ppuu.control.base.configure)."""
+    target: str
+    """'module:attribute' of its factory, imported on first use (`factory`): the names and kinds are read
+    without importing torch (a command's --help, its flag checks)."""
     kind: str
     """One of KINDS."""
     fm_variant: str = ""
@@ -44,6 +41,11 @@ class Entry:
     """For a factory that takes a `checkpoint`: the path it loads without one (a shipped file), so that
     an episode key names those weights."""
 
+    @property
+    def factory(self) -> Factory:
+        """Builds it; its keyword arguments are its options (ppuu.control.base.configure)."""
+        return _resolve(self.target)
+
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"catalog entry {self.name}: kind {self.kind!r} not one of {', '.join(KINDS)}")
@@ -51,20 +53,37 @@ class Entry:
             raise ValueError(f"catalog entry {self.name}: a policy, and only a policy, names its fm_variant")
 
 
+def _resolve(target: str):
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
 def _shipped(method: str) -> Callable[[], Path]:
-    return functools.partial(shipped_policy, method, 1)
+    def path() -> Path:
+        from ppuu.models.policy import shipped_policy
+
+        return shipped_policy(method, 1)
+
+    return path
 
 
+def _cfm_km_mpc_checkpoint() -> Path:
+    from ppuu.control import cfm_km_mpc
+
+    return cfm_km_mpc.default_checkpoint()
+
+
+_BASE, _POLICY = "ppuu.control.baselines", "ppuu.control.policy"
 CATALOG: dict[str, Entry] = {e.name: e for e in (
-    Entry("expert", ExpertController, "expert"),
-    Entry("keep-lane", KeepLaneController, "baseline"),
-    Entry("idm", IdmController, "baseline"),
-    Entry("cfm-pl", make_cfm_pl, "policy", "cfm", _shipped("cfm-pl")),
-    Entry("cfm-km-pl", make_cfm_km_pl, "policy", "cfm-km", _shipped("cfm-km-pl")),
-    Entry("dfm-km-pl", make_dfm_km_pl, "policy", "dfm-km", _shipped("dfm-km-pl")),
-    Entry("cfm-km-mpc", cfm_km_mpc.make_cfm_km_mpc, "planner", "", cfm_km_mpc.default_checkpoint),
-    Entry("dfm-km-mpc", make_dfm_km_mpc, "planner"),
-    Entry("dfm-km-mpc-fast", make_dfm_km_mpc_fast, "planner"),
+    Entry("expert", f"{_BASE}:ExpertController", "expert"),
+    Entry("keep-lane", f"{_BASE}:KeepLaneController", "baseline"),
+    Entry("idm", f"{_BASE}:IdmController", "baseline"),
+    Entry("cfm-pl", f"{_POLICY}:make_cfm_pl", "policy", "cfm", _shipped("cfm-pl")),
+    Entry("cfm-km-pl", f"{_POLICY}:make_cfm_km_pl", "policy", "cfm-km", _shipped("cfm-km-pl")),
+    Entry("dfm-km-pl", f"{_POLICY}:make_dfm_km_pl", "policy", "dfm-km", _shipped("dfm-km-pl")),
+    Entry("cfm-km-mpc", "ppuu.control.cfm_km_mpc:make_cfm_km_mpc", "planner", "", _cfm_km_mpc_checkpoint),
+    Entry("dfm-km-mpc", "ppuu.control.dfm_km_mpc:make_dfm_km_mpc", "planner"),
+    Entry("dfm-km-mpc-fast", "ppuu.control.dfm_km_mpc:make_dfm_km_mpc_fast", "planner"),
 )}
 """Every controller, by name."""
 

@@ -7,7 +7,6 @@ import hashlib
 import json
 import math
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -181,12 +180,8 @@ def test_longest_run():
 
 
 def _make_dataset_main(argv):
-    scripts = Path(__file__).resolve().parents[2] / "scripts"
-    sys.path.insert(0, str(scripts))
-    try:
-        import make_dataset
-    finally:
-        sys.path.remove(str(scripts))
+    from cosim.cli import make_dataset
+
     return make_dataset.main(argv)
 
 

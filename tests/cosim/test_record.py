@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.util
 import json
 
 import numpy as np
@@ -13,7 +12,7 @@ import pytest
 
 from cosim.collision import box_corners, overlaps
 from cosim.errors import InputError
-from cosim.network import DEFAULT_NET, HOV_NET, REPO_ROOT, RoadMap
+from cosim.network import DEFAULT_NET, HOV_NET, RoadMap
 from cosim.ngsim import FOOT, read_ngsim, to_tracks
 from cosim.record import (
     CACHE_ENV,
@@ -36,10 +35,9 @@ QUICK = dataclasses.replace(SLOTS["0400-0415"], warmup_s=30.0)
 
 
 def make_dataset(argv: list[str]) -> int:
-    """scripts/make_dataset.py's main (scripts/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("make_dataset", REPO_ROOT / "scripts" / "make_dataset.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    """scripts/make_dataset.py's main (cosim.cli.make_dataset)."""
+    from cosim.cli import make_dataset as module
+
     return module.main(argv)
 
 

@@ -4,7 +4,6 @@ bad input exits 2 with one line."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 from pathlib import Path
 
@@ -19,11 +18,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _script():
-    path = ROOT / "scripts" / "train_forward_model.py"
-    spec = importlib.util.spec_from_file_location("train_forward_model", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The command of scripts/train_forward_model.py (cosim.cli.train_forward_model)."""
+    from cosim.cli import train_forward_model
+
+    return train_forward_model
 
 
 def _losses(path: Path) -> list[float]:

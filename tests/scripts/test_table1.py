@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from cosim.cli import table1  # scripts/table1.py runs it
 from cosim.results import EpisodeKey, EpisodeResult
 from cosim.specs import file_hash
 from cosim.test_egos import FORMAT, VERSION
@@ -18,15 +19,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SLOT = "0500-0515"
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("table1", ROOT / "scripts" / "table1.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["table1"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-table1 = _load()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,57 @@
+#!/usr/bin/env python3
+"""Crash-rate rows of the learned policies, mean +- std over their seeds, beside the paper's numbers.
+
+  python scripts/evaluate.py --slots 0400-0415,0500-0515,0515-0530 --episodes 17 \\
+      --methods cfm-pl@ppuu/assets/policy/cfm-pl-cpu-s1.safetensors,... --traffic replay,sumo \\
+      --out runs/policies.jsonl
+  python scripts/policy_crash_table.py runs/policies.jsonl --table docs/data/policy-crash-rates.md
+
+evaluate.py's own table groups episodes by controller name, so the three seeds of a method would be
+pooled; here the records are split by their checkpoint hash (cosim.specs.file_hash of the file), one
+failure rate per seed, then the mean and (sample) standard deviation over the seeds per method and
+traffic (cosim.tables, shared with scripts/table1.py).  Failure = any outcome but success (collision,
+off-road, timeout / end of log), the paper's "episode failure rate".
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("records", nargs="+", help="JSONL files of evaluate.py / run_cosim.py")
+    p.add_argument("--policies", default=None, help="directory of METHOD-cpu-sSEED checkpoints (default: "
+                   "ppuu/assets/policy)")
+    p.add_argument("--table", default=None, help="write the Markdown table here")
+    args = p.parse_args(argv)
+
+    from cosim.results import read_results
+    from cosim.specs import file_hash
+    from cosim.tables import group, markdown_table, summarise
+    from ppuu.models.policy import ASSETS
+
+    pdir = Path(args.policies) if args.policies else ASSETS
+    seed_of = {}
+    for f in sorted(pdir.glob("*-cpu-s*.safetensors")):
+        method, _, seed = f.stem.rpartition("-cpu-s")
+        seed_of[(method, file_hash(f))] = int(seed)
+
+    def cell(r):
+        seed = seed_of.get((r.controller, r.checkpoint))
+        return None if seed is None else (r.controller, r.traffic, seed)
+
+    records = [r for path in args.records for r in read_results(path)]
+    groups = group(records, cell)
+    text = markdown_table([summarise(m, t, seeds) for (m, t), seeds in sorted(groups.items())])
+    print(text)
+    if args.table:
+        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.table).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

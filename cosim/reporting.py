@@ -3,7 +3,9 @@
 Records of several evaluation protocols (`cosim.protocols`) are never pooled: the summary has a line per
 protocol and the table a `protocol` column (rows of one setting side by side) and `success alt %` (V's
 success_rate_alt) as soon as any record is not 'strict'; records of 'strict' alone give the table as
-before."""
+before.  Every rate of the table that decides a comparison (success, collision) has its 95 % Wilson
+interval beside it (`cosim.intervals`: the count is what is known); `table` builds it, `markdown_table`
+writes it as Markdown and `cosim.table_writers.render` as CSV or LaTeX too."""
 
 from __future__ import annotations
 
@@ -12,7 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from cosim.intervals import wilson
 from cosim.results import EpisodeResult
+from cosim.table_writers import Table, render
 
 
 def rates(results: Sequence[EpisodeResult]) -> dict:
@@ -75,24 +79,41 @@ def _summary(results: Sequence[EpisodeResult]) -> list[str]:
     ]
 
 
-def markdown_table(results: Sequence[EpisodeResult],
-                   by=("controller", "predictor", "options", "traffic", "sumo")) -> str:
+def _wilson_pct(k: int, n: int) -> str:
+    lo, hi = wilson(k, n)
+    return f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def table(results: Sequence[EpisodeResult], by=("controller", "predictor", "options", "traffic", "sumo")
+          ) -> Table:
     """A crash-rate table grouped by the given result fields (and by protocol, with a `success alt %`
-    column, where any record is not of the 'strict' protocol: the protocols side by side)."""
+    column, where any record is not of the 'strict' protocol: the protocols side by side); success and
+    collision with their 95 % Wilson intervals."""
     several = protocols_of(results) not in ([], ["strict"])
     if several and "protocol" not in by:
         by = (*by, "protocol")
     groups = defaultdict(list)
     for r in results:
         groups[tuple(getattr(r, f) for f in by)].append(r)
-    head = [*by, "episodes", "success %", *(["success alt %"] if several else []), "collision %",
-            "ahead / behind / side", "off-road %", "timeout %", "distance m", "ms/step"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = [*by, "episodes", "success %", "success 95 % CI", *(["success alt %"] if several else []),
+            "collision %", "collision 95 % CI", "ahead / behind / side", "off-road %", "timeout %",
+            "distance m", "ms/step"]
+    rows = []
     for g in sorted(groups):
-        s = rates(groups[g])
-        lines.append("| " + " | ".join([*(str(v) or "-" for v in g), str(s["episodes"]),
-            f"{s['success']:.1f}", *([f"{s['success_alt']:.1f}"] if several else []), f"{s['collision']:.1f}",
+        rs = groups[g]
+        s = rates(rs)
+        n = s["episodes"]
+        rows.append(tuple([*(str(v) or "-" for v in g), str(n), f"{s['success']:.1f}",
+            _wilson_pct(sum(r.success for r in rs), n), *([f"{s['success_alt']:.1f}"] if several else []),
+            f"{s['collision']:.1f}", _wilson_pct(sum(r.outcome == "collision" for r in rs), n),
             f"{s['collision_ahead']:.0f} / {s['collision_behind']:.0f} / {s['collision_side']:.0f}",
             f"{s['off_road']:.1f}", f"{s['timeout']:.1f}", f"{s['distance_m']:.0f}",
-            f"{s['ms_per_step']:.1f}"]) + " |")
-    return "\n".join(lines)
+            f"{s['ms_per_step']:.1f}"]))
+    return Table(tuple(head), tuple(rows), tuple("l" if j < len(by) else "r" for j in range(len(head))))
+
+
+def markdown_table(results: Sequence[EpisodeResult],
+                   by=("controller", "predictor", "options", "traffic", "sumo")) -> str:
+    """`table(results, by)` as Markdown (no trailing newline), all-'-' columns dropped (e.g. `sumo` when
+    no record has SUMO overrides)."""
+    return render(table(results, by), "md").rstrip("\n")

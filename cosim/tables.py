@@ -5,6 +5,11 @@ Shared by `scripts/policy_crash_table.py` (seeds from the checkpoint hash) and `
 (seeds from the grid).  Failure = any outcome but success (collision, off-road, timeout or end of log),
 the paper's "episode failure rate"; a cell run with a step cap shorter than an episode (`capped`) counts
 only collisions and off-road as failures, since an episode cut at the cap has not failed.
+
+Every cell carries two 95 % intervals of its failure rate (`cosim.intervals`): a percentile bootstrap of
+the mean over seeds, stratified (episodes resampled within each seed, fixed RNG seed), and Wilson's on
+the pooled count (failures of all the cell's episodes over their number).  `table` builds the rows and
+`cosim.table_writers.render` writes them as Markdown, CSV or LaTeX, all-'-' columns dropped.
 """
 
 from __future__ import annotations
@@ -14,7 +19,9 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+from cosim.intervals import bootstrap_mean_over_seeds, wilson
 from cosim.results import EpisodeResult
+from cosim.table_writers import Table, render
 
 PAPER_REPLAY = {"cfm-pl": "25.2 ± 3.0", "cfm-km-pl": "15.1 ± 1.9", "cfm-km-mpc": "25.4 ± 1.4",
                 "dfm-km-mpc": "13.2 ± 1.2"}
@@ -73,6 +80,12 @@ class CellSummary:
     """Controller-driven traffic vehicles that left the road, per episode."""
     capped: int | None = None
     """The step cap of a cell whose episodes were cut short (None: full episodes)."""
+    failures: int = 0
+    """Failed episodes of all seeds (pooled; of sum(episodes))."""
+    failure_bootstrap: tuple[float, float] = (0.0, 0.0)
+    """[%] 95 % stratified percentile-bootstrap interval of failure.mean (`cosim.intervals`)."""
+    failure_wilson: tuple[float, float] = (0.0, 0.0)
+    """[%] 95 % Wilson interval of the pooled failure rate failures / sum(episodes)."""
 
 
 def is_failure(r: EpisodeResult, capped: bool = False) -> bool:
@@ -85,6 +98,8 @@ def summarise(method: str, traffic: str, by_seed: Mapping[int, Sequence[EpisodeR
     """The summary of one cell from its records per seed (seeds with no records are dropped)."""
     by_seed = {s: list(rs) for s, rs in sorted(by_seed.items()) if rs}
     pct = 100.0
+    failed = [[float(is_failure(r, capped is not None)) for r in rs] for rs in by_seed.values()]
+    k, n = int(sum(map(sum, failed))), sum(map(len, failed))
     return CellSummary(
         method, traffic, tuple(by_seed), tuple(len(rs) for rs in by_seed.values()),
         failure=over_seeds(by_seed, lambda r: is_failure(r, capped is not None), pct),
@@ -93,7 +108,9 @@ def summarise(method: str, traffic: str, by_seed: Mapping[int, Sequence[EpisodeR
         timeout=over_seeds(by_seed, lambda r: r.outcome in TIMEOUTS, pct),
         traffic_collisions=over_seeds(by_seed, lambda r: r.traffic_collisions),
         traffic_off_road=over_seeds(by_seed, lambda r: r.traffic_off_road),
-        capped=capped)
+        capped=capped, failures=k,
+        failure_bootstrap=tuple(pct * v for v in bootstrap_mean_over_seeds(failed)) if n else (0.0, 0.0),
+        failure_wilson=tuple(pct * v for v in wilson(k, n)) if n else (0.0, 0.0))
 
 
 def group(records: Iterable[EpisodeResult], cell_of: Callable[[EpisodeResult], tuple[str, str, int] | None]
@@ -125,29 +142,38 @@ def paper_value(method: str, traffic: str) -> str:
     return "-"
 
 
-def markdown_table(cells: Sequence[CellSummary], traffic_columns: bool = False) -> str:
-    """The Markdown table of `cells` (in the given order).  traffic_columns: add the traffic crashes and
+def _interval(lo_hi: tuple[float, float]) -> str:
+    return f"[{lo_hi[0]:.1f}, {lo_hi[1]:.1f}]"
+
+
+def table(cells: Sequence[CellSummary], traffic_columns: bool = False) -> Table:
+    """The failure table of `cells` (in the given order).  traffic_columns: add the traffic crashes and
     traffic off-road per episode, the step cap and the paper's value in every traffic (else: the paper's
     replay value only, the policy crash table's format)."""
-    if traffic_columns:
-        lines = ["| method | traffic | seeds | episodes per seed | steps | "
-                 "failure % (mean ± std over seeds) | collision % | off-road % | timeout % | "
-                 "traffic crashes / episode | traffic off-road / episode | paper failure % |",
-                 "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
-    else:
-        lines = ["| method | traffic | seeds | episodes per seed | failure % (mean ± std over seeds) | "
-                 "collision % | off-road % | timeout % | paper, replay failure % |",
-                 "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    head = ["method", "traffic", "seeds", "episodes per seed", *(["steps"] if traffic_columns else []),
+            "failure % (mean ± std over seeds)", "95 % CI (bootstrap over seeds)", "failures / episodes",
+            "95 % CI (Wilson, pooled)", "collision %", "off-road %", "timeout %",
+            *(["traffic crashes / episode", "traffic off-road / episode", "paper failure %"]
+              if traffic_columns else ["paper, replay failure %"])]
+    rows = []
     for c in cells:
         n = "/".join(map(str, sorted(set(c.episodes))))
-        rates = f"{c.failure} | {c.collision} | {c.off_road} | {c.timeout}"
+        row = [c.method, c.traffic, str(len(c.seeds)), n]
         if traffic_columns:
-            steps = f"≤ {c.capped}" if c.capped is not None else "full"
-            lines.append(f"| {c.method} | {c.traffic} | {len(c.seeds)} | {n} | {steps} | {rates} | "
-                         f"{c.traffic_collisions.mean:.2f} ± {c.traffic_collisions.std:.2f} | "
-                         f"{c.traffic_off_road.mean:.2f} ± {c.traffic_off_road.std:.2f} | "
-                         f"{paper_value(c.method, c.traffic)} |")
+            row.append(f"≤ {c.capped}" if c.capped is not None else "full")
+        row += [str(c.failure), _interval(c.failure_bootstrap), f"{c.failures} / {sum(c.episodes)}",
+                _interval(c.failure_wilson), str(c.collision), str(c.off_road), str(c.timeout)]
+        if traffic_columns:
+            row += [f"{c.traffic_collisions.mean:.2f} ± {c.traffic_collisions.std:.2f}",
+                    f"{c.traffic_off_road.mean:.2f} ± {c.traffic_off_road.std:.2f}",
+                    paper_value(c.method, c.traffic)]
         else:
-            paper = PAPER_REPLAY.get(c.method, "-") if c.traffic == "replay" else "-"
-            lines.append(f"| {c.method} | {c.traffic} | {len(c.seeds)} | {n} | {rates} | {paper} |")
-    return "\n".join(lines) + "\n"
+            row.append(PAPER_REPLAY.get(c.method, "-") if c.traffic == "replay" else "-")
+        rows.append(tuple(row))
+    align = tuple("l" if h in ("method", "traffic") or h.startswith("paper") else "r" for h in head)
+    return Table(tuple(head), tuple(rows), align)
+
+
+def markdown_table(cells: Sequence[CellSummary], traffic_columns: bool = False) -> str:
+    """`table(cells, traffic_columns)` as Markdown, all-'-' columns dropped."""
+    return render(table(cells, traffic_columns), "md")

@@ -13,8 +13,10 @@ to include mixes, which contain commas themselves, separate the modes with ';'
 slot spread evenly over the slot's log; --egos test takes them from the learning dataset's test split
 (cosim/data/test-egos.json, `cosim.test_egos`: --episodes per slot, spread evenly over the list, on the
 15-minute recordings the dataset was built from; --slots defaults to the list's).  Records are appended
-to --out as they finish; a rerun resumes (and retries error records).  The table (Markdown) groups by
-controller, predictor and traffic.
+to --out as they finish; a rerun resumes (and retries error records).  The table groups by controller,
+predictor and traffic, success and collision with 95 % Wilson intervals (Markdown, CSV or LaTeX by
+--table's suffix or --format; all-'-' columns left out; TABLE.config.json beside it); --report rebuilds
+it from --out's records without running anything.
 Exit status: 0 ok, 1 an episode failed or a record could not be written (one line), 2 bad input (one
 line, before anything runs), 130 interrupted (Ctrl-C; 143 SIGTERM of a --workers run: one line, records
 kept, a rerun resumes).
@@ -24,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings
 
@@ -52,27 +53,38 @@ def main(argv=None) -> int:
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
     p.add_argument("--ray-address", default=None)
     p.add_argument("--out", required=True, help="JSONL file of per-episode records (appended, resumable)")
-    p.add_argument("--table", default=None, help="write the Markdown crash-rate table here")
+    p.add_argument("--table", default=None, help="write the crash-rate table here (format: --format, else "
+                   "the suffix: .csv, .tex for LaTeX, else Markdown) and the run's config beside it, "
+                   "TABLE.config.json")
+    p.add_argument("--format", default=None, choices=["md", "csv", "latex"],
+                   help="--table's format (default: by its suffix)")
+    p.add_argument("--report", action="store_true",
+                   help="only the table of every record in --out (nothing is validated or run)")
     args = p.parse_args(argv)
     from cosim.evaluate import latest_results, run_batch
-    from cosim.reporting import markdown_table, summary_lines
+    from cosim.reporting import summary_lines, table
+    from cosim.table_writers import format_of, render, write_config, write_table
 
-    try:
-        tasks = prepare(args)
-    except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    print(f"{len(tasks)} episodes")
-    backend = args.backend or ("process" if args.workers > 1 else "sequential")
-    results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
-                        ray_address=args.ray_address)
-    for line in summary_lines(results):
-        print(line)
-    table = markdown_table(list(latest_results(args.out).values()))
-    print(table)
+    results, tasks = [], []
+    if not args.report:
+        try:
+            tasks = prepare(args)
+        except InputError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(f"{len(tasks)} episodes")
+        backend = args.backend or ("process" if args.workers > 1 else "sequential")
+        results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,
+                            ray_address=args.ray_address)
+        for line in summary_lines(results):
+            print(line)
+    records = list(latest_results(args.out).values())
+    rows = table(records)
+    print(render(rows, "md").rstrip("\n"))
     if args.table:
-        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.table).write_text(table + "\n")
+        write_table(args.table, render(rows, format_of(args.table, args.format)))
+        write_config(args.table, args, episodes_in_grid=len(tasks) if tasks else None,
+                     records_counted=len(records))
     return EXIT_EPISODE_FAILED if any(r.outcome == "error" for r in results) else EXIT_OK
 
 

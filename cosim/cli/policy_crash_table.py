@@ -25,12 +25,16 @@ def main(argv=None) -> int:
     p.add_argument("records", nargs="+", help="JSONL files of evaluate.py / run_cosim.py")
     p.add_argument("--policies", default=None, help="directory of METHOD-cpu-sSEED checkpoints (default: "
                    "ppuu/assets/policy)")
-    p.add_argument("--table", default=None, help="write the Markdown table here")
+    p.add_argument("--table", default=None, help="write the table here (format: --format, else the suffix: "
+                   ".csv, .tex for LaTeX, else Markdown) and the run's config beside it, TABLE.config.json")
+    p.add_argument("--format", default=None, choices=["md", "csv", "latex"],
+                   help="--table's format (default: by its suffix)")
     args = p.parse_args(argv)
 
     from cosim.results import read_results
     from cosim.specs import file_hash
-    from cosim.tables import group, markdown_table, summarise
+    from cosim.table_writers import format_of, render, write_config, write_table
+    from cosim.tables import group, summarise, table
     from ppuu.models.policy import ASSETS
 
     pdir = Path(args.policies) if args.policies else ASSETS
@@ -45,11 +49,15 @@ def main(argv=None) -> int:
 
     records = [r for path in args.records for r in read_results(path)]
     groups = group(records, cell)
-    text = markdown_table([summarise(m, t, seeds) for (m, t), seeds in sorted(groups.items())])
-    print(text)
+    cells = [summarise(m, t, seeds) for (m, t), seeds in sorted(groups.items())]
+    rows = table(cells)
+    print(render(rows, "md"))
     if args.table:
-        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.table).write_text(text)
+        write_table(args.table, render(rows, format_of(args.table, args.format)))
+        seeds = {f"{m}-cpu-s{s}": h for (m, h), s in sorted(seed_of.items())}
+        write_config(args.table, args, checkpoints=seeds,
+                     cells=[{"method": c.method, "traffic": c.traffic, "seeds": list(c.seeds),
+                             "episodes": list(c.episodes)} for c in cells])
     return 0
 
 

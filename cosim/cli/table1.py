@@ -256,49 +256,90 @@ def report(records, cells: dict, methods: list[str], traffic: list[str], protoco
     return out
 
 
+def grid_config(cells: dict, summaries, episodes: int, records: int) -> dict:
+    """The grid part of TABLE.config.json: per cell (label, traffic, seed, cap) its episode count, the
+    grid's size and how many records the table counted."""
+    from collections import Counter
+
+    count = Counter(cells.values())
+    return {"episodes_in_grid": episodes, "records_counted": records,
+            "cells": [{"method": m, "traffic": t, "seed": s, "max_steps_cap": cap, "episodes": count[c]}
+                      for c in sorted(count, key=lambda c: (c[0], TRAFFIC.index(c[1]), c[2]))
+                      for m, t, s, cap in [c]],
+            "table_rows": [{"method": c.method, "traffic": c.traffic, "seeds": list(c.seeds),
+                            "episodes": list(c.episodes)} for c in summaries]}
+
+
 def plot(cells, path: str | Path, title: str = "") -> None:
-    """Grouped bars of the failure rate per ego method (groups) and traffic (bars), error bars = std over
-    seeds (none for a one-seed cell); capped cells hatched; above each bar its episodes per seed x seeds."""
+    """Grouped bars of the failure rate per ego method (groups) and traffic (bars): bar = mean over
+    seeds, error bar = the 95 % Wilson interval of the pooled rate (`cosim.intervals`; also at 0 %),
+    a 0 % cell a marker on the axis, step-capped cells hatched, the paper's values as black markers
+    (replay: mean ± std; learned traffic: its 1-10 % range).  No title unless given: the caveats are the
+    caption's (docs/interactive.md)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     methods = list(dict.fromkeys(c.method for c in cells))
     traffic = [t for t in TRAFFIC if any(c.traffic == t for c in cells)]
     by = {(c.method, c.traffic): c for c in cells}
-    width = 0.8 / max(len(traffic), 1)
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.4 * len(methods) + 2), 4.8))
+    width = 0.84 / max(len(traffic), 1)
+    colors = plt.get_cmap("tab10").colors
+    with plt.rc_context({"font.size": 12}):
+        _draw(plt, cells, methods, traffic, by, width, colors, path, title)
+
+
+def _draw(plt, cells, methods, traffic, by, width, colors, path, title) -> None:
+    import numpy as np
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from cosim.tables import PAPER_INTERACTIVE, PAPER_REPLAY
+
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.7 * len(methods) + 2), 5.6))
+    paper_lo, paper_hi = (float(v) for v in PAPER_INTERACTIVE.split("-"))
     for j, t in enumerate(traffic):
-        xs, ys, es, hatch, notes = [], [], [], [], []
+        color = colors[j % len(colors)]
         for i, m in enumerate(methods):
             c = by.get((m, t))
-            if c is not None:
-                xs.append(i + (j - (len(traffic) - 1) / 2) * width)
-                ys.append(c.failure.mean)
-                es.append(c.failure.std if c.failure.seeds > 1 else 0.0)
-                hatch.append(c.capped is not None)
-                notes.append(f"{min(c.episodes)}×{len(c.seeds)}")
-        bars = ax.bar(xs, ys, width, yerr=es, capsize=2, label=t)
-        for b, h, x, y, e, note in zip(bars, hatch, xs, ys, es, notes, strict=True):
-            if h:
-                b.set_hatch("//")
-            # Episodes per seed x seeds above each bar: a 0 % bar is visible, and so is the sample size.
-            ax.text(x, min(y + e, 100) + 1.5, note, ha="center", va="bottom", fontsize=5.5, rotation=90)
-    ax.set_xticks(np.arange(len(methods)), methods, rotation=25, ha="right")
+            if c is None:
+                continue
+            x, y = i + (j - (len(traffic) - 1) / 2) * width, c.failure.mean
+            lo, hi = c.failure_wilson
+            ax.bar(x, y, width, color=color, edgecolor="black", linewidth=0.5,
+                   hatch="//" if c.capped is not None else None)
+            ax.errorbar(x, y, yerr=[[max(y - lo, 0.0)], [max(hi - y, 0.0)]], fmt="none", ecolor="black",
+                        elinewidth=1.0, capsize=2.5)
+            if y == 0:  # a 0 % bar has no height: mark it on the axis in the bar's colour
+                ax.plot(x, 0, marker="o", ms=6, color=color, mec="black", mew=0.6, clip_on=False, zorder=4)
+            paper = m.split(" ")[0]
+            if paper in PAPER_REPLAY and t == "replay":
+                mean, std = (float(v) for v in PAPER_REPLAY[paper].split("±"))
+                ax.errorbar(x, mean, yerr=std, fmt="D", ms=7, color="black", mfc="white", mew=1.5,
+                            capsize=3, zorder=5)
+            elif paper in PAPER_REPLAY and t in ("cfm-km-pl", "cfm-pl"):
+                ax.plot([x, x], [paper_lo, paper_hi], color="black", lw=3, solid_capstyle="butt", zorder=5)
+    ax.set_xticks(np.arange(len(methods)), methods, rotation=20, ha="right")
     ax.set_ylabel("episode failure rate [%]")
-    ax.set_ylim(0, 118)
-    ax.legend(title="traffic", fontsize=8, ncol=min(len(traffic), 6), loc="upper center",
-              bbox_to_anchor=(0.5, -0.36))
+    ax.set_ylim(0, 105)
+    ax.set_xlim(-0.6, len(methods) - 0.4)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_axisbelow(True)
+    handles = [Patch(facecolor=colors[j % len(colors)], edgecolor="black", label=t)
+               for j, t in enumerate(traffic)]
     if any(c.capped is not None for c in cells):
-        title = (f"{title}\nhatched: episodes capped in steps (failure = collision or off-road before the "
-                 "cap); above the bars: episodes per seed × seeds")
+        handles.append(Patch(facecolor="white", edgecolor="black", hatch="//", label="step-capped cell"))
+    handles += [Line2D([], [], marker="D", ls="none", color="black", mfc="white", mew=1.5, ms=7,
+                       label="paper, replay (mean ± std)"),
+                Line2D([], [], color="black", lw=3, label=f"paper, learned traffic ({PAPER_INTERACTIVE} %)")]
+    ax.legend(handles=handles, title="traffic", fontsize=10, title_fontsize=11, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0), frameon=False)
     if title:
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=130)
     plt.close(fig)
 
 
@@ -323,7 +364,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
     p.add_argument("--ray-address", default=None)
     p.add_argument("--out", required=True, help="JSONL records (appended; a rerun resumes)")
-    p.add_argument("--table", default=None, help="write the Markdown table here")
+    p.add_argument("--table", default=None, help="write the table here (format: --format, else the suffix: "
+                   ".csv, .tex for LaTeX, else Markdown) and the run's config beside it, TABLE.config.json")
+    p.add_argument("--format", default=None, choices=["md", "csv", "latex"],
+                   help="--table's format (default: by its suffix)")
     p.add_argument("--plot", default=None, help="write the PNG plot here")
     p.add_argument("--report", action="store_true", help="only the table and plot from --out's records")
     p.add_argument("--no-progress", action="store_true")
@@ -382,7 +426,8 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     from cosim.evaluate import latest_results, run_batch
-    from cosim.tables import markdown_table
+    from cosim.table_writers import format_of, render, write_config, write_table
+    from cosim.tables import table
 
     errors = 0
     # With the tasks' keys: records from before the step cap was in the key are found under them.
@@ -401,15 +446,19 @@ def main(argv=None) -> int:
     records = list(usable(latest, tasks).values())
     summaries = report(records, cells, methods, traffic, args.protocols)
     missing = len(tasks) - len(records)
-    text = markdown_table(summaries, traffic_columns=True)
-    if missing:
-        text += f"\n{missing} of the grid's {len(cells)} episodes have no record yet (or an error record).\n"
+    rows = table(summaries, traffic_columns=True)
+    note = f"{missing} of the grid's {len(cells)} episodes have no record yet (or an error record).\n"
+    text = render(rows, "md") + (f"\n{note}" if missing else "")
     print(text)
     if args.table:
-        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.table).write_text(text)
+        fmt = format_of(args.table, args.format)
+        out = render(rows, fmt)
+        if missing and fmt != "csv":
+            out += f"\n{note}" if fmt == "md" else f"% {note}"
+        write_table(args.table, out)
+        write_config(args.table, args, **grid_config(cells, summaries, len(tasks), len(records)))
     if args.plot and summaries:
-        plot(summaries, args.plot, f"failure rate per ego method and traffic (test egos, seeds {args.seeds})")
+        plot(summaries, args.plot)
     if errors:
         print(f"{errors} episodes failed with an error (records in {args.out}; a rerun retries them)",
               file=sys.stderr)

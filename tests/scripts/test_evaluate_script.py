@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -22,4 +23,15 @@ def test_evaluate_writes_records_and_a_table(slot_dir, tmp_path):
     assert sorted((r["controller"], r["traffic"]) for r in records) == [
         ("expert", "replay"), ("idm", "replay"), ("idm", "sumo")]
     text = table.read_text()
-    assert text.startswith("| controller | predictor | options | traffic |") and text.count("\n") == 5
+    # predictor, options and sumo are '-' in every row: left out; the rates carry their Wilson intervals.
+    assert text.startswith("| controller | traffic | episodes | success % | success 95 % CI | collision % |")
+    assert text.count("\n") == 5 and "| expert | replay | 1 | 100.0 | [20.7, 100.0] |" in text
+    assert json.loads((tmp_path / "table.config.json").read_text())["arguments"]["methods"] == "expert,idm"
+    # --report: the same rows from the records alone, here as CSV (by the suffix).
+    csv_path = tmp_path / "table.csv"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--out", str(out),
+                           "--report",
+                           "--table", str(csv_path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.reader(csv_path.open()))
+    assert rows[0][:3] == ["controller", "traffic", "episodes"] and len(rows) == 4

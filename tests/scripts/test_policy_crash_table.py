@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 from pathlib import Path
 
 from cosim.results import EpisodeKey, EpisodeResult, append_result
@@ -28,5 +30,17 @@ def test_rows_split_by_checkpoint_seed(tmp_path, load_script):
         append_result(path, r)
     assert load_script("policy_crash_table").main([str(path), "--table", str(table)]) == 0
     row = [line for line in table.read_text().splitlines() if line.startswith("| cfm-pl")]
-    assert row == ["| cfm-pl | replay | 2 | 2 | 75.0 ± 35.4 | 50.0 ± 70.7 | 25.0 ± 35.4 | 0.0 ± 0.0 | "
-                   "25.2 ± 3.0 |"]
+    # Bootstrap: seed 1's mean is 0, 0.5 or 1, seed 2's always 1 -> [50, 100]; Wilson of 3 / 4.
+    assert row == ["| cfm-pl | replay | 2 | 2 | 75.0 ± 35.4 | [50.0, 100.0] | 3 / 4 | [30.1, 95.4] | "
+                   "50.0 ± 70.7 | 25.0 ± 35.4 | 0.0 ± 0.0 | 25.2 ± 3.0 |"]
+    config = json.loads((tmp_path / "t.config.json").read_text())
+    assert config["arguments"]["records"] == [str(path)] and config["cells"][0]["seeds"] == [1, 2]
+    # The same table as CSV (by the suffix) and LaTeX (by --format).
+    assert load_script("policy_crash_table").main([str(path), "--table", str(tmp_path / "t.csv")]) == 0
+    rows = list(csv.reader((tmp_path / "t.csv").open()))
+    assert rows[1][:8] == ["cfm-pl", "replay", "2", "2", "75.0 ± 35.4", "[50.0, 100.0]", "3 / 4",
+                           "[30.1, 95.4]"]
+    assert load_script("policy_crash_table").main([str(path), "--table", str(tmp_path / "t.txt"),
+                                                   "--format", "latex"]) == 0
+    tex = (tmp_path / "t.txt").read_text()
+    assert tex.startswith("\\begin{tabular}{" + "l" * 2 + "r" * 9 + "l}")

@@ -106,6 +106,11 @@ def test_a_rerun_runs_nothing_new_and_the_table_counts_only_the_grid(ego_list, s
     printed = capsys.readouterr().out
     assert "6 episodes in the grid, 0 to run" in printed
     assert "| cfm-km-pl | replay | 2 | 2 | ≤ 3 |" in printed
+    # Beside the table, the run's config: its arguments and the grid's cells.
+    config = json.loads((tmp_path / "t.config.json").read_text())
+    assert config["arguments"]["seeds"] == "1,2" and config["episodes_in_grid"] == 6
+    assert [(c["method"], c["seed"], c["episodes"]) for c in config["cells"]] == [
+        ("cfm-km-pl", 1, 2), ("cfm-km-pl", 2, 2), ("idm", 1, 2)]
     # Another step cap: the records that timed out at 3 steps do not stand in for 4-step runs.
     steps4 = [a if a != "3" else "4" for a in args]
     assert table1.main(steps4 + ["--report"]) == 0
@@ -160,9 +165,10 @@ def test_table_and_plot_from_synthetic_records(tmp_path):
     assert (b.seeds, b.episodes, b.capped, b.failure.mean, b.timeout.mean) == ((1,), (2,), 20, 50.0, 50.0)
     assert b.traffic_off_road.mean == 3.0
     text = markdown_table(summaries, traffic_columns=True)
-    assert "| cfm-km-pl | cfm-km-pl | 2 | 4 | full | 37.5 ± 17.7 | 12.5 ± 17.7 | 12.5 ± 17.7 | " \
-           "12.5 ± 17.7 | 0.50 ± 0.71 | 0.00 ± 0.00 | 1-10 (range) |" in text
-    assert "| idm | dfm-km-mpc | 1 | 2 | ≤ 20 | 50.0 ± 0.0 |" in text
+    assert "| cfm-km-pl | cfm-km-pl | 2 | 4 | full | 37.5 ± 17.7 | [12.5, 75.0] | 3 / 8 | [13.7, 69.4] | " \
+           "12.5 ± 17.7 | 12.5 ± 17.7 | 12.5 ± 17.7 | 0.50 ± 0.71 | 0.00 ± 0.00 | 1-10 (range) |" in text
+    assert "| idm | dfm-km-mpc | 1 | 2 | ≤ 20 | 50.0 ± 0.0 | [0.0, 100.0] | 1 / 2 | [9.5, 90.5] |" in text
+    assert a.failure_wilson == pytest.approx((13.68, 69.43), abs=0.01)
     png = tmp_path / "p.png"
     table1.plot(summaries, png, "t")
     assert png.read_bytes()[:4] == b"\x89PNG"

@@ -39,6 +39,7 @@ ahead collision does not end the episode, but makes its outcome 'collision' (V's
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -272,8 +273,10 @@ class Episode:
         self._groups: list[AgentGroup] = []
         self._providers: list = []
 
-    def run(self) -> EpisodeResult:
-        """Run to the end with the episode's controller."""
+    def run(self, on_step: Callable[[int, int | None], None] | None = None) -> EpisodeResult:
+        """Run to the end with the episode's controller.  on_step: called after every action with
+        (controlled steps so far, the step cap or None): progress of a long episode (a planner at
+        seconds per step), the caller's to throttle."""
         self.controller.reset((EGO_ID,))
         loop = self.steps()
         try:
@@ -283,6 +286,8 @@ class Episode:
                 action = self.controller.act(obs)
                 self._ms_ctrl += (time.perf_counter() - t0) * 1e3
                 obs = loop.send(action)
+                if on_step is not None:
+                    on_step(self._steps, self.config.max_steps)
         except StopIteration as stop:
             return self._result(stop.value)
         except Exception as exc:  # the batch survives a failed episode: the record carries the error

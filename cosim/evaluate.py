@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Generator, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager, nullcontext
@@ -124,8 +125,9 @@ def _init_worker(parent: int) -> None:
     _limit_threads()
 
 
-def run_task(task: Task) -> EpisodeResult:
-    """Run one episode in this process (the worker function of every backend)."""
+def run_task(task: Task, on_step: Callable[[int, int | None], None] | None = None) -> EpisodeResult:
+    """Run one episode in this process (the worker function of every backend); on_step: see
+    `Episode.run`."""
     from cosim.controller_factory import build_controller
     from cosim.world import get_world
 
@@ -135,7 +137,7 @@ def run_task(task: Task) -> EpisodeResult:
         episode = Episode(world, task.key, controller, task.config)
     except Exception as exc:  # a bad key or missing data: a record, not a dead batch
         return EpisodeResult.failed(task.key, f"{type(exc).__name__}: {exc}")
-    return episode.run()
+    return episode.run(on_step)
 
 
 def run_batch(
@@ -177,11 +179,15 @@ def run_batch(
                 on_result(result)
 
         bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress, leave=False)
-        stream = _execute(todo, backend, workers, ray_address)
+        # In this process (sequential), the bar also shows the running episode's step, refreshed at most
+        # once a second: a planner episode can take an hour, and '0/1' says nothing meanwhile.
+        on_step = step_postfix(bar) if progress and not bar.disable else None
+        stream = _execute(todo, backend, workers, ray_address, on_step)
         try:
             for result in stream:
                 record(result)
                 bar.update(1)
+                bar.set_postfix_str("")
         except KeyboardInterrupt as exc:
             signum = signal.SIGTERM if isinstance(exc, _Terminated) else signal.SIGINT
             raise BatchInterrupted(len(previous) + len(results), len(tasks), out, signum) from None
@@ -199,14 +205,28 @@ def latest_results(path: str | Path, keys: Iterable[EpisodeKey] = ()) -> dict[st
     return with_caps({r.key_id(): r for r in read_results(path)}, keys)
 
 
-def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str | None
+def step_postfix(bar, every_s: float = 1.0) -> Callable[[int, int | None], None]:
+    """An `Episode.run` on_step that writes 'step N/CAP' after `bar`, at most every `every_s` seconds."""
+    last = [0.0]
+
+    def on_step(step: int, cap: int | None) -> None:
+        now = time.monotonic()
+        if now - last[0] >= every_s:
+            last[0] = now
+            bar.set_postfix_str(f"episode step {step}/{cap if cap is not None else '?'}")
+
+    return on_step
+
+
+def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str | None,
+             on_step: Callable[[int, int | None], None] | None = None
              ) -> Generator[EpisodeResult, None, None]:
     if not tasks:
         return
     if backend == "sequential" or (backend == "process" and workers <= 1):
         _limit_threads()
         for t in tasks:
-            yield run_task(t)
+            yield run_task(t, on_step)
     elif backend == "process":
         import multiprocessing as mp
 
@@ -226,7 +246,9 @@ def _execute(tasks: Sequence[Task], backend: str, workers: int, ray_address: str
         try:
             import ray
         except ImportError as exc:
-            raise RuntimeError("the ray backend needs Ray: pip install 'i80-cosim[ray]'") from exc
+            from cosim.specs import RAY_INSTALL
+
+            raise RuntimeError(f"the ray backend needs Ray: {RAY_INSTALL}") from exc
         if not ray.is_initialized():
             ray.init(address=ray_address, include_dashboard=False, log_to_driver=False,
                      runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})

@@ -33,8 +33,10 @@ import fcntl
 import functools
 import hashlib
 import json
+import logging
 import math
 import os
+import sys
 import tempfile
 import warnings
 from collections.abc import Callable, Sequence
@@ -49,6 +51,8 @@ from cosim.ngsim import NGSIM_DTYPE, write_ngsim
 from cosim.results import code_version
 from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
 from ppuu.checkpoints import sha256_file
+
+logger = logging.getLogger(__name__)
 
 FT = 0.3048
 """Metres per foot."""
@@ -454,7 +458,8 @@ def record(
 
     spec: a SlotSpec or the name of one in SLOTS.  minutes: recorded duration (after the warm-up).
     seed: SUMO's --seed and the seed of the vehicle sizes and the noise.  noise: optional tracking
-    noise (off by default).  progress: True for a tqdm bar, or a callback (frames done, total).
+    noise (off by default).  progress: True for a tqdm bar on stderr (over the simulated seconds,
+    warm-up included), or a callback (frames done, total).
     """
     spec = slot_spec(spec) if isinstance(spec, str) else spec
     if minutes <= 0:
@@ -472,7 +477,9 @@ def record(
     if progress is True:
         from tqdm import tqdm
 
-        bar = tqdm(total=warmup_steps + n_frames, desc=f"record {spec.name}", unit="step")
+        bar = tqdm(total=round((warmup_steps + n_frames) * STEP_LENGTH, 1), desc=f"record {spec.name}",
+                   unit="sim s", file=sys.stderr, mininterval=0.5, leave=False,
+                   bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}]")
     tick = progress if callable(progress) else None
 
     cols = _Columns()
@@ -506,7 +513,7 @@ def record(
                 inserted += sim.simulation.getDepartedNumber()
                 sumo_collisions += sim.simulation.getCollidingVehiclesNumber()
                 if bar is not None:
-                    bar.update(1)
+                    bar.update(STEP_LENGTH)
                 ids = veh.getIDList()
                 speed_all = np.array([veh.getSpeed(v) for v in ids])
                 limiter.update(veh, ids, speed_all, sim.simulation.getArrivedIDList())
@@ -734,7 +741,8 @@ def _recording_key(spec: SlotSpec, minutes: float, seed: int, net_file: Path) ->
 
 
 def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
-                      seed: int = DEFAULT_SEED, net_file: str | Path = DEFAULT_NET) -> Path:
+                      seed: int = DEFAULT_SEED, net_file: str | Path = DEFAULT_NET,
+                      progress: bool | None = None) -> Path:
     """Path of a recorded slot file that exists, recording it into `cache_dir()` on first use.
 
     The file name carries a hash of what determines its content, so a change of the code, the net or
@@ -742,6 +750,8 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
     sidecar's sha256 (cut short, edited) is recorded again.  Concurrent callers (a process pool) wait on
     a lock instead of recording twice.  The default 2-minute slot takes about 20-40 s once.  A cache
     directory that cannot be written raises `InputError` (one line naming it and $I80_COSIM_CACHE).
+    A recording is announced on this module's logger (INFO; the command line shows it) and shows a
+    tqdm bar on stderr when `progress` is True, or None (the default) and stderr is a terminal.
     """
     spec = slot_spec(slot)
     net_file = Path(net_file)
@@ -761,7 +771,10 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
             if not _cached_recording_ok(path, warn=False):  # another process may have recorded it
-                rec = record(spec, minutes=minutes, seed=seed, net_file=net_file)
+                logger.info("recording slot %s (%g min after a %g s warm-up, seed %d) into %s, once",
+                            slot, minutes, spec.warmup_s, seed, out_dir)
+                show = _stderr_is_terminal() if progress is None else progress
+                rec = record(spec, minutes=minutes, seed=seed, net_file=net_file, progress=show)
                 try:
                     write_recording(rec, out_dir, stem=stem)
                 except OSError as exc:
@@ -771,6 +784,13 @@ def default_slot_path(slot: str = "0500-0515", minutes: float = DEFAULT_MINUTES,
             fcntl.flock(lock, fcntl.LOCK_UN)
     verified_sha256(path)
     return path
+
+
+def _stderr_is_terminal() -> bool:
+    try:
+        return sys.stderr is not None and sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced or closed stderr
+        return False
 
 
 def _cached_recording_ok(path: Path, warn: bool = True) -> bool:

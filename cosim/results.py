@@ -15,10 +15,10 @@ from __future__ import annotations
 import errno
 import fcntl
 import json
+import logging
 import os
 import stat
 import subprocess
-import sys
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator, Mapping
@@ -28,6 +28,8 @@ from functools import lru_cache
 from pathlib import Path
 
 from cosim.errors import InputError
+
+logger = logging.getLogger(__name__)
 
 OUTCOMES = ("success", "collision", "off_road", "timeout", "log_exhausted", "error")
 
@@ -326,8 +328,7 @@ def results_lock(path: str | Path) -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"waiting for another run on {path} to finish (it holds the file's lock)",
-                  file=sys.stderr, flush=True)
+            logger.warning("waiting for another run on %s to finish (it holds the file's lock)", path)
             fcntl.flock(fd, fcntl.LOCK_EX)
         yield
     finally:

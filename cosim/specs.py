@@ -19,7 +19,9 @@ The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env
 * the evaluation protocol (`--protocol strict|ppuu|v`, `cosim.protocols`) and the step cap it implies;
 * data: the `--data` directory, the slot (a known slot name, or a trajectories file in `--data`), the
   `--vehicle` ids (in the slot's log, with enough frames for the context);
-* output: `--out` must be a writable file (not a directory; its directory writable).
+* output: `--out` must be a writable file (not a directory; its directory writable);
+* the run's means: `--gui` needs a display (`check_gui`), `--backend ray` needs Ray installed
+  (`check_backend`).
 """
 
 from __future__ import annotations
@@ -257,6 +259,27 @@ def check_count(flag: str, value: int, minimum: int = 1) -> int:
     if value < minimum:
         raise InputError(f"{flag} {value}: must be >= {minimum}")
     return value
+
+
+RAY_INSTALL = 'pip install -c constraints.txt -e ".[ray]" (a checkout) or pip install "ray>=2.9"'
+"""How to get Ray: the project's `ray` extra (pyproject.toml), or Ray itself."""
+
+
+def check_gui(gui: bool) -> None:
+    """`--gui` needs a display to open sumo-gui on: $DISPLAY or $WAYLAND_DISPLAY set (without one the
+    episode would fail as 'TraCI server already finished')."""
+    if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError("--gui needs a display (no $DISPLAY or $WAYLAND_DISPLAY); use --video")
+
+
+def check_backend(backend: str | None) -> None:
+    """`--backend ray` needs Ray importable (an optional extra)."""
+    if backend != "ray":
+        return
+    try:
+        import ray  # noqa: F401  (an import, not find_spec: a broken install fails here too)
+    except ImportError as exc:
+        raise InputError(f"--backend ray needs Ray ({_one_line(exc)}); install it: {RAY_INSTALL}") from None
 
 
 def check_data_dir(path: str | None) -> None:

@@ -11,6 +11,8 @@ present, with their counts.
 
 from __future__ import annotations
 
+import logging
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -18,6 +20,8 @@ import numpy as np
 
 from cosim.collision import box_corners
 from cosim.episode import LOG_CONTEXT
+
+logger = logging.getLogger(__name__)
 
 CONTROLLER_COLOURS: dict[str, tuple[int, int, int]] = {
     "ego": (255, 127, 14),
@@ -88,11 +92,17 @@ def _y_window(y: float, lo: float, hi: float, half: float, margin: float = 2.0) 
 
 
 def render_frames(trace, world, title: str = "", every: int = 1, half_width: float = 60.0,
-                  dpi: int = 80) -> list[np.ndarray]:
+                  dpi: int = 80, progress: bool = False) -> list[np.ndarray]:
     """The video's frames: (H, W, 3) uint8 RGB images of every `every`-th recorded step of an episode
     (`cosim.episode.EpisodeTrace`): its raster on the left, the road around the ego on the right, each
     vehicle coloured by what drove it (`controller_kind`; a trace without labels draws every car as
-    'other')."""
+    'other').  progress: a tqdm bar over the frames on stderr.
+
+    The figure is drawn in full once; each frame then redraws only the two axes over that background
+    (blitting: the legend and the figure's frame are not laid out again).  The same pixels; the drawing
+    alone 44 -> 36 ms of CPU a frame on a 300-step trace, interleaved A/B; the GIF's encoding (~26 ms a
+    frame) and the axes' ticks and title, laid out anew as the view moves, are most of what is left, and
+    end to end the difference is within a shared machine's noise."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,8 +143,17 @@ def render_frames(trace, world, title: str = "", every: int = 1, half_width: flo
     y_lo = min(float(p[:, 1].min()) for p in world.roadmap.drivable)
     y_hi = max(float(p[:, 1].max()) for p in world.roadmap.drivable)
     half_height = 18.0  # [m]: with +-half_width along x, what the axes' box holds at equal aspect
+    ax_t.set_animated(True)
+    ax_r.set_animated(True)
+    fig.canvas.draw()  # everything but the axes: the background of every frame
+    background = fig.canvas.copy_from_bbox(fig.bbox)
     frames = []
-    for k in range(0, len(trace.rasters), max(1, every)):
+    steps = range(0, len(trace.rasters), max(1, every))
+    if progress:
+        from tqdm import tqdm
+
+        steps = tqdm(steps, desc="video frames", unit="frame", file=sys.stderr, leave=False, mininterval=0.5)
+    for k in steps:
         centre, heading, length, width = trace.boxes[k]
         labels = trace.labels[k] if k < len(trace.labels) else ("?",) * len(centre)
         kinds = [controller_kind(lab) for lab in labels]
@@ -148,7 +167,9 @@ def render_frames(trace, world, title: str = "", every: int = 1, half_width: flo
         count = Counter(kinds)
         counts = ", ".join(f"{COUNT_NAMES[c]} {count[c]}" for c in order if count.get(c))
         ax_t.set_title(f"{title}\nt = {k / 10:.1f} s   [{counts}]", fontsize=7)
-        fig.canvas.draw()
+        fig.canvas.restore_region(background)
+        fig.draw_artist(ax_r)
+        fig.draw_artist(ax_t)
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     legend.remove()
     plt.close(fig)
@@ -156,13 +177,16 @@ def render_frames(trace, world, title: str = "", every: int = 1, half_width: flo
 
 
 def write_episode_video(trace, world, path: str | Path, title: str = "", every: int = 1,
-                        fps: int = 10, half_width: float = 60.0) -> Path:
+                        fps: int = 10, half_width: float = 60.0, progress: bool = False) -> Path:
     """Write the recorded steps of an episode (`EpisodeTrace`) to a .gif or .mp4 file (`render_frames`);
-    `fps` is the recording's rate (10 steps/s: real time), so `every` > 1 keeps real time."""
+    `fps` is the recording's rate (10 steps/s: real time), so `every` > 1 keeps real time.  progress: a
+    tqdm bar over the frames as they are drawn; the encoding after it is announced on this module's
+    logger (INFO)."""
     import imageio.v2 as imageio
 
     path = Path(path)
-    frames = render_frames(trace, world, title=title, every=every, half_width=half_width)
+    frames = render_frames(trace, world, title=title, every=every, half_width=half_width, progress=progress)
+    logger.info("  encoding %d frames into %s", len(frames), path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
         imageio.mimsave(path, frames, duration=1000 / fps * max(1, every), loop=0)

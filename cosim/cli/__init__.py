@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import logging
 import sys
 from collections.abc import Callable
 
@@ -40,10 +41,40 @@ def command_module(name: str):
     return importlib.import_module(f"cosim.cli.{COMMANDS[name][0]}")
 
 
+LIBRARY_LOGGERS = ("cosim", "ppuu")
+"""The library's loggers (each module logs on `logging.getLogger(__name__)`; a library user silences or
+redirects them as any other: `logging.getLogger("cosim").setLevel(logging.WARNING)`)."""
+
+
+class _TqdmHandler(logging.Handler):
+    """Writes records to stderr through `tqdm.write`, above any progress bar instead of through it."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:  # pragma: no cover - logging's own contract: never raise from emit
+            self.handleError(record)
+
+
+def configure_logging(level: int = logging.INFO) -> None:
+    """The command line's handler: the library's INFO and above as plain lines on stderr (what a command
+    printed before the library logged), once per process."""
+    for name in LIBRARY_LOGGERS:
+        log = logging.getLogger(name)
+        if not any(isinstance(h, _TqdmHandler) for h in log.handlers):
+            handler = _TqdmHandler()
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            log.addHandler(handler)
+        log.setLevel(level)
+
+
 def guarded(main: Callable[..., int], argv=None) -> int:
     """`main(argv)`'s exit status, an interrupt or a batch's unwritable record as one line (the rules of
     `cosim.evaluate.main_exit`, which this applies without importing cosim.evaluate first: a command that
-    ran a batch has imported it)."""
+    ran a batch has imported it).  Configures the library's logging first (`configure_logging`)."""
+    configure_logging()
     try:
         return main(argv)
     except BaseException as exc:

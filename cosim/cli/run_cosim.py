@@ -91,6 +91,8 @@ def prepare(args) -> tuple:
     from cosim.results import EpisodeKey
     from cosim.world import get_world
 
+    specs.check_gui(args.gui)
+    specs.check_backend(args.backend)
     specs.check_count("--episodes", args.episodes)
     specs.check_count("--workers", args.workers)
     protocol = specs.validate_protocols(args.protocol)[0]
@@ -127,6 +129,7 @@ def main(argv=None) -> int:
     one_line_warnings()  # data warnings as one line each, like the error: line
     args = parse_args(argv)
     import torch
+    from tqdm import tqdm
 
     from cosim.episode import Episode
     from cosim.evaluate import BatchInterrupted, run_batch
@@ -157,25 +160,30 @@ def main(argv=None) -> int:
         traffic = f" | traffic {r.vehicles}" if r.vehicles else ""
         if r.traffic_collisions or r.traffic_off_road:
             traffic += f", {r.traffic_collisions} traffic crashes, {r.traffic_off_road} off-road"
-        print(f"  vehicle {r.vehicle_id:>5}: {r.outcome:<13}{extra} {r.distance_m:6.1f} m in "
-              f"{r.time_s:5.1f} s, {r.mean_speed:5.1f} m/s, {r.ms_per_step:6.1f} ms/step{traffic}{err}",
-              flush=True)
+        # tqdm.write: the line goes above the progress bar (on stderr) instead of through it.
+        tqdm.write(f"  vehicle {r.vehicle_id:>5}: {r.outcome:<13}{extra} {r.distance_m:6.1f} m in "
+                   f"{r.time_s:5.1f} s, {r.mean_speed:5.1f} m/s, {r.ms_per_step:6.1f} ms/step{traffic}{err}",
+                   file=sys.stdout)
+        sys.stdout.flush()
 
     if args.video or args.gui:
         from contextlib import nullcontext
 
         from cosim.controller_factory import build_controller
+        from cosim.evaluate import step_postfix
 
         results = []
         if args.out:
             Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        bar = tqdm(total=len(tasks), desc="episodes", unit="ep", disable=args.quiet, leave=False)
         try:
             with results_lock(args.out) if args.out else nullcontext():
                 for i, t in enumerate(tasks):
                     cfg = replace(t.config, record_frames=bool(args.video) and i == 0)
                     controller = build_controller(t.key, world, dict(t.controller_options))
                     ep = Episode(world, t.key, controller, cfg)
-                    r = ep.run()
+                    r = ep.run(None if args.quiet else step_postfix(bar))
+                    bar.update(1)
                     if args.out:
                         save_result(args.out, r)
                     line(r)
@@ -185,10 +193,13 @@ def main(argv=None) -> int:
 
                         title = (f"{t.key.slot} vehicle {t.key.vehicle_id}: {t.key.controller} | traffic "
                                  f"{t.key.traffic}")
-                        write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every)
-                        print(f"  video: {args.video}")
+                        write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every,
+                                            progress=not args.quiet)
+                        tqdm.write(f"  video: {args.video}", file=sys.stdout)
         except KeyboardInterrupt:
             raise BatchInterrupted(len(results), len(tasks), args.out) from None
+        finally:
+            bar.close()
     else:
         backend = args.backend or ("process" if args.workers > 1 else "sequential")
         results = run_batch(tasks, backend=backend, workers=args.workers, out=args.out,

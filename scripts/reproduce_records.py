@@ -12,7 +12,10 @@ What can be rerun: records with a data hash (`data_hash`) whose trajectories fil
 cache (`cosim.record.cache_dir`; the test-ego recordings are made by `evaluate.py --egos test` or
 `make_dataset.py test-egos`), on the bundled net, with their checkpoints found among the shipped ones by
 hash.  Records of scripted scenarios (stress) and of slow controllers (`--skip`, default cfm-km-mpc: an
-hour an episode) are left out.  Exit status: 0 all reproduced, 1 a mismatch (listed), 2 bad input.
+hour an episode) are left out.  With `--baseline TREE` each episode also runs on another checkout (the
+previous commit) and must match it bit for bit: committed records can be older than that commit, and
+small drifts between their code and the baseline's are not this change's.  Exit status: 0 all
+reproduced (with --baseline: all identical to it), 1 a mismatch (listed), 2 bad input.
 """
 
 from __future__ import annotations
@@ -49,6 +52,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also look for the records' trajectories files here (repeatable; with sidecars, or "
                         "plain files hashed)")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--baseline", default=None, metavar="TREE",
+                   help="also run each episode with another checkout's scripts/run_cosim.py (e.g. the "
+                        "previous commit, `git archive REV | tar -x -C TREE`) and compare bit for bit: the "
+                        "committed records may come from older code than that")
     p.add_argument("--json", default=None, help="write the comparison here")
     return p.parse_args(argv)
 
@@ -111,6 +118,34 @@ def _traffic_current(traffic: str, seen: dict[str, bool]) -> bool:
     return seen[traffic]
 
 
+def _baseline_run(tree: Path, r, cap: int, data: Path, checkpoint: Path | None, tmp: Path) -> dict:
+    """The record of the same episode run by `tree`'s own `scripts/run_cosim.py` (its command line,
+    which every version since the records were written accepts), or {'failed': why} without one."""
+    import hashlib
+    import os
+    import subprocess
+
+    ident = hashlib.sha256(r.id().encode()).hexdigest()[:16]  # one file per episode key
+    out = tmp / f"baseline-{ident}.jsonl"
+    controller = r.controller
+    if checkpoint is not None:  # the same file in the baseline tree
+        controller += "@" + str(tree / checkpoint.relative_to(ROOT))
+    cmd = [sys.executable, str(tree / "scripts" / "run_cosim.py"), "--data", str(data), "--slot", r.slot,
+           "--vehicle", str(r.vehicle_id), "--controller", controller, "--traffic", r.traffic, "--seed",
+           str(r.seed), "--max-steps", str(cap), "--out", str(out), "--quiet"]
+    if r.predictor:
+        cmd += ["--predictor", r.predictor]
+    if r.options:
+        cmd += ["--options", r.options]
+    if r.sumo:
+        cmd += ["--sumo", r.sumo]
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+    if not out.is_file():
+        return {"failed": (proc.stderr.strip().splitlines() or ["no record"])[-1]}
+    return json.loads(out.read_text().splitlines()[-1])
+
+
 def sample(records: list, per_cell: int, total: int) -> list:
     """`per_cell` records of each (controller, traffic) cell, evenly through it, round robin over the
     cells until `total`."""
@@ -167,7 +202,7 @@ def main(argv=None) -> int:
     chosen = sample(usable, args.per_cell, args.episodes)
     print(f"{len(chosen)} of {len(usable)} rerunnable records ({dict(why)} left out)", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="reproduce-"))
-    tasks, wanted = [], {}
+    tasks, wanted, plan = [], {}, []
     for r in chosen:
         key = EpisodeKey(**{f.name: getattr(r, f.name) for f in fields(EpisodeKey)})
         cap = r.max_steps or (r.steps if r.outcome == "timeout" else DEFAULT_CAP)
@@ -177,28 +212,43 @@ def main(argv=None) -> int:
         task = Task(key, EpisodeConfig(max_steps=cap), str(data), options)
         tasks.append(task)
         wanted[task.key.id()] = r
+        plan.append((cap, data, checkpoints.get(r.checkpoint) if r.checkpoint else None))
     results = run_batch(tasks, backend="process" if args.workers > 1 else "sequential",
                         workers=args.workers, progress=True)
-    rows, bad = [], 0
-    for task, new in zip(tasks, results, strict=True):
+    rows, bad, base_bad = [], 0, 0
+    for (task, new), (cap, data, ckpt) in zip(zip(tasks, results, strict=True), plan, strict=True):
         old = wanted[task.key.id()]
         same = (new.outcome == old.outcome and new.collision == old.collision and new.steps == old.steps
                 and abs(new.distance_m - old.distance_m) <= DISTANCE_TOLERANCE_M)
         bad += not same
-        rows.append({"slot": old.slot, "vehicle_id": old.vehicle_id, "controller": old.controller,
-                     "traffic": old.traffic, "seed": old.seed, "reproduced": same,
-                     "old": [old.outcome, old.collision, old.steps, old.distance_m],
-                     "new": [new.outcome, new.collision, new.steps, new.distance_m, new.error]})
+        row = {"slot": old.slot, "vehicle_id": old.vehicle_id, "controller": old.controller,
+               "traffic": old.traffic, "seed": old.seed, "reproduced": same,
+               "old": [old.outcome, old.collision, old.steps, old.distance_m],
+               "new": [new.outcome, new.collision, new.steps, new.distance_m, new.error]}
+        base = ""
+        if args.baseline:
+            b = _baseline_run(Path(args.baseline).resolve(), old, cap, data, ckpt, tmp)
+            identical = "failed" not in b and (b["outcome"], b["collision"], b["steps"], b["distance_m"]) == (
+                new.outcome, new.collision, new.steps, new.distance_m)
+            base_bad += not identical
+            row["baseline"] = b["failed"] if "failed" in b else [b["outcome"], b["collision"], b["steps"],
+                                                                 b["distance_m"]]
+            row["identical_to_baseline"] = identical
+            base = f" | baseline {'identical' if identical else 'DIFFERS: ' + str(row['baseline'])}"
+        rows.append(row)
         mark = "ok  " if same else "DIFF"
         print(f"{mark} {old.slot} {old.vehicle_id:>5} {old.controller:<12} {old.traffic[:40]:<40} "
               f"{old.outcome}/{old.collision or '-'} {old.distance_m:.6f} -> {new.outcome}/"
-              f"{new.collision or '-'} {new.distance_m:.6f}{' ' + new.error if new.error else ''}")
+              f"{new.collision or '-'} {new.distance_m:.6f}{' ' + new.error if new.error else ''}{base}",
+              flush=True)
     print(f"{len(rows) - bad} of {len(rows)} reproduced (outcome, collision, steps, distance within "
           f"{DISTANCE_TOLERANCE_M:g} m)")
+    if args.baseline:
+        print(f"{len(rows) - base_bad} of {len(rows)} bit-identical to the baseline {args.baseline}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"records": rows, "left_out": dict(why)}, indent=1) + "\n")
-    return EXIT_EPISODE_FAILED if bad else EXIT_OK
+    return EXIT_EPISODE_FAILED if (base_bad if args.baseline else bad) else EXIT_OK
 
 
 if __name__ == "__main__":

@@ -40,10 +40,11 @@ def test_backend_ray_without_ray_is_one_line_exit_2(monkeypatch, capsys):
 def test_recording_progress_on_stderr_only_when_asked(capsys):
     from cosim.record import record
 
-    record(SLOT, minutes=0.1, seed=1, progress=True)
+    quick = "0400-0415"  # the slot with the shortest warm-up (120 s of simulation before recording)
+    record(quick, minutes=0.1, seed=1, progress=True)
     err = capsys.readouterr().err
-    assert f"record {SLOT}" in err and "sim s" in err
-    record(SLOT, minutes=0.1, seed=1)
+    assert f"record {quick}" in err and "sim s" in err
+    record(quick, minutes=0.1, seed=1)
     assert capsys.readouterr().err == ""
 
 

@@ -558,25 +558,16 @@ class Episode:
         centre = self._ego_centre(ego)
         heading = ego.state[0, 2:4]
         length, width = float(ego.length[0]), float(ego.width[0])
-        if len(others):
-            # A cheap window first, then bounding circles: the exact box test runs only on the few
-            # vehicles that could touch.
-            d = others.centre - centre
-            near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * length + CRASH_WINDOW_X)
-                                  & (np.abs(d[:, 1]) < CRASH_WINDOW_Y))
-            if len(near):
-                reach = 0.5 * (np.hypot(others.length[near], others.width[near]) + np.hypot(length, width))
-                dn = d[near]
-                near = near[dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1] < reach * reach]
-            if len(near):
-                hit = collision.overlaps(centre, heading, length, width, others.centre[near],
-                                         others.heading[near], others.length[near], others.width[near],
-                                         tolerance=self.config.collision_tolerance)
-                if hit.any():
-                    j = near[np.flatnonzero(hit)[0]]
-                    kind = collision.classify(centre, heading, length, others.centre[j])
-                    self._collision = (kind, others.ids[j])
-                    return "collision"
+        near = self._near(centre, length, width, others)
+        if len(near):
+            hit = collision.overlaps(centre, heading, length, width, others.centre[near],
+                                     others.heading[near], others.length[near], others.width[near],
+                                     tolerance=self.config.collision_tolerance)
+            if hit.any():
+                j = near[np.flatnonzero(hit)[0]]
+                kind = collision.classify(centre, heading, length, others.centre[j])
+                self._collision = (kind, others.ids[j])
+                return "collision"
         corners = collision.box_corners(centre[None], heading[None], length, width)[0]
         if not self.world.roadmap.contains(corners).all():
             return "off_road"
@@ -586,7 +577,9 @@ class Episode:
         return None
 
     def _near(self, centre: np.ndarray, length: float, width: float, others: VehicleStates) -> np.ndarray:
-        """Indices of `others` that could touch a box of this size at `centre` (the judge's broad phase)."""
+        """Indices of `others` that could touch a box of this size at `centre` (the judge's broad phase: a
+        cheap window first, then bounding circles, so the exact box test runs only on the few vehicles
+        that could touch)."""
         if not len(others):
             return np.zeros(0, dtype=np.int64)
         d = others.centre - centre

@@ -133,22 +133,22 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     if name not in CATALOG:
         raise InputError(f"{flag} {spec!r}: unknown controller; available: {', '.join(sorted(CATALOG))}")
     factory = CATALOG[name].factory
-    checkpoint = ""
+    loads = None  # the checkpoint file the episodes will load: the given one, else the shipped default
     if at:
         if not takes_checkpoint(factory):
             raise InputError(f"{flag} {spec!r}: controller {name!r} takes no checkpoint")
         if not Path(path).is_file():
             raise InputError(f"{flag} {spec!r}: checkpoint {path!r} is not a file")
-        check_checkpoint(flag, spec, name, path)
-        checkpoint = file_hash(paths(path)[0])
+        loads = path
     elif takes_checkpoint(factory):
         try:
-            default = default_checkpoint(name)
+            loads = default_checkpoint(name)  # the key names the weights the default loads (review item a)
         except CheckpointError as exc:
             raise InputError(f"{flag} {spec!r}: {exc}") from None
-        if default is not None:  # the key names the weights the default loads (review item a)
-            check_checkpoint(flag, spec, name, default)
-            checkpoint = file_hash(paths(default)[0])
+    checkpoint = ""
+    if loads is not None:
+        check_checkpoint(flag, spec, name, loads)
+        checkpoint = file_hash(paths(loads)[0])
     parsed = parse_options(options)
     try:
         configure(factory, parsed, name)

@@ -63,14 +63,6 @@ def bounded(default, lo: float | None = None, hi: float | None = None, *, lo_ope
     return dataclasses.field(default=default, metadata={KEY: b})
 
 
-def bounds_of(cls: type, name: str) -> Bounds | None:
-    """The declared range of field `name` of dataclass `cls` (None if it declares none)."""
-    for f in dataclasses.fields(cls):
-        if f.name == name:
-            return f.metadata.get(KEY)
-    raise KeyError(f"{cls.__name__} has no field {name!r}")
-
-
 def check(value, bounds: Bounds | None, what: str):
     """`value` if it is inside `bounds` (None: anything); else ValueError '{what}: VALUE is outside RANGE'."""
     if bounds is not None and not isinstance(value, bool) and not bounds.contains(value):

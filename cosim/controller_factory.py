@@ -15,7 +15,7 @@ import inspect
 
 from cosim.errors import InputError
 from ppuu.control.base import configure, takes_checkpoint
-from ppuu.control.catalog import CATALOG, make_controller, names
+from ppuu.control.catalog import PluginError, entry, make_controller, names
 
 
 def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
@@ -36,9 +36,10 @@ def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "
                       checkpoint: str = "") -> dict:
     """Keyword arguments of controller `name`'s factory: its configs with `options` applied, the world's
     static map, the predictor and the checkpoint path where the factory takes them."""
-    if name not in CATALOG:
-        raise InputError(f"unknown controller {name!r}; available: {', '.join(sorted(CATALOG))}")
-    factory = CATALOG[name].factory
+    try:
+        factory = entry(name).factory  # a catalog name, or a plugin ('module:Class#CODEHASH') imported here
+    except (KeyError, PluginError) as exc:
+        raise InputError(exc.args[0]) from None
     try:
         kwargs = configure(factory, parse_options(options), name)
     except InputError:

@@ -32,7 +32,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from cosim.episode import Episode, EpisodeConfig
-from cosim.errors import EXIT_EPISODE_FAILED, EXIT_INTERRUPTED
+from cosim.errors import EXIT_EPISODE_FAILED, EXIT_INTERRUPTED, InputError
 from cosim.results import (
     EpisodeKey,
     EpisodeResult,
@@ -153,12 +153,17 @@ def run_batch(
 ) -> list[EpisodeResult]:
     """Run `tasks`, append each result to `out` (JSONL) as it arrives; return them in task order.
 
-    Keys must have explicit start frames for resuming to recognise them.  With `out`, the batch holds
-    the file's lock throughout (a second batch on it waits, then resumes).  Raises BatchInterrupted on
-    SIGINT (and on SIGTERM with the process backend, whose workers are stopped first), and
-    ResultsWriteError if a record cannot be appended (the batch stops; the message says where the record
-    was kept).
+    Keys must have explicit start frames (a record holds the frame it resolved to, so a key without one
+    would match neither its record nor a resume): InputError naming the vehicle and slot of the first
+    key without one, before anything runs.  With `out`, the batch holds the file's lock throughout (a
+    second batch on it waits, then resumes).  Raises BatchInterrupted on SIGINT (and on SIGTERM with the
+    process backend, whose workers are stopped first), and ResultsWriteError if a record cannot be
+    appended (the batch stops; the message says where the record was kept).
     """
+    for t in tasks:
+        if t.key.start_frame is None:
+            raise InputError(f"episode key of vehicle {t.key.vehicle_id} in slot {t.key.slot}: no start "
+                             f"frame (run_batch needs one: e.g. world.log(slot).track(vehicle).frames[0])")
     out = Path(out) if out is not None else None
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

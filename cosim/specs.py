@@ -3,10 +3,11 @@
 The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env) call these and turn an
 `InputError` into one line on stderr and exit status 2, with no record written.  What is checked:
 
-* controller: `NAME` or `NAME@CHECKPOINT` (a registered controller; the checkpoint file must exist and
-  the controller must take one), its `--options` (fields of the config dataclasses the controller
-  declares, values readable as the field's type, numbers finite and inside the field's declared range,
-  `ppuu.bounds`) and its predictor;
+* controller: `NAME` or `NAME@CHECKPOINT`, optionally followed by `,OPTION=VALUE...` (a registered
+  controller, or a plugin `module:Class` / entry-point name: importable, a controller; the checkpoint
+  file must exist and the controller must take one), its `--options` (fields of the config dataclasses
+  the controller declares, values readable as the field's type, numbers finite and inside the field's
+  declared range, `ppuu.bounds`) and its predictor;
 * traffic: `NAME[:SHARE],...` with NAME replay, sumo or a controller spec, shares plain decimal numbers
   >= 0 (`cosim.traffic.base.TrafficMix.parse`); traffic controllers must not need the log's future;
 * checkpoints: every checkpoint a run will load (named by `--controller`, `--predictor` or `--traffic`,
@@ -40,7 +41,8 @@ class ControllerSpec:
     """A validated controller spec."""
 
     name: str
-    """Registered controller name."""
+    """Controller name: a catalog name, or a plugin's canonical 'module:Class#CODEHASH'
+    (`ppuu.control.catalog.canonical`)."""
     checkpoint_path: str = ""
     """The checkpoint file of a `name@path` spec ('' for none)."""
     checkpoint: str = ""
@@ -119,20 +121,33 @@ def check_checkpoint(flag: str, spec: str, name: str, path: str | Path) -> None:
 
 def validate_controller(spec: str, options: str = "", predictor: str = "", flag: str = "--controller"
                         ) -> ControllerSpec:
-    """Parse and check `NAME[@CHECKPOINT]` with its options and predictor (predictor: applied only where
-    the controller takes one).  The checkpoint (given, or the controller's shipped default) and a learned
-    predictor's forward model are loaded and checked here (`check_checkpoint`)."""
+    """Parse and check `NAME[@CHECKPOINT][,OPTION=VALUE...]` with its options and predictor (predictor:
+    applied only where the controller takes one).  NAME is a catalog name or a plugin: 'module:Class'
+    (any importable module) or an entry point's name (`ppuu.control.catalog.entry`: imported and checked
+    to be a controller here); the spec's name is then its canonical 'module:Class#CODEHASH' (what the
+    episode key holds, and what a pool worker resolves again).  Options after the name add to `options`
+    (one option in both is an error).  The checkpoint (given, or the controller's shipped default) and a
+    learned predictor's forward model are loaded and checked here (`check_checkpoint`; a plugin's
+    checkpoint file is hashed, not loaded: its format is its own)."""
     import inspect
 
     from cosim.controller_factory import parse_options
     from ppuu.checkpoints import CheckpointError, paths
     from ppuu.control.base import configure, takes_checkpoint
-    from ppuu.control.catalog import CATALOG, default_checkpoint
+    from ppuu.control.catalog import PluginError, default_checkpoint, entry
+    from ppuu.control.catalog import canonical as canonical_name
 
-    name, at, path = spec.strip().partition("@")
-    if name not in CATALOG:
-        raise InputError(f"{flag} {spec!r}: unknown controller; available: {', '.join(sorted(CATALOG))}")
-    factory = CATALOG[name].factory
+    head, _, inline = spec.strip().partition(",")
+    name, at, path = head.strip().partition("@")
+    name, path = name.strip(), path.strip()
+    try:
+        plugin = entry(name).kind == "plugin"
+        name = canonical_name(name)
+    except KeyError as exc:
+        raise InputError(f"{flag} {spec!r}: unknown controller; {exc.args[0].partition('; ')[2]}") from None
+    except PluginError as exc:
+        raise InputError(f"{flag} {spec!r}: {exc}") from None
+    factory = entry(name).factory
     loads = None  # the checkpoint file the episodes will load: the given one, else the shipped default
     if at:
         if not takes_checkpoint(factory):
@@ -146,14 +161,21 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
         except CheckpointError as exc:
             raise InputError(f"{flag} {spec!r}: {exc}") from None
     checkpoint = ""
-    if loads is not None:
+    if loads is not None and plugin:
+        checkpoint = file_hash(loads)
+    elif loads is not None:
         check_checkpoint(flag, spec, name, loads)
         checkpoint = file_hash(paths(loads)[0])
-    parsed = parse_options(options)
+    parsed = parse_options(inline, f"{flag} {spec!r}: options")
+    given = parse_options(options)
+    twice = sorted(set(parsed) & set(given))
+    if twice:
+        raise InputError(f"{flag} {spec!r} and --options {options!r} both set {', '.join(twice)}")
+    parsed.update(given)
     try:
         configure(factory, parsed, name)
     except ValueError as exc:
-        raise InputError(f"--options {options!r}: {exc}") from None
+        raise InputError(f"{f'{flag} {spec!r}' if inline else f'--options {options!r}'}: {exc}") from None
     params = inspect.signature(factory).parameters
     if "predictor" in params:
         predictor = predictor or "constant-velocity"
@@ -172,6 +194,19 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
         predictor = ""
     canonical = ",".join(f"{k}={v}" for k, v in parsed.items())
     return ControllerSpec(name, path if at else "", checkpoint, canonical, predictor)
+
+
+def split_method(text: str) -> tuple[str, str]:
+    """An evaluate --methods item 'CONTROLLER[:PREDICTOR[:OPTIONS]]' -> (CONTROLLER, the rest).  A plugin
+    path has a colon of its own ('module:Class:oracle'): the first colon ends CONTROLLER where the part
+    before it is a catalog or entry-point name, else the second one does."""
+    from ppuu.control.catalog import CATALOG, plugin_entry_points
+
+    head, sep, rest = text.partition(":")
+    if not sep or head in CATALOG or head in plugin_entry_points():
+        return head, rest
+    attr, _, rest = rest.partition(":")
+    return f"{head}:{attr}", rest
 
 
 def _predictors() -> tuple[str, ...]:

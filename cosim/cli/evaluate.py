@@ -5,8 +5,9 @@
       --methods expert,keep-lane,idm,dfm-km-mpc:constant-velocity,dfm-km-mpc:oracle \\
       --traffic replay,sumo --workers 2 --out runs/table.jsonl --table docs/crash-rates.md
 
-Each method is a controller name, optionally with ':predictor' and then ':options' (name=value pairs
-joined by '+', e.g. dfm-km-mpc:constant-velocity:offroad_weight=28.8); the oracle and the
+Each method is a controller name (or a plugin module:Class), optionally with ':predictor' and then
+':options' (name=value pairs joined by '+', e.g. dfm-km-mpc:constant-velocity:offroad_weight=28.8,
+mypkg.brake:Brake::decel=3); the oracle and the
 expert only run in replay traffic (they need the log).  Traffic modes are comma-separated (replay,sumo,idm);
 to include mixes, which contain commas themselves, separate the modes with ';'
 (--traffic 'replay;replay:0.5,idm:0.5').  Egos: --egos spread (default) takes --episodes vehicles per
@@ -109,7 +110,7 @@ def prepare(args) -> list:
     specs.check_data_dir(args.data)
     methods = []
     for method in filter(None, args.methods.split(",")):
-        controller, _, rest = method.partition(":")
+        controller, rest = specs.split_method(method)  # a plugin 'module:Class' has a colon of its own
         predictor, _, options = rest.partition(":")
         methods.append(specs.validate_controller(controller, options.replace("+", ","), predictor))
     modes = args.traffic.split(";") if ";" in args.traffic else args.traffic.split(",")

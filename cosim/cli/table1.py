@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import EXIT_BAD_INPUT, EXIT_EPISODE_FAILED, EXIT_OK, InputError, one_line_warnings
-from ppuu.control.catalog import CATALOG, names
+from ppuu.control.catalog import CATALOG, names, plugin_entry_points
 
 POLICIES = names("policy")
 """Learned ego methods (the catalog's policies), shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
@@ -92,10 +92,16 @@ class Run:
     """Evaluation protocol (`cosim.protocols`); a reference protocol's uncapped run has max_steps None."""
 
 
+def method_of(method: str) -> tuple[str, str, str]:
+    """(label, controller, predictor) of a --methods name: METHODS', else a plugin's (its 'module:Class'
+    or entry-point name, `ppuu.control.catalog.entry`: label and controller as given, no predictor)."""
+    return METHODS.get(method, (method, method, ""))
+
+
 def label_of(method: str, protocol: str = "strict") -> str:
     """The table's method label: the method's, with ' [protocol]' for a protocol other than strict (so
     the protocols of one method stand side by side)."""
-    label = METHODS[method][0]
+    label = method_of(method)[0]
     return label if protocol == "strict" else f"{label} [{protocol}]"
 
 
@@ -131,7 +137,7 @@ def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, Scal
         m, slash, t = name.partition("/")
         if not slash:
             m, t = "*", name
-        if not eq or m not in (*METHODS, "*") or t not in (*TRAFFIC, "*") or m == t == "*":
+        if not eq or m not in (*METHODS, *methods, "*") or t not in (*TRAFFIC, "*") or m == t == "*":
             raise InputError(f"--scale {item!r}: NAME must be TRAFFIC ({', '.join(TRAFFIC)}), METHOD/* or "
                              f"METHOD/TRAFFIC (methods: {', '.join(METHODS)})")
         if m not in (*methods, "*") or t not in (*traffic, "*"):
@@ -194,9 +200,9 @@ def build_tasks(runs: list[Run], data: str | None):
     def controller(m: str, seed: int):
         key = (m, seed if m in POLICIES else 0)
         if key not in cache:
-            _, name, predictor = METHODS[m]
+            _, name, predictor = method_of(m)
             spec = f"{name}@{ASSETS / f'{name}-cpu-s{seed}.safetensors'}" if m in POLICIES else name
-            cache[key] = specs.validate_controller(spec, "", predictor)
+            cache[key] = specs.validate_controller(spec, "", predictor, flag="--methods")
         return cache[key]
 
     def traffic_spec(t: str, seed: int) -> str:
@@ -345,7 +351,8 @@ def _draw(plt, cells, methods, traffic, by, width, colors, path, title) -> None:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--methods", default=DEFAULT_METHODS, help=f"ego methods, of {', '.join(METHODS)}")
+    p.add_argument("--methods", default=DEFAULT_METHODS, help=f"ego methods, of {', '.join(METHODS)}, or a "
+                   "plugin controller module:Class")
     p.add_argument("--traffic", default=DEFAULT_TRAFFIC, help=f"traffic columns, of {', '.join(TRAFFIC)}")
     p.add_argument("--seeds", default="1,2,3", help="policy / episode seeds (shipped: 1,2,3)")
     p.add_argument("--episodes", type=int, default=17, help="test egos per slot")
@@ -395,8 +402,9 @@ def prepare(args):
     specs.check_data_dir(args.data)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
-        if m not in METHODS:
-            raise InputError(f"--methods {m!r}: unknown; available: {', '.join(METHODS)}")
+        if m not in METHODS and ":" not in m and m not in plugin_entry_points():
+            raise InputError(f"--methods {m!r}: unknown; available: {', '.join(METHODS)}, or a plugin "
+                             f"module:Class")  # a plugin is imported and checked with the tasks
     traffic = [t.strip() for t in args.traffic.split(",") if t.strip()]
     for t in traffic:
         if t not in TRAFFIC:

@@ -160,7 +160,12 @@ def cmd_build_net(args: argparse.Namespace) -> int:
     out_dir = Path(args.out_dir or sources)
     try:
         for hov, name in ((False, DEFAULT_NET.name), (True, HOV_NET.name)):
-            print(build_network(sources, out_dir / name, hov=hov))
+            out = out_dir / name
+            before = out.read_bytes() if out.is_file() else None
+            built = build_network(sources, out, hov=hov)
+            # An unchanged net keeps its bytes (build_network), so the tree stays clean and every
+            # recording's and result's net_hash stays valid.
+            print(f"{built}{' (unchanged)' if before == built.read_bytes() else ''}")
     except NetworkError as exc:  # a missing source is bad input (2), a failing netconvert is not (1)
         print(str(exc), file=sys.stderr)
         return EXIT_BAD_INPUT if isinstance(exc, InputError) else 1

@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
     p.add_argument("--stop-after", type=int, default=None, help="end after this many steps of this "
                    "invocation (resumable)")
+    p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
+                   "TensorBoard scalars into DIR (needs the tensorboard package: the `tb` extra)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
 
@@ -49,7 +51,7 @@ def main(argv=None) -> int:
     from cosim.results import code_version
     from ppuu.checkpoints import CheckpointError
     from ppuu.models import model_config, train_config
-    from ppuu.train.common import FlagError, training_device
+    from ppuu.train.common import FlagError, TensorBoardLogs, training_device
     from ppuu.train.forward import (
         SyntheticSource,
         open_dataset_source,
@@ -61,6 +63,7 @@ def main(argv=None) -> int:
         if args.overfit and not args.synthetic:
             raise InputError("--overfit: only with --synthetic")
         device = training_device(args.device, args.threads, args.minutes)
+        tensorboard = TensorBoardLogs(args.out, args.tensorboard)  # fails here if not installed
         mcfg = model_config(args.preset, args.model)
         tcfg = train_config(args.preset)
         if args.steps is not None:
@@ -93,9 +96,10 @@ def main(argv=None) -> int:
         provenance = {"command": "python scripts/train_forward_model.py " + " ".join(map(shlex.quote, given)),
                       "preset": args.preset, "seed": args.seed, "threads": args.threads,
                       "code_version": code_version(), "parameters": counts}
-        res = train_forward_model(mcfg, tcfg, source, args.out, seed=args.seed, minutes=args.minutes,
-                                  device=device, resume=not args.no_resume, progress=not args.quiet,
-                                  provenance=provenance, stop_after=args.stop_after)
+        with tensorboard:
+            res = train_forward_model(mcfg, tcfg, source, args.out, seed=args.seed, minutes=args.minutes,
+                                      device=device, resume=not args.no_resume, progress=not args.quiet,
+                                      provenance=provenance, stop_after=args.stop_after)
     except (InputError, CheckpointError, FlagError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

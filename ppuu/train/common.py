@@ -5,13 +5,18 @@ Both loops follow one contract (ppuu.train.forward, ppuu.train.policy): step k d
 and dropout from `step_seed(seed, k)`; `log.csv` has one row per step, `val.csv` one per validation;
 `last.*` + `train_state.*` are written at each validation (a rerun resumes there, bit for bit),
 `model.*` and `summary.json` when the run ends.
+
+TensorBoard (optional, the `tb` extra): inside `with TensorBoardLogs(run_dir, log_dir):` every row the loop
+appends to run_dir/log.csv or val.csv is also written to log_dir as scalars (`train/<column>`,
+`val/<column>`, at the row's step).  It only reads what the CSV rows already hold, after they are
+written: the CSV logs and the checkpoints are the same with and without it.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -45,13 +50,18 @@ def training_device(device: str, threads: int, minutes: float | None) -> str:
 
 
 def csv_append(path: Path, header: list[str], row: list) -> None:
-    """Append `row` to the CSV file, writing `header` first when the file is new."""
+    """Append `row` to the CSV file, writing `header` first when the file is new (and mirror it to
+    TensorBoard when a `TensorBoardLogs` is open on the file's directory)."""
     new = not path.exists()
     with open(path, "a", newline="") as f:
         w = csv.writer(f)
         if new:
             w.writerow(header)
         w.writerow(row)
+    if _TENSORBOARD:
+        mirror = _TENSORBOARD.get(path.parent.resolve())
+        if mirror is not None:
+            mirror.add(path.name, header, row)
 
 
 def csv_truncate(path: Path, max_step: int) -> None:
@@ -73,9 +83,108 @@ def prepare_logs(out: Path, resumed_step: int | None) -> None:
     if resumed_step is None:
         for name in LOG_FILES:
             (out / name).unlink(missing_ok=True)
-        return
-    csv_truncate(out / "log.csv", resumed_step - 1)
-    csv_truncate(out / "val.csv", resumed_step)
+    else:
+        csv_truncate(out / "log.csv", resumed_step - 1)
+        csv_truncate(out / "val.csv", resumed_step)
+    mirror = _TENSORBOARD.get(Path(out).resolve()) if _TENSORBOARD else None
+    if mirror is not None:
+        mirror.start(Path(out), resumed_step)
+
+
+# -- TensorBoard ----------------------------------------------------------------------------------
+
+TB_SECTIONS = {"log.csv": "train", "val.csv": "val"}
+"""CSV log -> prefix of its scalars' tags in TensorBoard."""
+TB_HINT = 'pip install -c constraints.txt -e ".[tb]"'
+
+_TENSORBOARD: dict[Path, TensorBoardLogs] = {}  # run directory (resolved) -> its open mirror
+
+
+def summary_writer_class():
+    """torch.utils.tensorboard.SummaryWriter; FlagError (one line) when the tensorboard package is absent."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # torch raises ImportError when the tensorboard package is missing
+        raise FlagError(f"--tensorboard: the tensorboard package is not installed ({TB_HINT})") from None
+    return SummaryWriter
+
+
+def csv_scalars(header: list[str], row: list) -> Iterator[tuple[str, float]]:
+    """(name, value) of the numeric cells of a log row, the step column left out.
+
+    Text cells (the forward model's phase) are skipped; a JSON object cell (the policy's `extra`
+    column) gives one scalar per numeric entry, under the entry's own name.
+    """
+    for name, cell in zip(header[1:], row[1:], strict=False):
+        text = str(cell)
+        if text.startswith("{"):
+            for key, value in json.loads(text).items():
+                if isinstance(value, int | float):
+                    yield key, float(value)
+            continue
+        try:
+            yield name, float(text)
+        except ValueError:
+            continue
+
+
+class TensorBoardLogs:
+    """Mirror a run's CSV logs into a TensorBoard log directory while open (a `with` block).
+
+    run_dir: the training run's --out (where log.csv / val.csv are written); log_dir: the TensorBoard
+    directory (None: do nothing).  Construction checks that tensorboard is installed (FlagError).
+    The writer opens when the loop calls `prepare_logs`: a fresh run hides the events an earlier run left
+    in log_dir (purge_step 0), a resume at step k hides those at steps >= k, as the CSVs drop their rows,
+    and writes again the validation row at k that val.csv keeps.
+    """
+
+    def __init__(self, run_dir: str | Path, log_dir: str | Path | None) -> None:
+        self.run_dir = Path(run_dir)
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        self._writer_class = summary_writer_class() if self.log_dir is not None else None
+        self._writer = None
+
+    def __enter__(self) -> TensorBoardLogs:
+        if self.log_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            _TENSORBOARD[self.run_dir.resolve()] = self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.log_dir is not None:
+            _TENSORBOARD.pop(self.run_dir.resolve(), None)
+            self.close()
+
+    def start(self, out: Path, resumed_step: int | None) -> None:
+        """Open the writer for a fresh run (resumed_step None) or a resume at `resumed_step`."""
+        self.close()
+        self._writer = self._writer_class(log_dir=str(self.log_dir),
+                                          purge_step=0 if resumed_step is None else resumed_step)
+        if resumed_step is None:
+            return
+        for name in LOG_FILES:  # rows the CSVs keep at or after the resume step (val.csv's row k)
+            path = out / name
+            if not path.exists():
+                continue
+            with open(path, newline="") as f:
+                rows = list(csv.reader(f))
+            for row in rows[1:]:
+                if row and int(row[0]) >= resumed_step:
+                    self.add(name, rows[0], row)
+
+    def add(self, file_name: str, header: list[str], row: list) -> None:
+        """Write one CSV row of `file_name` (log.csv / val.csv) as scalars at its step."""
+        if self._writer is None:
+            self.start(self.run_dir, None)
+        section = TB_SECTIONS.get(file_name, Path(file_name).stem)
+        step = int(row[0])
+        for name, value in csv_scalars(header, row):
+            self._writer.add_scalar(f"{section}/{name}", value, step)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
 
 
 def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:

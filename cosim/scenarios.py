@@ -154,6 +154,11 @@ def main_stress(args) -> int:
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
     protocol = specs.validate_protocols(getattr(args, "protocol", "strict"))[0]
     specs.check_out(args.out)
+    if args.video:
+        from cosim.video import check_video_path
+
+        specs.check_count("--video-every", getattr(args, "video_every", 1))
+        check_video_path(args.video)
     specs.check_data_dir(args.data)
     world = get_world(args.data)
     base = StressConfig()
@@ -193,7 +198,11 @@ def main_stress(args) -> int:
         if args.video and i == 0:
             from cosim.video import write_episode_video
 
-            write_episode_video(ep.trace, world, args.video, title=cfg.name)
+            follower = "reacts (SUMO)" if cfg.follower == "sumo" else "does not react"
+            title = (f"stress test: {args.controller} at {cfg.speed:g} m/s, leader {cfg.gap_front:g} m ahead "
+                     f"brakes at {cfg.decel:g} m/s\u00b2, follower {follower}")
+            write_episode_video(ep.trace, world, args.video, title=title, result=r,
+                                every=getattr(args, "video_every", 1))
     print(f"passed {n_pass}/{len(settings)} (protocol {protocol})"
           + (f", pass_alt {n_alt}/{len(settings)}" if protocol == "v" else ""))
     return 1 if any_error else 0

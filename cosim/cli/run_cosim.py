@@ -99,6 +99,10 @@ def prepare(args) -> tuple:
     max_steps = specs.check_max_steps(args.max_steps, [protocol])[protocol]
     specs.check_count("--seed", args.seed, 0)
     specs.check_count("--video-every", args.video_every)
+    if args.video:
+        from cosim.video import check_video_path
+
+        check_video_path(args.video)  # .mp4 without the video extra: refused here, before any episode
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
     traffic = specs.validate_traffic(args.traffic)
     specs.check_oracle(spec, traffic)
@@ -191,9 +195,7 @@ def main(argv=None) -> int:
                     if cfg.record_frames:
                         from cosim.video import write_episode_video
 
-                        title = (f"{t.key.slot} vehicle {t.key.vehicle_id}: {t.key.controller} | traffic "
-                                 f"{t.key.traffic}")
-                        write_episode_video(ep.trace, world, args.video, title=title, every=args.video_every,
+                        write_episode_video(ep.trace, world, args.video, result=r, every=args.video_every,
                                             progress=not args.quiet)
                         tqdm.write(f"  video: {args.video}", file=sys.stdout)
         except KeyboardInterrupt:

@@ -61,10 +61,16 @@ class ClosedLoopConfig:
     """Directory of that list's trajectories files ('': the recordings, recorded on first use)."""
     shadow: bool = False
     """Also measure the policy's actions along the expert's own drive (module docstring)."""
+    protocol: str = "strict"
+    """Evaluation protocol of the episodes (`cosim.protocols`; 'ppuu': the paper's take-over and success
+    line, ~200 m of road, so a 30 s cap covers most episodes)."""
 
     def __post_init__(self):
         if self.episodes < 1 or self.max_steps < 1 or self.every < 0:
             raise InputError("closed-loop validation: episodes and max_steps must be >= 1, every >= 0")
+        from cosim.protocols import check_protocol
+
+        check_protocol(self.protocol, "closed-loop validation: protocol")
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
@@ -138,7 +144,8 @@ class ClosedLoopValidator:
 
     def _key(self, ego, controller: str) -> EpisodeKey:
         return EpisodeKey(ego.slot, ego.vehicle_id, controller, traffic=self.config.traffic,
-                          seed=self.config.seed, start_frame=ego.start_frame, **self.world.identity(ego.slot))
+                          seed=self.config.seed, start_frame=ego.start_frame, protocol=self.config.protocol,
+                          **self.world.identity(ego.slot))
 
     def shadow(self, policy) -> dict:
         """The policy's actions against the expert's along the expert's drive of every ego: mean and RMS

@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "make-dataset": ("make_dataset", "record slots, check NGSIM files, learning episodes, test egos, nets"),
     "train-forward-model": ("train_forward_model", "train a forward model (CFM, CFM-KM, DFM-KM)"),
     "train-policy": ("train_policy", "train a policy through a frozen forward model"),
+    "campaign": ("campaign", "continue training runs for a wall-clock budget; the ledger; ship the best"),
+    "plot-training": ("plot_training", "loss curves of training runs (log.csv / val.csv) as an image"),
     "bench": ("bench", "performance figures of the co-simulation"),
     "forward-model-quality": ("forward_model_quality", "forward models' prediction error on the val split"),
     "policy-crash-table": ("policy_crash_table", "crash-rate rows of the policies, mean +- std over seeds"),

@@ -8,7 +8,8 @@
 
 Egos: --episodes per slot from the learning dataset's test split (cosim/data/test-egos.json, as
 `evaluate.py --egos test`), on the recordings the dataset was built from.  Ego methods (--methods):
-cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3), dfm-km-mpc (constant-velocity
+cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3; dfm-km-pl:logged: trained against the
+logged world), dfm-km-mpc (constant-velocity
 predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu), expert (replay only),
 idm; cfm-km-mpc only when asked (about 1 s per step).  Traffic (--traffic): replay, sumo, cfm-km-pl,
 cfm-pl (every other car driven by the shipped policy), dfm-km-mpc (every other car planned by DFM-KM MPC,
@@ -52,6 +53,7 @@ LEARNED_PREDICTOR = "dfm-km@dfm-km-cpu"
 METHODS = {
     # option name: (table label, controller, predictor)
     **{m: (m, m, "") for m in POLICIES},
+    "dfm-km-pl:logged": ("dfm-km-pl (logged world)", "dfm-km-pl", ""),
     "cfm-km-mpc": ("cfm-km-mpc", "cfm-km-mpc", ""),
     "dfm-km-mpc": ("dfm-km-mpc (cv)", "dfm-km-mpc", "constant-velocity"),
     "dfm-km-mpc:dfm-km": ("dfm-km-mpc (dfm-km)", "dfm-km-mpc", LEARNED_PREDICTOR),
@@ -60,6 +62,9 @@ METHODS = {
 }
 """Ego methods: --methods name -> (label in the table, controller of ppuu.control.catalog, predictor)."""
 assert all(c in CATALOG for _, c, _ in METHODS.values()), "a table1 method names no catalog controller"
+LEARNED = {**{m: m for m in POLICIES}, "dfm-km-pl:logged": "dfm-km-pl-logged"}
+"""Ego methods with shipped checkpoints per seed: --methods name -> checkpoint stem (ASSETS/STEM-cpu-sS;
+dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_world)."""
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
 TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
 """Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,
@@ -165,7 +170,7 @@ def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[st
         applied = [scale[k] for k in (f"*/{t}", f"{m}/*", f"{m}/{t}") if k in scale]
         n = min([len(interleaved), *(a.episodes for a in applied)])
         allowed = [s for s in seeds if all(a.seeds is None or s in a.seeds for a in applied)]
-        if m not in POLICIES and t not in SEEDED_TRAFFIC:
+        if m not in LEARNED and t not in SEEDED_TRAFFIC:
             allowed = allowed[:1]  # deterministic: the same episode for every seed
         return n, min([max_steps, *(a.max_steps for a in applied if a.max_steps is not None)]), allowed
 
@@ -198,10 +203,10 @@ def build_tasks(runs: list[Run], data: str | None):
     cache: dict = {}
 
     def controller(m: str, seed: int):
-        key = (m, seed if m in POLICIES else 0)
+        key = (m, seed if m in LEARNED else 0)
         if key not in cache:
             _, name, predictor = method_of(m)
-            spec = f"{name}@{ASSETS / f'{name}-cpu-s{seed}.safetensors'}" if m in POLICIES else name
+            spec = f"{name}@{ASSETS / f'{LEARNED[m]}-cpu-s{seed}.safetensors'}" if m in LEARNED else name
             cache[key] = specs.validate_controller(spec, "", predictor, flag="--methods")
         return cache[key]
 

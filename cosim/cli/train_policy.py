@@ -53,8 +53,27 @@ def main(argv=None) -> int:
                    help="training steps between closed-loop validations (a multiple of the validation "
                    "interval; 0: only at the end)")
     p.add_argument("--closed-loop-steps", type=int, default=300, help="step cap of those episodes")
+    p.add_argument("--closed-loop-protocol", default="strict", help="evaluation protocol of those episodes "
+                   "(strict, ppuu, v; cosim.protocols)")
     p.add_argument("--closed-loop-shadow", action="store_true", help="also measure the policy's action "
                    "error along the expert's own drive of the same egos (shadow_accel_bias, ...)")
+    p.add_argument("--world", default="model", choices=("model", "logged"),
+                   help="dfm-km-pl's world: the frozen DFM-KM (model) or the log's other cars rendered at "
+                   "the policy's own poses (logged; ppuu.train.logged_world)")
+    p.add_argument("--anchor-weight", type=float, default=None,
+                   help="weight of the behaviour-cloning anchor on the first action kept in the MPUR loss")
+    p.add_argument("--km-offroad-weight", type=float, default=None,
+                   help="C^km off-road weight of dfm-km-pl (default the DFM-KM MPC's 2.88)")
+    p.add_argument("--n-pred", type=int, default=None, help="override the preset's unroll length T")
+    p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
+    p.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    p.add_argument("--max-drift", type=float, default=0.5,
+                   help="(--world logged) only windows whose states stay within this many metres of the "
+                   "log (default %(default)s; <= 0: all)")
+    p.add_argument("--init", default=None, help="start a fresh run from this policy checkpoint (a path, or "
+                   "a shipped name such as cfm-km-pl-cpu-s1) instead of random weights")
+    p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
+                   "TensorBoard scalars into DIR (needs the tensorboard package: the `tb` extra)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
 
@@ -67,15 +86,16 @@ def main(argv=None) -> int:
     from cosim.results import code_version
     from ppuu import checkpoints
     from ppuu.checkpoints import CheckpointError
-    from ppuu.control.policy import load_check_batch, resolve_fm
+    from ppuu.control.policy import load_check_batch, policy_path, resolve_fm
     from ppuu.models import load_forward_model
     from ppuu.models.policy import policy_config
-    from ppuu.train.common import FlagError, training_device
+    from ppuu.train.common import FlagError, TensorBoardLogs, training_device
     from ppuu.train.forward import SyntheticSource, open_dataset_source
     from ppuu.train.policy import FM_VARIANT, check_metrics, train_config, train_policy
 
     try:
         device = training_device(args.device, args.threads, args.minutes)
+        tensorboard = TensorBoardLogs(args.out, args.tensorboard)  # fails here if not installed
         fm_path = resolve_fm(args.fm)
         fm = load_forward_model(fm_path, device=device)
         if fm.config.variant != FM_VARIANT[args.method]:
@@ -89,6 +109,32 @@ def main(argv=None) -> int:
                 if value < 1:
                     raise InputError(f"--{flag.replace('_', '-')}: must be >= 1, got {value}")
                 tcfg = dataclasses.replace(tcfg, **{name: value})
+        for flag in ("n_pred", "batch_size"):
+            value = getattr(args, flag)
+            if value is not None:
+                if value < 1:
+                    raise InputError(f"--{flag.replace('_', '-')}: must be >= 1, got {value}")
+                tcfg = dataclasses.replace(tcfg, **{flag: value})
+        if args.lr is not None:
+            if not args.lr > 0:
+                raise InputError(f"--lr: must be > 0, got {args.lr}")
+            tcfg = dataclasses.replace(tcfg, lr=args.lr)
+        if args.anchor_weight is not None:
+            if not args.anchor_weight >= 0:
+                raise InputError(f"--anchor-weight: must be >= 0, got {args.anchor_weight}")
+            tcfg = dataclasses.replace(tcfg, anchor_weight=args.anchor_weight)
+        if args.km_offroad_weight is not None:
+            if not args.km_offroad_weight >= 0:
+                raise InputError(f"--km-offroad-weight: must be >= 0, got {args.km_offroad_weight}")
+            tcfg = dataclasses.replace(tcfg, km_cost=dataclasses.replace(
+                tcfg.km_cost, offroad_weight=args.km_offroad_weight))
+        if args.world == "logged":
+            if args.method != "dfm-km-pl":
+                raise InputError(f"--world logged: trains dfm-km-pl only, not {args.method}")
+            if args.synthetic:
+                raise InputError("--world logged: needs --data (the dataset's logged cars), not --synthetic")
+            tcfg = dataclasses.replace(tcfg, world="logged")
+        init = None if args.init is None else policy_path(args.method, args.init)
         if args.imitation_steps is not None:
             if args.imitation_steps < 0:
                 raise InputError(f"--imitation-steps: must be >= 0, got {args.imitation_steps}")
@@ -97,6 +143,12 @@ def main(argv=None) -> int:
             source = SyntheticSource(args.seed)
             if source.normaliser != fm.normaliser:
                 print("note: --synthetic with a forward model trained on other statistics", file=sys.stderr)
+        elif args.world == "logged":
+            from ppuu.train.logged_world import LoggedWorldSource
+
+            ds = open_dataset_source(args.data, "actual", args.seed).dataset
+            source = LoggedWorldSource(ds, seed=args.seed,
+                                       max_drift=args.max_drift if args.max_drift > 0 else None)
         else:
             source = open_dataset_source(args.data, "actual", args.seed)
         check = load_check_batch(args.check_batch) if args.check_batch else None
@@ -111,7 +163,7 @@ def main(argv=None) -> int:
                                  f"validation interval ({tcfg.val_every}; --val-every)")
             validator = ClosedLoopValidator(args.method, ClosedLoopConfig(
                 episodes=args.closed_loop, every=args.closed_loop_every, max_steps=args.closed_loop_steps,
-                shadow=args.closed_loop_shadow))
+                shadow=args.closed_loop_shadow, protocol=args.closed_loop_protocol))
         fm_meta = checkpoints.read_meta(fm_path)
         provenance = {
             "command": "python scripts/train_policy.py " + " ".join(map(shlex.quote, argv if argv is not None
@@ -121,10 +173,11 @@ def main(argv=None) -> int:
             "fm": {"path": str(fm_path), "name": Path(fm_path).stem, "variant": fm.config.variant,
                    "weights_sha256": fm_meta["weights_sha256"]},
         }
-        res = train_policy(args.method, pcfg, tcfg, fm, source, args.out, seed=args.seed,
-                           minutes=args.minutes, device=device, resume=not args.no_resume,
-                           progress=not args.quiet, provenance=provenance, stop_after=args.stop_after,
-                           callback=validator)
+        with tensorboard:
+            res = train_policy(args.method, pcfg, tcfg, fm, source, args.out, seed=args.seed,
+                               minutes=args.minutes, device=device, resume=not args.no_resume,
+                               progress=not args.quiet, provenance=provenance, stop_after=args.stop_after,
+                               callback=validator, init=init)
         if check is not None and res.model_path.name.startswith("model"):
             from ppuu.models.policy import load_policy, save_policy
 

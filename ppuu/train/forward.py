@@ -111,6 +111,9 @@ class DatasetSource:
         self.seed = seed
         self.val_seed = val_seed
         self.target_frames = target_frames
+        # A boxes-only build (make_dataset.py episodes --no-frames) renders every frame on the fly; the
+        # renders equal the stored frames of a full build, so a run is the same either way.
+        self.images = "stored" if self.dataset.frames is not None else "rendered"
         man = self.dataset.manifest
         self.description = {"source": "dataset", "root": str(Path(root).resolve()), "seed": seed,
                             "val_seed": val_seed, "target_frames": target_frames,
@@ -119,12 +122,14 @@ class DatasetSource:
 
     def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
         loader = self.dataset.loader("train", batch_size, n_cond, n_pred, target_frames=self.target_frames,
-                                     seed_of_step=lambda k: step_seed(self.seed, k), start_step=start_step)
+                                     images=self.images, seed_of_step=lambda k: step_seed(self.seed, k),
+                                     start_step=start_step)
         with loader:
             yield from loader
 
     def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
-        return self.dataset.fixed_batch("val", n, self.val_seed, n_cond, n_pred, self.target_frames)
+        return self.dataset.fixed_batch("val", n, self.val_seed, n_cond, n_pred, self.target_frames,
+                                        self.images)
 
 
 def open_dataset_source(root: str | os.PathLike, target_frames: str, seed: int) -> DatasetSource:
@@ -238,10 +243,52 @@ def strip_image(model: ForwardModel, batch: Batch, steps=(0, 4, 9, 19, 29), samp
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-def _write_strip(path: Path, model: ForwardModel, batch: Batch) -> None:
+def _write_strip(path: Path, model: ForwardModel, batch: Batch, steps=(0, 4, 9, 19, 29), samples: int = 3,
+                 scale: int = 2) -> None:
+    """strip.png: `strip_image` with its captions: the horizon of each column, 'true' / 'predicted' and
+    the sample of each pair of rows, the channels' colours, each frame's size and which way is ahead."""
     import imageio.v3 as iio
+    from PIL import Image, ImageDraw, ImageFont
 
-    iio.imwrite(path, strip_image(model, batch))
+    from ppuu.kinematics import DT
+    from ppuu.raster_spec import DEFAULT_SPEC
+
+    strip = strip_image(model, batch, steps, samples, scale)
+    steps = [s for s in steps if s < batch.target_images.shape[1]]
+    h, w, gap = DEFAULT_SPEC.rows * scale, DEFAULT_SPEC.cols * scale, 2 * scale  # strip_image's tiles
+    def font(size: int, weight: str = ""):  # DejaVu Sans (matplotlib's copy), else PIL's own
+        try:
+            import matplotlib
+
+            return ImageFont.truetype(f"{matplotlib.get_data_path()}/fonts/ttf/DejaVuSans{weight}.ttf", size)
+        except (ImportError, OSError):
+            return ImageFont.load_default(size)
+
+    font, bold, ink = font(11), font(12, "-Bold"), (0, 0, 0)
+    title = "true (upper) and predicted (lower) frames"
+    size = (f"each {DEFAULT_SPEC.rows} x {DEFAULT_SPEC.cols} px ({DEFAULT_SPEC.length:.0f} x "
+            f"{DEFAULT_SPEC.width:.0f} m), ahead up, the ego in the middle")
+    left, top, bottom = 78, 44, 40
+    width = max(left + strip.shape[1], 6 + bold.getlength(title), 6 + font.getlength(size)) + 6
+    img = Image.new("RGB", (int(width), top + strip.shape[0] + bottom), (255, 255, 255))
+    img.paste(Image.fromarray(strip), (left, top))
+    d = ImageDraw.Draw(img)
+    d.text((6, 4), title, font=bold, fill=ink)
+    for j, label in enumerate(["context", *(f"+{(s + 1) * DT:.1f} s" for s in steps)]):
+        d.text((left + j * (w + gap) + w / 2, top - 4), label, font=font, fill=ink, anchor="md")
+    for i in range(min(samples, len(batch))):
+        y = top + i * (2 * h + 3 * gap)
+        d.text((6, y + h / 2), f"sample {i + 1}", font=bold, fill=ink, anchor="ld")
+        d.text((6, y + h / 2 + 2), "true", font=font, fill=ink, anchor="la")
+        d.text((6, y + 1.5 * h), "predicted", font=font, fill=ink, anchor="lm")
+    y = top + strip.shape[0] + 6
+    x = 6
+    for name, colour in (("lanes", (255, 0, 0)), ("vehicles", (0, 255, 0)), ("off-road", (0, 0, 255))):
+        d.rectangle((x, y, x + 11, y + 11), fill=colour, outline=ink)
+        d.text((x + 15, y + 6), name, font=font, fill=ink, anchor="lm")
+        x += 22 + d.textlength(name, font=font)
+    d.text((6, y + 18), size, font=font, fill=ink)
+    iio.imwrite(path, np.asarray(img))
 
 
 @dataclass(frozen=True)

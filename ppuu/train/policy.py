@@ -73,6 +73,8 @@ from ppuu.train.common import (
 from ppuu.train.forward import BatchSource
 
 STATE_KIND = "policy-train-state"
+WORLDS = ("model", "logged")
+"""What dfm-km-pl unrolls through (PolicyTrainConfig.world)."""
 
 FM_VARIANT = fm_variants()
 """The forward-model variant each policy method learns through (ppuu.control.catalog)."""
@@ -133,6 +135,13 @@ class PolicyTrainConfig:
     imitation_steps: int = 0
     """Steps of behaviour cloning before MPUR (module docstring; 0: none, as PPUU).  They count in
     `steps` and in the time budget."""
+    world: str = "model"
+    """dfm-km-pl's world: "model" (the frozen DFM-KM's frames around the zero-action reference poses)
+    or "logged" (the log's other cars rendered at the policy's own KM poses, ppuu.train.logged_world;
+    the source must then be a `LoggedWorldSource`)."""
+    anchor_weight: float = 0.0
+    """Weight of the behaviour-cloning anchor kept in the MPUR loss: the imitation error of the first
+    unrolled action (ppuu.train.logged_world; 0: none, as PPUU)."""
 
     def __post_init__(self):
         if self.imitation_steps < 0:
@@ -147,6 +156,8 @@ class PolicyTrainConfig:
             raise ValueError("PolicyTrainConfig.action_mean/std: two values each, std > 0 (or both empty)")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.lr_decay_at <= 1.0 or not self.lr > 0:
             raise ValueError("PolicyTrainConfig: gamma in (0, 1], lr_decay_at in [0, 1], lr > 0")
+        if self.world not in WORLDS or self.anchor_weight < 0:
+            raise ValueError(f"PolicyTrainConfig: world must be one of {WORLDS}, anchor_weight >= 0")
 
     def offroad_weight(self, method: str) -> float:
         if self.lambda_offroad >= 0:
@@ -229,10 +240,56 @@ class Unroll:
     """(B, T, 5) the reference poses the frames are centred on (dfm-km-pl), else None."""
 
 
+def logged_unroll(policy: PolicyNet, batch: Batch, scenes, T: int) -> Unroll:
+    """dfm-km-pl against the logged world (ppuu.train.logged_world): at step t the policy acts on its
+    window, the kinematic model moves it, and the log's other cars of target frame t are rendered around
+    its new (detached) pose; that frame enters its window and the cost.  The reference poses are the KM
+    states themselves, detached."""
+    ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
+    clip = policy.config.action_clip
+    pwin = PolicyWindow(policy, with_ego(ctx_i, ego))
+    win_s, s = ctx_s[:, -policy.config.n_cond:], ctx_s[:, -1]
+    acts_n, acts, images, states = [], [], [], []
+    for t in range(T):
+        a_n = policy.from_inputs(pwin.inputs, win_s)
+        a = policy.clamp_and_denormalise(a_n)
+        s = kinematics.step(s, a)
+        frame = scenes.render(t, s)
+        win_s = torch.cat([win_s[:, 1:], s[:, None]], dim=1)
+        acts_n.append(a_n)
+        acts.append(a)
+        states.append(s)
+        images.append(frame)
+        if t + 1 < T:
+            pwin.push(torch.cat([frame, ego], dim=1))
+    a_n = torch.stack(acts_n, 1)
+    st = torch.stack(states, 1)
+    return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), torch.stack(images, 1), st, st.detach())
+
+
+def anchor_loss(policy: PolicyNet, u: Unroll, batch: Batch) -> torch.Tensor:
+    """The behaviour-cloning anchor: squared error of the first unrolled (normalised) action against the
+    logged one, normalised and clamped as `imitation_loss` does (scalar)."""
+    clip = policy.config.action_clip
+    target = policy.normalise_actions(batch.actions[:, 0]).clamp(-clip, clip)
+    return (u.actions_n[:, 0] - target).pow(2).sum(-1).mean()
+
+
+def split_item(item) -> tuple[Batch, object | None]:
+    """A source's item -> (Batch, its logged scenes or None): a `LoggedBatch` carries scenes."""
+    scenes = getattr(item, "scenes", None)
+    return (item.batch, scenes) if scenes is not None else (item, None)
+
+
 def policy_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, T: int,
-                  z: torch.Tensor | None) -> Unroll:
+                  z: torch.Tensor | None, scenes=None) -> Unroll:
     """Unroll the policy for T steps from the batch's context (module docstring).  z (B, T, nz) latent of
-    the forward model, None for zeros.  Differentiable w.r.t. the policy's parameters."""
+    the forward model, None for zeros; scenes: the logged world of dfm-km-pl (`logged_unroll`), or None
+    for the forward model.  Differentiable w.r.t. the policy's parameters."""
+    if scenes is not None:
+        if method != "dfm-km-pl":
+            raise ValueError(f"{method} cannot unroll through the logged world (dfm-km-pl only)")
+        return logged_unroll(policy, batch, scenes, T)
     ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
     b = ctx_i.shape[0]
     nc = policy.config.n_cond
@@ -369,18 +426,25 @@ def estimate_uncertainty_stats(method: str, fm: ForwardModel, batches, cfg: Poli
 
 
 @torch.no_grad()
-def evaluate_policy(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, cfg: PolicyTrainConfig,
+def evaluate_policy(method: str, policy: PolicyNet, fm: ForwardModel, batch, cfg: PolicyTrainConfig,
                     chunk: int = 16) -> dict:
     """Validation metrics (z = 0, no dropout): the task cost and its terms (means over the batch), and the
-    mean |normalised action| of the first step.  Deterministic for the same inputs and thread count."""
+    mean |normalised action| of the first step.  Deterministic for the same inputs and thread count.
+    batch: a Batch, or a `LoggedBatch` (the logged world)."""
     was = policy.training
     policy.eval()
     n = len(batch)
     sums: dict[str, float] = {}
     for i in range(0, n, chunk):
-        sub = Batch(**{k: v[i:i + chunk] for k, v in batch.__dict__.items()})
-        u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None)
+        part = slice(i, i + chunk)
+        if getattr(batch, "scenes", None) is not None:
+            sub, scenes = split_item(batch.subset(part))
+        else:
+            sub, scenes = Batch(**{k: v[part] for k, v in batch.__dict__.items()}), None
+        u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None, scenes)
         terms = method_cost(method, u, sub, cfg)
+        if cfg.anchor_weight > 0:
+            terms["anchor"] = anchor_loss(policy, u, sub)
         terms["first_action_abs"] = u.actions_n[:, 0].abs().mean()
         terms["clip_penalty"] = clip_penalty(u)
         terms["speed_change"] = (u.states[:, -1, 4] - sub.context_states[:, -1, 4]).mean()
@@ -444,7 +508,8 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
                  source: BatchSource, out_dir: str | os.PathLike, *, seed: int = 0,
                  minutes: float | None = None, device: str = "cpu", resume: bool = True,
                  progress: bool = True, provenance: dict | None = None, stop_after: int | None = None,
-                 callback: Callable[[int, PolicyNet, bool], dict] | None = None) -> PolicyTrainResult:
+                 callback: Callable[[int, PolicyNet, bool], dict] | None = None,
+                 init: str | os.PathLike | None = None) -> PolicyTrainResult:
     """Train one policy into `out_dir` (module docstring); resumes from out_dir's last checkpoint.
 
     fm: the frozen forward model of the method's variant (its normaliser becomes the policy's).
@@ -453,6 +518,8 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     (e.g. `cosim.closed_loop.ClosedLoopValidator`: a closed-loop success rate measured in the
     co-simulation; ppuu never imports it).  Its metrics go to val.csv's extra column and the checkpoint's
     provenance; it must not change the policy.
+    init: a policy checkpoint (the same architecture) a fresh run starts from instead of random weights
+    (a warm start; recorded in the run's settings, so a resume must name the same one).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; one of {', '.join(METHODS)}")
@@ -465,6 +532,9 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     use_u = method != "dfm-km-pl" and train_cfg.u_reg > 0
     run_info = {"method": method, "policy": policy_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed,
                 "minutes": minutes, "data": source.description, "fm": (provenance or {}).get("fm")}
+    if init is not None:
+        meta = checkpoints.read_meta(init)
+        run_info["init"] = {"path": str(init), "weights_sha256": meta["weights_sha256"]}
     run_info = json.loads(json.dumps(run_info))
     state_path = out / "train_state"
     torch.manual_seed(step_seed(seed, -1))
@@ -484,9 +554,21 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         step, elapsed, decayed, last_val = meta["step"], meta["seconds"], meta["decayed"], meta.get("val")
         prepare_logs(out, step)
     else:
+        if init is not None:
+            start = load_policy(init, device=device)
+            if start.config != policy_cfg:
+                raise checkpoints.CheckpointError(f"{init}: a policy of another architecture than the "
+                                                  f"run's ({start.config} vs {policy_cfg})")
+            policy.load_state_dict(start.state_dict())
         prepare_logs(out, None)
     T = train_cfg.n_pred
     val_batch = source.val_batch(train_cfg.val_samples, policy_cfg.n_cond, T).to(device)
+    logged = getattr(val_batch, "scenes", None) is not None
+    if (train_cfg.world == "logged") != logged:
+        raise ValueError(f"world {train_cfg.world!r} does not match the source "
+                         f"{source.description.get('source')!r} (a LoggedWorldSource is the logged world)")
+    if logged and method != "dfm-km-pl":
+        raise ValueError(f"the logged world trains dfm-km-pl only, not {method}")
     if use_u and u_stats is None:
         # Statistics of the dropout variances under expert actions (PPUU estimates them before training),
         # on training batches of their own seed stream.
@@ -545,7 +627,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
         s = step_seed(seed, step)
         torch.manual_seed(s)  # dropout of the regulariser
         gen = torch.Generator(device=device).manual_seed(s)
-        batch = next(batches).to(device)
+        batch, scenes = split_item(next(batches).to(device))
         z = torch.randn(len(batch), T, fm.config.nz, generator=gen, device=device)
         unc = torch.zeros(())
         if step < train_cfg.imitation_steps:
@@ -553,10 +635,12 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
             nan = torch.tensor(math.nan)
             terms, clip = {"cost": nan, "proximity": nan, "lane": nan, "offroad": nan}, nan
         else:
-            u = policy_unroll(method, policy, fm, batch, T, z)
+            u = policy_unroll(method, policy, fm, batch, T, z, scenes)
             terms = method_cost(method, u, batch, train_cfg)
             clip = clip_penalty(u)
             loss = terms["cost"] + train_cfg.clip_weight * clip
+            if train_cfg.anchor_weight > 0:
+                loss = loss + train_cfg.anchor_weight * anchor_loss(policy, u, batch)
             if use_u:
                 var = dropout_variances(method, fm, batch, u.actions, z, train_cfg.n_models, train_cfg)
                 unc = uncertainty_cost(var, u_stats, train_cfg.u_hinge)

@@ -217,16 +217,19 @@ def _predictors() -> tuple[str, ...]:
 
 
 def validate_traffic(text: str) -> str:
-    """The traffic mix text, checked (`TrafficMix.parse`); traffic controller specs are checked like
+    """The traffic mix text, checked (`TrafficMix.parse`) and in its canonical item order (replay, sumo,
+    then controllers by name: the order decides which car gets which driver); traffic controller specs are
+    checked like
     `--controller` (checkpoints exist, no oracle).  Learned-policy items are made canonical,
     'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH' (`ppuu.control.policy.canonical_policy`), so the episode
     key (and each record) names the checkpoint and its weights: results of a retrained checkpoint never
     mix with the old ones on resume."""
-    from cosim.traffic.base import PROVIDERS, TrafficMix
+    from cosim.traffic.base import PROVIDERS, TrafficMix, mix_order
     from ppuu.control.catalog import names
 
     TrafficMix.parse(text)
     items = []
+    order = []
     for item in (t.strip() for t in text.split(",")):
         head, sep, share = item.rpartition(":")
         name = head.strip() if sep else item
@@ -243,7 +246,9 @@ def validate_traffic(text: str) -> str:
         elif name not in PROVIDERS:
             validate_controller(name, flag="--traffic")
         items.append(f"{name}:{share.strip()}" if sep else name)
-    out = ",".join(items)
+        order.append((name, 0.0))
+    # In the canonical order of `TrafficMix.parse` (replay, sumo, controllers by name): one key per mix.
+    out = ",".join(item for _, item in sorted(zip(order, items, strict=True), key=lambda p: mix_order(p[0])))
     try:
         TrafficMix.parse(out)
     except InputError:  # e.g. 'cfm-km-pl' and 'cfm-km-pl@cfm-km-pl-cpu-s1' are the same item

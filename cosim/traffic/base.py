@@ -76,6 +76,12 @@ def route_for(x: float, lane: int) -> str:
     return "ramp" if lane == 7 and x < RAMP_GORE_X else "main"
 
 
+def mix_order(item: tuple[str, float]) -> tuple[int, str]:
+    """Sort key of a mix's (name, share) items: replay, then sumo, then controllers by name."""
+    name = item[0]
+    return ({"replay": 0, "sumo": 1}.get(name, 2), name)
+
+
 @dataclass(frozen=True)
 class TrafficMix:
     """Which provider drives each logged vehicle.
@@ -125,6 +131,9 @@ class TrafficMix:
         total = sum(s for _, s in parts)
         if total <= 0:
             raise InputError(f"--traffic {text!r}: shares must add up to a positive number")
+        # Canonical order: the assignment cuts [0, 1) into the items' shares in this order, so
+        # 'sumo:0.5,replay:0.5' and 'replay:0.5,sumo:0.5' give every car the same driver (and one key).
+        parts.sort(key=mix_order)
         return TrafficMix(tuple((n, s / total) for n, s in parts), seed)
 
     @property

@@ -65,3 +65,21 @@ def test_a_retrained_checkpoint_at_the_same_path_gets_a_new_key_and_the_old_key_
     with pytest.raises(InputError, match="retrained or replaced"):
         build_traffic_controller(old, world)
     assert build_traffic_controller(new, world).checkpoint == path.with_suffix(".safetensors")
+
+
+def test_a_mix_has_one_canonical_order_so_its_items_order_changes_no_driver():
+    from cosim.traffic.base import TrafficMix
+
+    h1 = _hash("cfm-km-pl-cpu-s1")
+    want = f"replay:0.2,sumo:0.2,cfm-km-pl@cfm-km-pl-cpu-s1#{h1}:0.6"
+    spellings = ("replay:0.2,sumo:0.2,cfm-km-pl:0.6", "cfm-km-pl:0.6,sumo:0.2,replay:0.2",
+                 "sumo:0.2,cfm-km-pl:0.6,replay:0.2")
+    assert {validate_traffic(t) for t in spellings} == {want}
+    ids = list(range(1, 400))
+    drivers = {tuple(TrafficMix.parse(t, seed=3).assign(ids).values()) for t in spellings}
+    assert len(drivers) == 1
+    # The order matters to the assignment (which is why it is fixed): the shares' cut points move.
+    mix = TrafficMix.parse("replay:0.5,sumo:0.5", seed=3)
+    flipped = TrafficMix((("sumo", 0.5), ("replay", 0.5)), seed=3)
+    assert mix.assign(ids) != flipped.assign(ids)
+    assert TrafficMix.parse("idm:1,replay:1,sumo:1").names == ("replay", "sumo", "idm")

@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "forward-model-quality": ("forward_model_quality", "forward models' prediction error on the val split"),
     "policy-crash-table": ("policy_crash_table", "crash-rate rows of the policies, mean +- std over seeds"),
     "ship-forward-model": ("ship_forward_model", "ship a trained forward model as package data (checkout)"),
+    "sb3-ppo-demo": ("sb3_ppo_demo", "a few minutes of stable-baselines3 PPO on cosim/I80-v0 (docs/rl.md)"),
 }
 """Command -> (module of cosim.cli, one line of help).  The module of `run` is run_cosim, after the
 script it was (scripts/run_cosim.py)."""

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import cosim.env  # noqa: F401  (registers cosim/I80-v0)
+import cosim.env  # (registers cosim/I80-v0)
 
 
 def _env(slot_dir, **kw):
@@ -135,11 +135,12 @@ def test_async_vector_env_recipe_with_every_start_method(slot_dir, context):
 
 
 def test_rgb_render(slot_dir):
+    """A top-down view by default (the raster view: tests/cosim/test_env_rl.py)."""
     env = _env(slot_dir, render_mode="rgb_array")
     env.reset(seed=2)
     img = env.render()
-    assert img.dtype == np.uint8 and img.shape == (117 * 3, 24 * 3, 3)
-    assert (img == 255).all(axis=-1).any()  # the ego footprint in white
+    assert img.dtype == np.uint8 and img.shape == (224, 512, 3)
+    assert (img == np.array(cosim.env.TOPDOWN_COLOURS["ego"], np.uint8)).all(axis=-1).any()
     env.close()
 
 

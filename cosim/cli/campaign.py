@@ -154,12 +154,12 @@ def report(rows: list[dict], runs: list[PlannedRun]) -> str:
     for run in runs:
         best = best_leg(rows, run.name)
         for r in (r for r in rows if r["run"] == run.name):
-            cells = [f"{r[c]:.3g}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols]
+            cells = [f"{r[c]:.5g}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols]
             lines.append(f"| {run.name} | " + " | ".join(cells) + f" | {'*' if r is best else ''} |")
     return "\n".join(lines)
 
 
-def ship(rows: list[dict], run: PlannedRun) -> Path:
+def ship(rows: list[dict], run: PlannedRun, check: bool = True) -> Path:
     from cosim.errors import InputError
     from ppuu.control.policy import ASSETS
 
@@ -169,9 +169,37 @@ def ship(rows: list[dict], run: PlannedRun) -> Path:
     if best is None:
         raise InputError(f"run {run.name}: no finished leg with a closed-loop validation in the ledger")
     src = Path(best["dir"]) / "model"
+    dst = ASSETS / run.ship_name
     for suffix in (".safetensors", ".json"):
-        shutil.copyfile(src.with_suffix(suffix), ASSETS / f"{run.ship_name}{suffix}")
-    return ASSETS / run.ship_name
+        shutil.copyfile(src.with_suffix(suffix), dst.with_suffix(suffix))
+    if check:
+        record_check(run, dst, best)
+    return dst
+
+
+def record_check(run: PlannedRun, path: Path, leg: dict) -> None:
+    """Record the shipped policy's metric on the shipped check batch (`ppuu.train.policy.check_metrics`,
+    through the run's forward model, one thread) and the ledger row it was chosen by, in its provenance:
+    what tests/ppuu/test_policy_shipped.py reproduces."""
+    import torch
+
+    from ppuu import checkpoints
+    from ppuu.control.policy import CHECK_BATCH, load_check_batch, resolve_fm
+    from ppuu.models import load_forward_model
+    from ppuu.models.policy import load_policy, save_policy
+    from ppuu.train.policy import PolicyTrainConfig, check_metrics
+
+    torch.set_num_threads(1)
+    policy = load_policy(path)
+    prov = dict(checkpoints.read_meta(path, kind="policy")["provenance"])
+    cfg = PolicyTrainConfig.from_dict(prov["run"]["train"])
+    fm = load_forward_model(resolve_fm(run.fm))
+    metrics = check_metrics(run.method, policy, fm, load_check_batch(), cfg)
+    prov["check"] = {"batch": CHECK_BATCH.name, "threads": 1, **metrics}
+    prov.setdefault("method", run.method)
+    prov.setdefault("seed", run.seed)
+    prov["campaign"] = {k: v for k, v in leg.items() if k != "dir"}
+    save_policy(path, policy, provenance=prov)
 
 
 def main(argv=None) -> int:

@@ -65,7 +65,7 @@ assert all(c in CATALOG for _, c, _ in METHODS.values()), "a table1 method names
 LEARNED = {**{m: m for m in POLICIES}, "dfm-km-pl:logged": "dfm-km-pl-logged"}
 """Ego methods with shipped checkpoints per seed: --methods name -> checkpoint stem (ASSETS/STEM-cpu-sS;
 dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_world)."""
-DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
+DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-pl:logged,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
 TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
 """Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,
 ppuu.control.dfm_km_mpc)."""

@@ -11,12 +11,19 @@ from ppuu import checkpoints
 from ppuu.control.catalog import names
 from ppuu.control.policy import CHECK_BATCH, load_check_batch
 from ppuu.models import load_forward_model, shipped_checkpoint
-from ppuu.models.policy import load_policy, shipped_policy
+from ppuu.models.policy import ASSETS, load_policy, shipped_policy
 from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig, check_metrics
 
 METHODS = names("policy")
 
 SEEDS = (1, 2, 3)
+SHIPPED = [(m, m) for m in METHODS] + [("dfm-km-pl", "dfm-km-pl-logged")]
+"""(method, checkpoint stem): ASSETS/STEM-cpu-sSEED; dfm-km-pl-logged: DFM-KM PL trained against the logged
+world (ppuu.train.logged_world, shipped by `i80-cosim campaign --ship`)."""
+
+
+def _shipped(stem: str, seed: int):
+    return ASSETS / f"{stem}-cpu-s{seed}.safetensors"
 
 
 @pytest.fixture(scope="module")
@@ -24,10 +31,12 @@ def check_batch():
     return load_check_batch(CHECK_BATCH)
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize(("method", "stem"), SHIPPED)
 @pytest.mark.parametrize("seed", SEEDS)
-def test_shipped_policy_reproduces_its_recorded_metric(method, seed, check_batch):
-    path = shipped_policy(method, seed)
+def test_shipped_policy_reproduces_its_recorded_metric(method, stem, seed, check_batch):
+    path = _shipped(stem, seed)
+    if stem == method:
+        assert path == shipped_policy(method, seed)
     meta = checkpoints.read_meta(path, kind="policy")
     prov = meta["provenance"]
     assert prov["method"] == method and prov["seed"] == seed and prov["preset"] == "cpu"
@@ -53,8 +62,8 @@ def test_shipped_policy_reproduces_its_recorded_metric(method, seed, check_batch
 
 def test_the_seeds_differ():
     # Three seeds of one method are three trainings, not one file thrice.
-    for method in METHODS:
-        shas = {checkpoints.read_meta(shipped_policy(method, s))["weights_sha256"] for s in SEEDS}
+    for _, stem in SHIPPED:
+        shas = {checkpoints.read_meta(_shipped(stem, s))["weights_sha256"] for s in SEEDS}
         assert len(shas) == len(SEEDS)
 
 

@@ -87,6 +87,7 @@ def test_the_best_leg_is_chosen_by_closed_loop_driving_not_by_cost(tmp_path, mon
 
     monkeypatch.setattr(pol, "ASSETS", tmp_path / "assets")
     (tmp_path / "assets").mkdir()
+    monkeypatch.setattr(campaign, "record_check", lambda run, path, leg: None)  # fake files: no policy
     assert campaign.main(["--plan", str(plan), "--ledger", str(ledger), "--ship"]) == 0
     assert (tmp_path / "assets" / "dfm-km-pl-test-s1.json").read_text() == "leg3.json"
 

@@ -11,7 +11,7 @@ are what these noisy machines can compare).
   ~150 controlled agents on the congested part of a slot): each agent observes its own raster (one
   batched render), all act through one `act`, one kinematic step, one placement pass, one judge; steps/s,
   ms per vehicle and where the time goes (`cosim.episode.StepTimings`);
-* `render`: rasters/s in batches of 150 and ms for one (ppuu.raster_bench.bench_rasteriser);
+* `render`: rasters/s in batches of 150 and ms for one (ppuu.bench.raster.bench_rasteriser);
 * `dfm_km_mpc`: the planner per step, split into environment prediction and optimisation, for one ego
   and for 150 at once, on observations recorded from a real episode.
 """
@@ -204,13 +204,13 @@ def paper_policy_checkpoint(directory, seed: int = PAPER_POLICY_SEED) -> str:
 
 
 def bench_policy_profiles(quick: bool = False) -> dict:
-    """Where a batched policy pass of 150 vehicles spends its time (`ppuu.policy_bench.profile_policy`): the
+    """Where a batched policy pass of 150 vehicles spends its time (`ppuu.bench.policy.profile_policy`): the
     shipped cpu-preset policy (warm feature cache: one new frame per vehicle) and the paper preset (every
     window's 20 frames), fp32 with 1 and 2 intra-op threads; and the paper preset under bf16 autocast
     beside fp32 at a small batch (bf16 is emulated on a CPU without AVX512-BF16 / AMX: measured, not
     assumed), with the largest action difference bf16 makes."""
+    from ppuu.bench.policy import profile_policy
     from ppuu.models.policy import load_policy, shipped_policy
-    from ppuu.policy_bench import profile_policy
 
     cpu = load_policy(shipped_policy("cfm-km-pl", 1))
     paper = paper_policy()
@@ -402,7 +402,7 @@ def run_all(world, slot: str, quick: bool = False) -> dict:
     frames = 60 if quick else 400
     vid = _busy_vehicle(world, slot)
     f0 = int(world.log(slot).track(vid).frames[0]) + 20
-    from ppuu.raster_bench import bench_rasteriser
+    from ppuu.bench.raster import bench_rasteriser
 
     # Floor and full step alternate over a few rounds, and the ratio is the median of the per-round
     # ratios: load from other processes drifts over seconds, and this keeps both sides under the same.

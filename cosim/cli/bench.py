@@ -3,7 +3,7 @@
 
   python scripts/bench.py --json bench.json      # the full set (a few minutes)
   python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
-  python scripts/bench.py --suite fm --json fm.json   # forward models (ppuu.models.bench)
+  python scripts/bench.py --suite fm --json fm.json   # forward models (ppuu.bench.forward)
   python scripts/bench.py --suite agents --json a.json # ~150 IDM-, CFM-KM-PL- (cpu and paper presets) and
                                                        # DFM-KM-MPC-driven cars; the policies' profiles
 """
@@ -23,12 +23,12 @@ def main(argv=None) -> int:
     p.add_argument("--slot", default="0500-0515")
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
     p.add_argument("--suite", default="cosim", choices=("cosim", "fm", "agents"),
-                   help="cosim: the co-simulation figures; fm: the forward models (ppuu.models.bench); "
+                   help="cosim: the co-simulation figures; fm: the forward models (ppuu.bench.forward); "
                         "agents: steps with ~150 IDM-, policy- and MPC-driven traffic vehicles")
     p.add_argument("--threads", type=int, default=1, help="torch threads of --suite fm")
     args = p.parse_args(argv)
     if args.suite == "fm":
-        from ppuu.models.bench import bench_forward_models
+        from ppuu.bench.forward import bench_forward_models
 
         text = json.dumps(bench_forward_models(quick=args.quick, threads=args.threads), indent=2)
         print(text)

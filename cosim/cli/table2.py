@@ -202,7 +202,7 @@ def main(argv=None) -> int:
                   "policies": str(pdir), "seeds": seeds, "fm": {"cfm-km": str(cfm_km), "dfm-km": str(dfm_km)},
                   "episodes": [ds.episode(int(e)) for e in index.episodes]}
         if args.bench:
-            from ppuu.policy_bench import bench_policy
+            from ppuu.bench.policy import bench_policy
 
             b = {f"policy_b{n}": bench_policy(ckpt("cfm-km-pl", seeds[0]), n, threads=args.threads)
                  for n in (1, 150)}

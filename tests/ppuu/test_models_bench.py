@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ppuu.models.bench import bench_forward_models
+from ppuu.bench.forward import bench_forward_models
 
 
 def test_quick_bench_reports_every_figure():

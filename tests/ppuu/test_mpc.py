@@ -4,8 +4,9 @@ import pytest
 import torch
 
 from ppuu import kinematics
+from ppuu.bench.mpc import _bench_scene, bench_mpc
 from ppuu.costs import KM_TERMS, KmCostConfig
-from ppuu.mpc import DfmKmMpc, DfmKmMpcConfig, SparseKmObjective, _bench_scene, bench_mpc
+from ppuu.mpc import DfmKmMpc, DfmKmMpcConfig, SparseKmObjective
 from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC
 
 T = 30

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from ppuu.bench.raster import jam_scene
+
 # The map tests' road builder (tests/ppuu is on sys.path under pytest's default import mode).
 from ppuu.raster import (
     Rasteriser,
@@ -19,7 +21,6 @@ from ppuu.raster import (
     select_neighbours,
     to_uint8,
 )
-from ppuu.raster_bench import jam_scene
 from ppuu.raster_spec import CH_EGO, CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC
 from ppuu.static_map import StaticMap, straight_road
 

@@ -26,8 +26,7 @@ import math
 import numpy as np
 import torch
 
-DT = 0.1
-"""Time step [s] (NGSIM 10 Hz, SUMO --step-length 0.1)."""
+from ppuu.units import DT  # noqa: F401  (re-exported: the model's step is ppuu.units.DT)
 
 ACCEL_BOUND = 6.17
 """|a0| bound [m/s^2] used to clip actions inferred from data (PPUU's 40 px/s^2)."""

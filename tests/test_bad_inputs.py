@@ -172,7 +172,9 @@ def test_bad_input_is_one_clear_line(name, tmp_path, monkeypatch, capsys):
         from cosim import record
 
         monkeypatch.setenv(record.CACHE_ENV, str(target))
-        monkeypatch.setattr(record, "record", lambda *a, **k: pytest.fail("simulated into an unusable cache"))
+        # default_slot_path calls the recorder where it is imported, in cosim.record.cache.
+        monkeypatch.setattr(record.cache, "record",
+                            lambda *a, **k: pytest.fail("simulated into an unusable cache"))
         with pytest.raises(InputError) as info:
             record.default_slot_path(SLOT, minutes=0.1)
         line = _one_line(str(info.value))

@@ -1,4 +1,4 @@
-"""Tests of the NGSIM reader, writer and SI tracks (cosim/ngsim.py).
+"""Tests of the NGSIM reader, writer and SI tracks (the cosim/ngsim/ package).
 
 Fixtures are generated in tmp_path: `_lines` builds NGSIM text rows (padded like the real files) for a
 few vehicles driving along lane 2, and each bad-row test breaks one of them.
@@ -189,7 +189,7 @@ def test_writer_is_atomic_and_refuses_rows_the_reader_rejects(tmp_path, monkeypa
     def fail(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(ngsim.os, "replace", fail)
+    monkeypatch.setattr(ngsim.writer.os, "replace", fail)
     with pytest.raises(OSError, match="disk full"):
         write_ngsim(target, _rows(3, 3))
     monkeypatch.undo()
@@ -262,7 +262,7 @@ BAD_ROWS = {
 def test_bad_row_is_reported_with_line_and_field_and_counted_when_skipping(
     tmp_path, monkeypatch, kind, block_bytes
 ):
-    monkeypatch.setattr(ngsim, "_BLOCK_BYTES", block_bytes)  # errors in later blocks, too
+    monkeypatch.setattr(ngsim.parse, "_BLOCK_BYTES", block_bytes)  # errors in later blocks, too
     mutate, line, field, reason, kept, leaves_gap = BAD_ROWS[kind]
     lines = _lines()
     mutate(lines)
@@ -364,7 +364,7 @@ def test_message_reads_like_a_compiler_error(tmp_path):
 
 
 def test_first_offending_line_wins_and_skip_counts_all(tmp_path, monkeypatch):
-    monkeypatch.setattr(ngsim, "_BLOCK_BYTES", 500)
+    monkeypatch.setattr(ngsim.parse, "_BLOCK_BYTES", 500)
     lines = _lines(5, 10)
     _set(lines, 40, "Lane_ID", "12")
     _set(lines, 30, "Local_Y", "x")  # tokenisation error, in an earlier line than the lane error
@@ -446,7 +446,7 @@ def _csv_file(tmp_path, lines, locations, name="ngsim.csv", crlf=False) -> str:
 @pytest.mark.parametrize("block_bytes", [4 << 20, 400], ids=["one_block", "many_blocks"])
 @pytest.mark.parametrize("crlf", [False, True], ids=["lf", "crlf"])
 def test_csv_variant_maps_columns_by_name_and_filters_location(tmp_path, monkeypatch, block_bytes, crlf):
-    monkeypatch.setattr(ngsim, "_BLOCK_BYTES", block_bytes)
+    monkeypatch.setattr(ngsim.parse, "_BLOCK_BYTES", block_bytes)
     i80 = _lines(3, 6)
     us101 = [_row(v, f, Lane_ID=5) for v in (7, 8, 9) for f in range(20, 26)]
     lines = [x for pair in zip(i80, us101, strict=True) for x in pair]  # interleaved locations

@@ -163,13 +163,13 @@ def test_run_cosim_refuses_concatenated_recordings_with_the_check_line(tmp_path)
 
 def test_a_file_larger_than_available_memory_is_refused_before_reading(tmp_path, monkeypatch):
     path = _slot_file(tmp_path, _vehicle(1, 1, 300))
-    monkeypatch.setattr(ngsim, "available_memory", lambda: (20_000, "MemAvailable"))
+    monkeypatch.setattr(ngsim.reader, "available_memory", lambda: (20_000, "MemAvailable"))
     with pytest.raises(InputError) as exc:
         read_ngsim(path)
     msg = str(exc.value)
     assert msg.startswith(f"{path}: too large to read here: ") and "available (MemAvailable)" in msg
     assert "\n" not in msg
-    monkeypatch.setattr(ngsim, "available_memory", lambda: (10**9, "MemAvailable"))
+    monkeypatch.setattr(ngsim.reader, "available_memory", lambda: (10**9, "MemAvailable"))
     assert read_ngsim(path).n_rows == 300
 
 

@@ -64,7 +64,7 @@ def test_first_use_recording_is_announced_and_silenceable(tmp_path, monkeypatch,
         raise _Stop
 
     monkeypatch.setenv(rec.CACHE_ENV, str(tmp_path))
-    monkeypatch.setattr(rec, "record", fake_record)
+    monkeypatch.setattr(rec.cache, "record", fake_record)
     caplog.set_level(logging.INFO, logger="cosim")
     with pytest.raises(_Stop):
         rec.default_slot_path(SLOT, minutes=0.1)

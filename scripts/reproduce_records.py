@@ -170,7 +170,9 @@ def main(argv=None) -> int:
     from cosim.evaluate import Task, main_exit, run_batch  # noqa: F401 (main_exit: __main__)
     from cosim.results import EpisodeKey, read_results
 
-    files = [Path(f) for f in args.files] or sorted((ROOT / "docs" / "data").glob("**/*.jsonl"))
+    # The campaign ledger (docs/data/campaign/) holds training legs, not episode records.
+    files = [Path(f) for f in args.files] or sorted(p for p in (ROOT / "docs" / "data").glob("**/*.jsonl")
+                                                    if p.parent.name != "campaign")
     try:
         for f in files:
             if not f.is_file():

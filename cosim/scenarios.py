@@ -110,10 +110,12 @@ def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str
     world.add_log(cfg.name, log)
     if predictor == "oracle" and cfg.follower != "replay":
         raise InputError("the oracle predictor needs replayed traffic (use follower='replay')")
-    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, checkpoint=checkpoint,
-                     predictor=predictor, options=options, protocol=protocol, **world.identity(cfg.name))
-    controller = build_controller(key, world, controller_options or {})
     steps = int(round(cfg.duration / DT)) - CONTEXT
+    # The cap is the scenario's length: in the key, so a timeout record says what it ran to.
+    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, checkpoint=checkpoint,
+                     predictor=predictor, options=options, protocol=protocol, max_steps=steps,
+                     **world.identity(cfg.name))
+    controller = build_controller(key, world, controller_options or {})
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames,
                            protocol_takeover=False)
     assignment = {LEADER_ID: "replay", FOLLOWER_ID: cfg.follower}

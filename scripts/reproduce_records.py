@@ -139,6 +139,8 @@ def _baseline_run(tree: Path, r, cap: int, data: Path, checkpoint: Path | None, 
         cmd += ["--options", r.options]
     if r.sumo:
         cmd += ["--sumo", r.sumo]
+    if getattr(r, "protocol", "strict") != "strict":  # a baseline older than protocols runs strict only
+        cmd += ["--protocol", r.protocol]
     env = {**os.environ, "PYTHONPATH": str(tree)}
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     if not out.is_file():

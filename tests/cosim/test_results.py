@@ -224,8 +224,13 @@ def test_committed_records_all_load_with_a_cap_only_where_they_show_it():
         if not records:
             continue
         assert len(records) == len(lines), path
-        for r in records:
-            assert r.max_steps == (r.steps if r.outcome == "timeout" else None), path
+        for line, r in zip(lines, records, strict=True):
+            raw = json.loads(line)
+            if "max_steps" in raw:  # written with the cap in the key: it is what the record says
+                assert r.max_steps == raw["max_steps"], path
+                assert r.outcome != "timeout" or r.steps == r.max_steps, (path, line)
+            else:  # older: a cap only where the record shows one (a timeout stops at it)
+                assert r.max_steps == (r.steps if r.outcome == "timeout" else None), path
 
 
 @pytest.mark.parametrize("kind", ["fifo", "device"])

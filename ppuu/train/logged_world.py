@@ -186,9 +186,3 @@ def _with_actions(dataset: EpisodeDataset, batch: Batch, index: SampleIndex) -> 
                  ego_images=batch.ego_images, car_sizes=batch.car_sizes,
                  target_costs=batch.target_costs[:, :0])
 
-
-def logged_reference(states: torch.Tensor) -> torch.Tensor:
-    """The poses the logged frames are centred on: the KM states themselves, detached (C^km's masks then
-    sit at the frame's centre and move with the states' gradient)."""
-    return states.detach()
-

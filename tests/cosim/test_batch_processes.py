@@ -47,8 +47,12 @@ def _children(pid: int) -> dict[int, str]:
 def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
     # Files, not pipes: an orphaned worker would hold a pipe open and hang the test instead of failing it.
     stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    # SIGINT back to its default in the child, as a terminal's foreground job has it: a shell that starts
+    # the suite in the background (`make test &`, nohup, many CI runners) leaves SIGINT ignored, the
+    # child inherits that, and Python then keeps ignoring it by design (an rc-0 run with no stderr).
     with open(stdout, "w") as so, open(stderr, "w") as se:
-        proc = subprocess.Popen([*RUN, *args], stdout=so, stderr=se, cwd=REPO)
+        proc = subprocess.Popen([*RUN, *args], stdout=so, stderr=se, cwd=REPO,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return proc, stdout, stderr
 
 
@@ -94,11 +98,7 @@ def test_pool_workers_and_the_resource_tracker_die_with_a_killed_parent(tmp_path
     assert not alive, {p: kids[p] for p in alive}
 
 
-# SIGINT is deselected by default (slow marker): in two fresh-clone CI runs of 2026-12-20 (empty cache) the
-# run exited 0 with an empty stderr, as if the parent ignored the signal; it passes with a warm cache.
-# Not understood yet (issue 16 item 4's behaviour); run with -m slow.
-@pytest.mark.parametrize("signum", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM],
-                         ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_an_interrupted_pool_run_is_one_line_stops_its_workers_and_resumes(tmp_path, signum):
     # Issue 16 item 4: SIGINT printed a 26-line KeyboardInterrupt traceback; SIGTERM orphaned the pool.
     out = tmp_path / "r.jsonl"

@@ -65,6 +65,9 @@ raster (36.1 m half length + half a 20 m truck + slack)."""
 TARGET_MODES = ("actual", "reference")
 """Ego poses of target frames: the logged states, or the zero-action reference trajectory from the last
 context state (`ppuu.kinematics.reference_trajectory`: keep speed and heading)."""
+
+WEIGHTINGS = ("episode", "window")
+"""How `EpisodeDataset.sample_index` weighs the windows it draws: per episode (PPUU) or per window."""
 EPISODE_COLUMNS = ("slot", "vehicle_id", "first_frame", "frames", "offset")
 """Columns of episodes.npy."""
 
@@ -344,16 +347,24 @@ class EpisodeDataset:
     # -- sampling ---------------------------------------------------------------------------------
 
     def sample_index(self, split: str, batch_size: int, generator: torch.Generator, n_cond: int = 20,
-                     n_pred: int = 20, max_drift: float | None = None) -> SampleIndex:
-        """B uniformly random (episode, start) pairs of a split, drawn from `generator`.
+                     n_pred: int = 20, max_drift: float | None = None,
+                     weighting: str = "episode") -> SampleIndex:
+        """B random (episode, start) pairs of a split, drawn from `generator`.
 
         max_drift [m]: only windows whose states all lie within this distance of the log's positions
-        (drift.npy; see `cosim.dataset_build.state_drift`): a uniform episode among those that have
-        such a window, then a uniform start among its allowed ones.  None: every window (PPUU)."""
+        (drift.npy; see `cosim.dataset_build.state_drift`).  None: every window (PPUU).
+        weighting: "episode" (PPUU): a uniform episode among those with an allowed window, then a uniform
+        start among its allowed ones; "window": a uniform window of all the allowed ones (an episode
+        with probability proportional to its allowed windows), so the long jam episodes, where most
+        closed-loop failures happen, weigh by their frames instead of as one short episode each."""
         if n_cond < 1 or n_pred < 1 or batch_size < 1:
             raise ValueError(f"n_cond, n_pred and batch_size must be >= 1, got {n_cond}, {n_pred}, "
                              f"{batch_size}")
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
         frames = n_cond + n_pred
+        if weighting == "window":
+            return self._window_uniform_index(split, batch_size, generator, n_cond, n_pred, max_drift)
         if max_drift is None:
             pool = self.eligible(split, n_cond, n_pred)
         else:
@@ -371,6 +382,25 @@ class EpisodeDataset:
             j = np.minimum((u * counts[pick]).astype(np.int64), counts[pick] - 1)
             starts = allowed[first[pick] + j]
         return SampleIndex(episodes.astype(np.int64), starts, n_cond, n_pred)
+
+    def _window_uniform_index(self, split: str, batch_size: int, generator: torch.Generator, n_cond: int,
+                              n_pred: int, max_drift: float | None) -> SampleIndex:
+        frames = n_cond + n_pred
+        if max_drift is None:
+            pool = self.eligible(split, n_cond, n_pred)
+            counts = np.asarray(self.episodes[pool, 3]) - frames + 1
+            first = allowed = None
+        else:
+            pool, counts, first, allowed = self._drift_pool(split, frames, max_drift)
+        if len(pool) == 0:
+            raise ValueError(f"split {split!r} has no window of {frames} frames"
+                             + ("" if max_drift is None else f" within a drift of {max_drift} m"))
+        weights = torch.from_numpy(np.asarray(counts, dtype=np.float64))
+        pick = torch.multinomial(weights, batch_size, replacement=True, generator=generator).numpy()
+        u = torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
+        j = np.minimum((u * counts[pick]).astype(np.int64), counts[pick] - 1)
+        starts = j if allowed is None else allowed[first[pick] + j]
+        return SampleIndex(pool[pick].astype(np.int64), np.asarray(starts, dtype=np.int64), n_cond, n_pred)
 
     def fixed_index(self, split: str, n: int, seed: int = 0, n_cond: int = 20,
                     n_pred: int = 20, max_drift: float | None = None) -> SampleIndex:
@@ -555,7 +585,8 @@ class EpisodeDataset:
     def loader(self, split: str, batch_size: int, n_cond: int = 20, n_pred: int = 20, seed: int = 0,
                target_frames: str = "actual", images: str = "stored", prefetch: int = 3,
                batches: int | None = None, seed_of_step: Callable[[int], int] | None = None,
-               start_step: int = 0, max_drift: float | None = None) -> BatchLoader:
+               start_step: int = 0, max_drift: float | None = None,
+               weighting: str = "episode") -> BatchLoader:
         """An iterator of Batches (`batches` of them, or endless) assembled by a background thread.
 
         Without `seed_of_step` the batches come from one torch.Generator seeded with `seed`, in order.
@@ -563,9 +594,9 @@ class EpisodeDataset:
         with seed_of_step(k), i.e. it is `batch(sample_index(split, B, Generator().manual_seed(
         seed_of_step(k)), n_cond, n_pred, max_drift), target_frames, images)`: a function of k alone,
         so a training run resumed at step k gets the batches the uninterrupted run would have.
-        max_drift: see `sample_index`."""
+        max_drift, weighting: see `sample_index`."""
         return BatchLoader(self, split, batch_size, n_cond, n_pred, seed, target_frames, images, prefetch,
-                           batches, seed_of_step, start_step, max_drift)
+                           batches, seed_of_step, start_step, max_drift, weighting)
 
 
 class BatchLoader:
@@ -578,13 +609,14 @@ class BatchLoader:
     def __init__(self, dataset: EpisodeDataset, split: str, batch_size: int, n_cond: int, n_pred: int,
                  seed: int, target_frames: str, images: str, prefetch: int, batches: int | None,
                  seed_of_step: Callable[[int], int] | None = None, start_step: int = 0,
-                 max_drift: float | None = None) -> None:
+                 max_drift: float | None = None, weighting: str = "episode") -> None:
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if target_frames not in TARGET_MODES:
             raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
-        dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred, max_drift)  # early
-        self.max_drift = max_drift
+        dataset.sample_index(split, 1, torch.Generator().manual_seed(0), n_cond, n_pred, max_drift,
+                             weighting)  # early
+        self.max_drift, self.weighting = max_drift, weighting
         self.episodes = len(dataset.eligible(split, n_cond, n_pred, max_drift))
         """Episodes of the split the loader samples from (long enough for n_cond + n_pred frames)."""
         self.skipped = dataset.skipped(split, n_cond, n_pred, max_drift)
@@ -609,7 +641,7 @@ class BatchLoader:
             while not self._stop.is_set() and (self.remaining is None or done < self.remaining):
                 g = self.generator if self.seed_of_step is None else \
                     torch.Generator().manual_seed(int(self.seed_of_step(self.step)))
-                index = self.dataset.sample_index(split, bsz, g, nc, npred, self.max_drift)
+                index = self.dataset.sample_index(split, bsz, g, nc, npred, self.max_drift, self.weighting)
                 self.step += 1
                 item = self.dataset.batch(index, self.target_frames, self.images)
                 done += 1

@@ -67,9 +67,13 @@ def main(argv=None) -> int:
     p.add_argument("--n-pred", type=int, default=None, help="override the preset's unroll length T")
     p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
     p.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
-    p.add_argument("--max-drift", type=float, default=0.5,
-                   help="(--world logged) only windows whose states stay within this many metres of the "
-                   "log (default %(default)s; <= 0: all)")
+    p.add_argument("--max-drift", type=float, default=None,
+                   help="only training windows whose states stay within this many metres of the log "
+                   "(default: 0.5 with --world logged, all otherwise; <= 0: all)")
+    p.add_argument("--sampling", default=None, choices=("episode", "window"),
+                   help="training windows drawn per episode (PPUU) or uniformly over all windows, so long "
+                   "jam episodes weigh by their frames (default: window with --world logged, episode "
+                   "otherwise)")
     p.add_argument("--init", default=None, help="start a fresh run from this policy checkpoint (a path, or "
                    "a shipped name such as cfm-km-pl-cpu-s1) instead of random weights")
     p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
@@ -147,10 +151,13 @@ def main(argv=None) -> int:
             from ppuu.train.logged_world import LoggedWorldSource
 
             ds = open_dataset_source(args.data, "actual", args.seed).dataset
-            source = LoggedWorldSource(ds, seed=args.seed,
-                                       max_drift=args.max_drift if args.max_drift > 0 else None)
+            drift = 0.5 if args.max_drift is None else args.max_drift
+            source = LoggedWorldSource(ds, seed=args.seed, max_drift=drift if drift > 0 else None,
+                                       frame_uniform=(args.sampling or "window") == "window")
         else:
-            source = open_dataset_source(args.data, "actual", args.seed)
+            drift = args.max_drift if args.max_drift is not None and args.max_drift > 0 else None
+            source = open_dataset_source(args.data, "actual", args.seed, max_drift=drift,
+                                         weighting=args.sampling or "episode")
         check = load_check_batch(args.check_batch) if args.check_batch else None
         validator = None
         if args.closed_loop:

@@ -103,10 +103,14 @@ class DatasetSource:
     its prefetching loader (batch k seeded by step_seed(seed, k)), the fixed validation batch from the
     val split.  DFM-KM's targets are rendered around the reference trajectory (`target_frames_for`)."""
 
-    def __init__(self, root: str | os.PathLike, target_frames: str, seed: int = 0, val_seed: int = 0):
-        from ppuu.dataset import open_dataset
+    def __init__(self, root: str | os.PathLike, target_frames: str, seed: int = 0, val_seed: int = 0,
+                 max_drift: float | None = None, weighting: str = "episode"):
+        from ppuu.dataset import WEIGHTINGS, open_dataset
 
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
         self.dataset = open_dataset(root)
+        self.max_drift, self.weighting = max_drift, weighting
         self.normaliser = self.dataset.normaliser
         self.seed = seed
         self.val_seed = val_seed
@@ -119,11 +123,17 @@ class DatasetSource:
                             "val_seed": val_seed, "target_frames": target_frames,
                             "slots": list(man.get("slots", [])), "code_version": man.get("code_version"),
                             "episodes": len(self.dataset)}
+        # Only when set: a run's settings (and so its resume check) stay what they were before these existed.
+        if max_drift is not None:
+            self.description["max_drift"] = max_drift
+        if weighting != "episode":
+            self.description["weighting"] = weighting
 
     def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
         loader = self.dataset.loader("train", batch_size, n_cond, n_pred, target_frames=self.target_frames,
                                      images=self.images, seed_of_step=lambda k: step_seed(self.seed, k),
-                                     start_step=start_step)
+                                     start_step=start_step, max_drift=self.max_drift,
+                                     weighting=self.weighting)
         with loader:
             yield from loader
 
@@ -132,13 +142,14 @@ class DatasetSource:
                                         self.images)
 
 
-def open_dataset_source(root: str | os.PathLike, target_frames: str, seed: int) -> DatasetSource:
+def open_dataset_source(root: str | os.PathLike, target_frames: str, seed: int,
+                        max_drift: float | None = None, weighting: str = "episode") -> DatasetSource:
     """`DatasetSource` for the training scripts' --data flag; an unusable directory is a `FlagError`."""
     if not (Path(root) / "manifest.json").is_file():
         raise FlagError(f"--data {root}: no manifest.json (build the dataset with "
                         f"`scripts/make_dataset.py episodes`)")
     try:
-        return DatasetSource(root, target_frames, seed=seed)
+        return DatasetSource(root, target_frames, seed=seed, max_drift=max_drift, weighting=weighting)
     except (OSError, ValueError) as exc:
         raise FlagError(f"--data {root}: {exc}") from exc
 

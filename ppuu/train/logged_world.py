@@ -109,26 +109,9 @@ class LoggedBatch:
 
 def frame_uniform_index(dataset: EpisodeDataset, split: str, batch_size: int, generator: torch.Generator,
                         n_cond: int, n_pred: int, max_drift: float | None) -> SampleIndex:
-    """B (episode, start) pairs, uniform over the split's windows rather than its episodes.
-
-    Drawn as `EpisodeDataset.sample_index` draws them, but the episode with probability proportional to
-    its number of allowed windows (a uniform window of all of them)."""
-    frames = n_cond + n_pred
-    if max_drift is None:
-        pool = dataset.eligible(split, n_cond, n_pred)
-        counts = np.asarray(dataset.episodes[pool, 3]) - frames + 1
-        first = allowed = None
-    else:
-        pool, counts, first, allowed = dataset._drift_pool(split, frames, max_drift)
-    if len(pool) == 0:
-        raise ValueError(f"split {split!r} has no window of {frames} frames"
-                         + ("" if max_drift is None else f" within a drift of {max_drift} m"))
-    weights = torch.from_numpy(np.asarray(counts, dtype=np.float64))
-    pick = torch.multinomial(weights, batch_size, replacement=True, generator=generator).numpy()
-    u = torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
-    j = np.minimum((u * counts[pick]).astype(np.int64), counts[pick] - 1)
-    starts = j if allowed is None else allowed[first[pick] + j]
-    return SampleIndex(pool[pick].astype(np.int64), np.asarray(starts, dtype=np.int64), n_cond, n_pred)
+    """B (episode, start) pairs, uniform over the split's windows rather than its episodes
+    (`EpisodeDataset.sample_index` with weighting="window")."""
+    return dataset.sample_index(split, batch_size, generator, n_cond, n_pred, max_drift, weighting="window")
 
 
 class LoggedWorldSource:

@@ -130,6 +130,39 @@ def test_max_drift_keeps_only_windows_close_to_the_log(ds):
         assert len(list(it)) == 1 and it.episodes == len(pool)
 
 
+def test_window_weighting_draws_windows_uniformly_through_the_loader_and_the_training_source(ds, tmp_path):
+    # Issue 18 item 4: the cloned warm start drew episodes uniformly, so the long jam episodes (where the
+    # policies fail) weighed as much as a short free-flow one.  "window" weighs each by its windows.
+    nc, T = 20, 5
+    pool = ds.eligible("train", nc, T)
+    windows = np.asarray(ds.episodes[pool, 3]) - nc - T + 1
+    idx = ds.sample_index("train", 20000, torch.Generator().manual_seed(0), nc, T, weighting="window")
+    freq = np.array([(idx.episodes == e).mean() for e in pool])
+    assert np.abs(freq - windows / windows.sum()).max() < 0.02 and windows.max() > 2 * windows.min()
+    assert (idx.starts + nc + T <= np.asarray(ds.episodes[idx.episodes, 3])).all()
+    with pytest.raises(ValueError, match="weighting"):
+        ds.sample_index("train", 2, torch.Generator(), nc, T, weighting="frames")
+    # The loader's batch k is the sampler's draw from step k's seed, with the weighting passed through.
+    with ds.loader("train", 3, nc, T, batches=1, seed_of_step=lambda k: 100 + k, weighting="window") as it:
+        b = next(iter(it))
+    want = ds.batch(ds.sample_index("train", 3, torch.Generator().manual_seed(100), nc, T,
+                                    weighting="window"))
+    assert torch.equal(b.context_states, want.context_states) and torch.equal(b.actions, want.actions)
+    # The training source: defaults keep a run's recorded settings as before the options existed.
+    from ppuu.train.forward import DatasetSource
+
+    plain = DatasetSource(ds.root, "actual", seed=1)
+    assert "weighting" not in plain.description and "max_drift" not in plain.description
+    src = DatasetSource(ds.root, "actual", seed=1, max_drift=0.5, weighting="window")
+    assert src.description["weighting"] == "window" and src.description["max_drift"] == 0.5
+    first = next(src.train_batches(0, 3, nc, T))
+    from ppuu.train.common import step_seed
+
+    want = ds.batch(ds.sample_index("train", 3, torch.Generator().manual_seed(step_seed(1, 0)), nc, T, 0.5,
+                                    "window"), images=src.images)
+    assert torch.equal(first.context_states, want.context_states)
+
+
 def test_normaliser_is_the_train_split_statistics(ds):
     table = np.asarray(ds.episodes[ds.split("train")])
     rows = np.concatenate([np.arange(o, o + n) for o, n in table[:, [4, 3]]])

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 import warnings
@@ -80,8 +81,9 @@ class BuildConfig:
     """Seed of the episode permutation behind the 80/10/10 split."""
     split_fractions: tuple[float, float] = (0.8, 0.1)
     """Train and val shares (test gets the rest); counts are floor(share * episodes)."""
-    store_frames: bool = True
-    """Keep the rendered frames (frames.npy); False: boxes only (the loader renders on the fly)."""
+    store_frames: bool = False
+    """Render and keep every frame and its PPUU costs (frames.npy, costs.npy); False (the default): boxes
+    only, nothing rendered at build time (the loader renders each batch, costs included)."""
     record_minutes: float = 15.0
     """Length of the recordings made when data_dir is None [min]."""
     record_seed: int = 1
@@ -308,6 +310,38 @@ def _sources(config: BuildConfig, tmp: Path) -> tuple[Path, list[dict]]:
     return src, sources
 
 
+OWNER_FILE = "BUILDER_PID"
+"""In a build's hidden `.OUT.partial-*` directory: the building process's pid (a later build removes the
+directory once that process is gone)."""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_partials(out: Path) -> list[Path]:
+    """Remove the `.OUT.partial-*` directories a killed build of `out` left behind (their builder is gone;
+    one without an owner file predates it, and is stale too); a live build's is kept.  -> removed."""
+    removed = []
+    for d in sorted(out.parent.glob(f".{out.name}.partial-*")):
+        try:
+            pid = int((d / OWNER_FILE).read_text().strip())
+        except (OSError, ValueError):
+            pid = None
+        if pid is not None and _alive(pid):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+        print(f"note: removed {d}, left by a build that was stopped", file=sys.stderr)
+    return removed
+
+
 def build(config: BuildConfig) -> dict:
     """Build the dataset of `config` into config.out; returns the manifest."""
     from cosim.ngsim import NgsimFormatError
@@ -322,12 +356,15 @@ def build(config: BuildConfig) -> dict:
     if not config.slots or len(set(config.slots)) != len(config.slots):
         raise InputError(f"--slots: need distinct slot names, got {','.join(config.slots)}")
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    (tmp / OWNER_FILE).write_text(f"{os.getpid()}\n")
     try:
         manifest = _build_into(config, tmp, World, NgsimFormatError, t_start)
         if out.exists():
             shutil.rmtree(out)
         shutil.rmtree(tmp / "sources", ignore_errors=True)
+        (tmp / OWNER_FILE).unlink()
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -405,39 +442,8 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
     # -- rendering and costs -----------------------------------------------------------------------
     t_render0 = time.perf_counter()
     spec = smap.spec
-    frames = (np.lib.format.open_memmap(tmp / "frames.npy", mode="w+", dtype=np.uint8,
-                                        shape=(n_rows, 3, spec.rows, spec.cols))
-              if config.store_frames else None)
-    costs = np.empty((n_rows, 3), dtype=np.float32)
-    row_slot = np.repeat(table[:, 0], lens)
-    row_vid = np.repeat(table[:, 1], lens)
-    row_frame = np.repeat(table[:, 2] - offsets, lens) + np.arange(n_rows)
-    row_len = torch.from_numpy(np.repeat(sizes[:, 0], lens).astype(np.float64))
-    row_wid = torch.from_numpy(np.repeat(sizes[:, 1], lens).astype(np.float64))
-    st = torch.from_numpy(states)
-    bar = None
-    if config.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_rows, unit="frame", desc="rendering", mininterval=2.0)
-    for a in range(0, n_rows, config.chunk):
-        b = min(a + config.chunk, n_rows)
-        for s in np.unique(row_slot[a:b]):
-            sel = np.flatnonzero(row_slot[a:b] == s) + a
-            lo, hi = int(sel[0]), int(sel[-1]) + 1  # rows of one slot are contiguous
-            img = render_scenes(smap, tables[config.slots[int(s)]], row_frame[lo:hi], st[lo:hi],
-                                row_len[lo:hi], row_vid[lo:hi])
-            costs[lo:hi] = frame_costs(img, row_len[lo:hi], row_wid[lo:hi], st[lo:hi, 4]).numpy()
-            if frames is not None:
-                frames[lo:hi] = img.numpy()
-        if bar is not None:
-            bar.update(b - a)
-    if bar is not None:
-        bar.close()
-    if frames is not None:
-        frames.flush()
-        del frames
-    np.save(tmp / "costs.npy", costs)
+    if config.store_frames:
+        _render_frames_and_costs(config, tmp, smap, tables, table, lens, offsets, sizes, states)
     t_render = time.perf_counter() - t_render0
 
     files = {}
@@ -489,6 +495,7 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
         "vehicle_tables": {slot: {"first_frame": tv.first_frame, "frames": tv.n_frames, "rows": len(tv.ids)}
                            for slot, tv in tables.items()},
         "frames_stored": config.store_frames,
+        "costs_stored": config.store_frames,
         "timings_s": {"episodes": round(t_episodes, 1), "render_and_costs": round(t_render, 1),
                       "total": round(time.perf_counter() - t_start, 1)},
         "files": files,
@@ -497,3 +504,42 @@ def _build_into(config: BuildConfig, tmp: Path, World, NgsimFormatError, t_start
     text = json.dumps(manifest, indent=2) + "\n"
     (tmp / "manifest.json").write_text(text)
     return json.loads(text)  # as a reader sees it (tuples become lists)
+
+
+def _render_frames_and_costs(config: BuildConfig, tmp: Path, smap, tables: dict, table: np.ndarray,
+                             lens: np.ndarray, offsets: np.ndarray, sizes: np.ndarray,
+                             states: np.ndarray) -> None:
+    """frames.npy (N, 3, rows, cols) uint8 and costs.npy (N, 3) float32 of every row, rendered in chunks
+    with the loader's own renderer (a boxes-only build skips this: the loader renders both per batch)."""
+    spec = smap.spec
+    n_rows = int(lens.sum())
+    frames = np.lib.format.open_memmap(tmp / "frames.npy", mode="w+", dtype=np.uint8,
+                                       shape=(n_rows, 3, spec.rows, spec.cols))
+    costs = np.empty((n_rows, 3), dtype=np.float32)
+    row_slot = np.repeat(table[:, 0], lens)
+    row_vid = np.repeat(table[:, 1], lens)
+    row_frame = np.repeat(table[:, 2] - offsets, lens) + np.arange(n_rows)
+    row_len = torch.from_numpy(np.repeat(sizes[:, 0], lens).astype(np.float64))
+    row_wid = torch.from_numpy(np.repeat(sizes[:, 1], lens).astype(np.float64))
+    st = torch.from_numpy(states)
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_rows, unit="frame", desc="rendering", mininterval=2.0)
+    for a in range(0, n_rows, config.chunk):
+        b = min(a + config.chunk, n_rows)
+        for s in np.unique(row_slot[a:b]):
+            sel = np.flatnonzero(row_slot[a:b] == s) + a
+            lo, hi = int(sel[0]), int(sel[-1]) + 1  # rows of one slot are contiguous
+            img = render_scenes(smap, tables[config.slots[int(s)]], row_frame[lo:hi], st[lo:hi],
+                                row_len[lo:hi], row_vid[lo:hi])
+            costs[lo:hi] = frame_costs(img, row_len[lo:hi], row_wid[lo:hi], st[lo:hi, 4]).numpy()
+            frames[lo:hi] = img.numpy()
+        if bar is not None:
+            bar.update(b - a)
+    if bar is not None:
+        bar.close()
+    frames.flush()
+    del frames
+    np.save(tmp / "costs.npy", costs)

@@ -12,7 +12,8 @@ pickles, plus one JSON manifest):
     states.npy           (N, 5) float64: rear-centre x, y [m], unit heading, speed [m/s] per frame
     actions.npy          (N, 2) float64: action at frame t (maps state t onto t+1); NaN on an episode's
                          last frame (no next state)
-    costs.npy            (N, 3) float32: PPUU proximity, lane, off-road cost of each frame
+    costs.npy            (N, 3) float32: PPUU proximity, lane, off-road cost of each frame (absent for a
+                         boxes-only build: the loader computes them from the frames it renders)
     drift.npy            (N,) float32: distance [m] of the state's rear centre from the log's (the
                          bicycle model cannot follow a sideways creep; `sample_index(max_drift=...)`)
     frames.npy           (N, 3, 117, 24) uint8: lanes, vehicles, off-road (absent for a boxes-only build)
@@ -232,7 +233,8 @@ class EpisodeDataset:
         self.ego = self._load("ego")
         self.states = self._load("states")
         self.actions = self._load("actions")
-        self.costs = self._load("costs")
+        # A boxes-only build stores no costs either: they are read off the frames rendered per batch.
+        self.costs = self._load("costs") if (self.root / "costs.npy").is_file() else None
         self.frames = self._load("frames") if (self.root / "frames.npy").is_file() else None
         self._static_map: StaticMap | None = None
         self._vehicles: dict[int, SlotVehicles] = {}
@@ -504,7 +506,8 @@ class EpisodeDataset:
         rows = self._rows(index)
         states = torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(len(index), nc + npred, 5))
         actions = torch.from_numpy(np.asarray(self.actions[rows[:, nc - 1:nc - 1 + npred].ravel()]))
-        costs = torch.from_numpy(np.asarray(self.costs[rows[:, nc:].ravel()]).reshape(len(index), npred, 3))
+        costs = (None if self.costs is None else
+                 torch.from_numpy(np.asarray(self.costs[rows[:, nc:].ravel()]).reshape(len(index), npred, 3)))
         sizes = torch.from_numpy(np.asarray(self.car_sizes[index.episodes], dtype=np.float32))
         ego = torch.from_numpy(np.asarray(self.ego[index.episodes]))
         if images == "stored":
@@ -512,6 +515,11 @@ class EpisodeDataset:
         else:
             u8 = self.render_frames(index, states if target_frames == "actual" else states[:, :nc],
                                     slice(0, nc + npred if target_frames == "actual" else nc))
+        if costs is None and target_frames == "actual":  # what the builder stores, on these renders
+            tgt = u8[:, nc:].reshape(-1, *u8.shape[2:])
+            costs = frame_costs(tgt, sizes[:, 0].repeat_interleave(npred),
+                                sizes[:, 1].repeat_interleave(npred),
+                                states[:, nc:, 4].reshape(-1)).view(len(index), npred, 3)
         if target_frames == "reference":
             ref = self.reference_states(index)
             tgt = self.render_frames(index, ref, slice(nc, nc + npred))

@@ -58,8 +58,14 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="skip episodes with fewer valid frames (default %(default)s = 20 + 30)")
     e.add_argument("--split-seed", type=int, default=0,
                    help="seed of the 80/10/10 split (default %(default)s)")
-    e.add_argument("--no-frames", action="store_true",
-                   help="do not store rendered frames (the loader renders them on the fly)")
+    frames = e.add_mutually_exclusive_group()
+    frames.add_argument("--frames", action="store_true",
+                        help="also render and store every frame and its PPUU costs (frames.npy, ~33 GB for "
+                        "the three slots, ~20 min of rendering); by default only the boxes are stored and "
+                        "the loader renders each batch on its own thread, which keeps ahead of every "
+                        "training step (docs/learning-data.md)")
+    frames.add_argument("--no-frames", action="store_true",
+                        help="boxes only: the default (kept so existing commands still run)")
     e.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -180,7 +186,7 @@ def cmd_episodes(args: argparse.Namespace) -> int:
     manifest = build(BuildConfig(
         slots=tuple(s.strip() for s in args.slots.split(",") if s.strip()), out=Path(args.out),
         data_dir=Path(args.data) if args.data else None, min_frames=args.min_frames,
-        split_seed=args.split_seed, store_frames=not args.no_frames, overwrite=args.overwrite,
+        split_seed=args.split_seed, store_frames=args.frames, overwrite=args.overwrite,
         progress=not args.quiet))
     c = manifest["counts"]
     print(f"{args.out}: {c['episodes']} episodes, {c['frames']} frames "

@@ -6,7 +6,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +37,7 @@ MAX_VEHICLES = 40
 def built(slot_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("episodes") / "ds"
     manifest = build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=MAX_VEHICLES,
-                                 progress=False))
+                                 progress=False, store_frames=True))
     return out, manifest
 
 
@@ -215,10 +217,36 @@ def test_cli_builds_and_reports(slot_dir, tmp_path, capsys):
     out = tmp_path / "ds"
     # The CLI has no --max-vehicles; a 400-frame minimum on the short recording keeps it quick.
     rc = _make_dataset_main(["episodes", "--slots", SLOT, "--data", str(slot_dir), "--out", str(out),
-                             "--quiet", "--min-frames", "400", "--no-frames"])
+                             "--quiet", "--min-frames", "400"])
     assert rc == 0
     line = capsys.readouterr().out
     manifest = json.loads((out / "manifest.json").read_text())
     assert f"{manifest['counts']['episodes']} episodes" in line
+    # Boxes only by default: nothing rendered, so neither frames nor costs are stored.
     assert not (out / "frames.npy").exists() and not manifest["frames_stored"]
+    assert not (out / "costs.npy").exists() and manifest["timings_s"]["render_and_costs"] < 1.0
     assert math.isfinite(manifest["normaliser"]["state_std"][4])
+
+
+def test_a_killed_builds_partial_directory_is_removed_by_the_next_build(slot_dir, tmp_path, capsys):
+    # A killed `make-dataset episodes` left its hidden .OUT.partial-* directory (GBs for a frames build).
+    import subprocess
+
+    from cosim.dataset_build import OWNER_FILE, remove_stale_partials
+
+    out = tmp_path / "ds"
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    stale = tmp_path / ".ds.partial-dead"
+    stale.mkdir()
+    (stale / OWNER_FILE).write_text(f"{gone.pid}\n")
+    (stale / "frames.npy").write_bytes(b"x" * 10)
+    old = tmp_path / ".ds.partial-old"  # left by a build from before the owner file
+    old.mkdir()
+    live = tmp_path / ".ds.partial-live"
+    live.mkdir()
+    (live / OWNER_FILE).write_text(f"{os.getpid()}\n")
+    other = tmp_path / ".other.partial-x"  # another dataset's
+    other.mkdir()
+    assert remove_stale_partials(out) == [stale, old]
+    assert live.exists() and other.exists() and "removed" in capsys.readouterr().err

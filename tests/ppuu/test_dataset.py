@@ -25,7 +25,8 @@ def ds(slot_dir, tmp_path_factory) -> EpisodeDataset:
     from cosim.dataset_build import BuildConfig, build
 
     out = tmp_path_factory.mktemp("episodes") / "ds"
-    build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=60, progress=False))
+    build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=60, progress=False,
+                      store_frames=True))
     return open_dataset(out)
 
 
@@ -183,6 +184,25 @@ def test_on_the_fly_frames_equal_the_stored_ones(ds):
     rendered = ds.batch(idx, images="rendered")
     assert torch.equal(stored.context_images, rendered.context_images)
     assert torch.equal(stored.target_images, rendered.target_images)
+
+
+def test_a_boxes_only_build_renders_nothing_and_its_batches_equal_the_full_builds(ds, tmp_path):
+    # Issue 19 item 2: the boxes-only build rendered every frame anyway, for costs.npy (17 of its 19
+    # minutes); it now stores neither, and the loader reads the costs off the frames it renders.
+    from cosim.dataset_build import BuildConfig, build
+
+    cfg = ds.manifest["config"]
+    build(BuildConfig(slots=(SLOT,), out=tmp_path / "boxes", data_dir=Path(cfg["data_dir"]),
+                      max_vehicles=cfg["max_vehicles"], progress=False, store_frames=False))
+    boxes = open_dataset(tmp_path / "boxes")
+    assert boxes.frames is None and boxes.costs is None
+    assert not (tmp_path / "boxes" / "costs.npy").exists() and not boxes.manifest["costs_stored"]
+    assert np.array_equal(boxes.states, ds.states) and np.array_equal(boxes.split_codes, ds.split_codes)
+    index = ds.sample_index("train", 16, torch.Generator().manual_seed(4), 20, 10)
+    full, light = ds.batch(index), boxes.batch(index, images="rendered")
+    for name in ("context_images", "target_images", "target_states", "actions", "target_costs"):
+        assert torch.equal(getattr(full, name), getattr(light, name)), name
+    assert float(full.target_costs.abs().sum()) > 0  # not trivially equal
 
 
 def test_reference_targets_are_rendered_around_the_zero_action_trajectory(ds):

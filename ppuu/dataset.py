@@ -411,7 +411,7 @@ class EpisodeDataset:
         return self.sample_index(split, n, g, n_cond, n_pred, max_drift)
 
     def fixed_batch(self, split: str, n: int, seed: int = 0, n_cond: int = 20, n_pred: int = 20,
-                    target_frames: str = "actual", images: str = "stored",
+                    target_frames: str = "actual", images: str = "auto",
                     max_drift: float | None = None) -> Batch:
         """A deterministic batch of n samples (see `fixed_index`)."""
         return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred, max_drift), target_frames, images)
@@ -488,20 +488,22 @@ class EpisodeDataset:
         zeros = torch.zeros(len(index), index.n_pred, 2, dtype=torch.float64)
         return kinematics.rollout(last, zeros)
 
-    def batch(self, index: SampleIndex, target_frames: str = "actual", images: str = "stored") -> Batch:
+    def batch(self, index: SampleIndex, target_frames: str = "actual", images: str = "auto") -> Batch:
         """The Batch of samples `index`.
 
         target_frames "actual": target images are centred on the logged ego states; "reference": on
         the zero-action reference trajectory from the last context state (rendered on the fly; the
         target costs are then those of the ego at the reference poses, at the reference speed), the
         target states stay the logged ones.  images "stored": frames from frames.npy; "rendered":
-        every frame rendered on the fly from the stored boxes (for a boxes-only build; equal to the
-        stored ones).
+        every frame rendered on the fly from the stored boxes (equal to the stored ones); "auto" (the
+        default): stored where the build kept frames, else rendered.
         """
         if target_frames not in TARGET_MODES:
             raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
-        if images not in ("stored", "rendered"):
-            raise ValueError(f"images must be 'stored' or 'rendered', got {images!r}")
+        if images not in ("auto", "stored", "rendered"):
+            raise ValueError(f"images must be 'auto', 'stored' or 'rendered', got {images!r}")
+        if images == "auto":
+            images = "stored" if self.frames is not None else "rendered"
         nc, npred = index.n_cond, index.n_pred
         rows = self._rows(index)
         states = torch.from_numpy(np.asarray(self.states[rows.ravel()]).reshape(len(index), nc + npred, 5))
@@ -591,7 +593,7 @@ class EpisodeDataset:
         )
 
     def loader(self, split: str, batch_size: int, n_cond: int = 20, n_pred: int = 20, seed: int = 0,
-               target_frames: str = "actual", images: str = "stored", prefetch: int = 3,
+               target_frames: str = "actual", images: str = "auto", prefetch: int = 3,
                batches: int | None = None, seed_of_step: Callable[[int], int] | None = None,
                start_step: int = 0, max_drift: float | None = None,
                weighting: str = "episode") -> BatchLoader:

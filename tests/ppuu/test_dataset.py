@@ -199,7 +199,7 @@ def test_a_boxes_only_build_renders_nothing_and_its_batches_equal_the_full_build
     assert not (tmp_path / "boxes" / "costs.npy").exists() and not boxes.manifest["costs_stored"]
     assert np.array_equal(boxes.states, ds.states) and np.array_equal(boxes.split_codes, ds.split_codes)
     index = ds.sample_index("train", 16, torch.Generator().manual_seed(4), 20, 10)
-    full, light = ds.batch(index), boxes.batch(index, images="rendered")
+    full, light = ds.batch(index), boxes.batch(index)  # images="auto": rendered, as nothing is stored
     for name in ("context_images", "target_images", "target_states", "actions", "target_costs"):
         assert torch.equal(getattr(full, name), getattr(light, name)), name
     assert float(full.target_costs.abs().sum()) > 0  # not trivially equal

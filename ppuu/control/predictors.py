@@ -27,7 +27,7 @@ on the ego's zero-action reference trajectory from its current state (`reference
 speed and heading), which is how its training targets were rendered (target_frames="reference").  The
 planner receives exactly those reference poses with the frames, and C^km places the ego inside them
 by the KM pose relative to each (detached) reference pose, as for the constant-velocity and oracle
-predictors.  The prediction does not depend on the plan, so it runs once per step, under no_grad.
+predictors.  The prediction does not depend on the plan, so it runs once per step, in inference mode.
 
 `dfm-km+map@CHECKPOINT` keeps only the model's vehicle channel and renders the lane and off-road
 channels from the static map at the same reference poses (they do not move; the model's versions of
@@ -167,7 +167,7 @@ class LearnedDfmKmPredictor:
         ref = reference_trajectory(state, horizon)
         rasters = np.ascontiguousarray(obs.rasters[:, -n_cond:, :3])
         images = torch.from_numpy(rasters).to(torch.float32).div_(255.0)
-        with torch.no_grad():
+        with torch.inference_mode():  # no autograd bookkeeping at all (the frames are only read)
             frames = self.model.unroll(images, horizon=horizon).images
         if self.static_map is not None:
             n = ref.shape[0]
@@ -281,10 +281,10 @@ class ZeroActionPredictor:
         self.fm = fm.eval()
         self.label = f"{fm.config.variant}-fm"
 
-    @torch.no_grad()
+    @torch.inference_mode()  # no autograd bookkeeping at all (the frames are only read)
     def predict(self, obs: Observation, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         states = torch.from_numpy(np.asarray(obs.states, dtype=np.float32))
-        imgs = torch.from_numpy(np.ascontiguousarray(obs.rasters[:, :, :3])).to(torch.float32) / 255.0
+        imgs = torch.from_numpy(np.ascontiguousarray(obs.rasters[:, :, :3])).to(torch.float32).div_(255.0)
         ref = kinematics.rollout(states[:, -1], torch.zeros(states.shape[0], horizon, 2))
         if self.fm.config.variant == "cfm-km":
             r = self.fm.unroll(imgs, states, km_states=ref)

@@ -30,7 +30,9 @@ places the ego inside it through the KM and C^km's masks shifted relative to tho
 **Unrolling.** `unroll` is autoregressive: each predicted frame (and state) enters the n_cond window,
 the oldest leaves.  It is differentiable w.r.t. the actions (CFM), the KM states or the actions that
 produce them (CFM-KM), so policies and CFM-KM MPC can back-propagate through it.  `window` + `step` give
-the same one step at a time (a policy loop that picks each action from the current window).
+the same one step at a time (a policy loop that picks each action from the current window).  Without
+autograd and with every module in eval mode (the MPC's environment predictors), `unroll` runs a leaner loop
+of the same operations, `_unroll_inference`: the same bits, ~10 % less time.
 """
 
 from __future__ import annotations
@@ -303,6 +305,8 @@ class ForwardModel(NormalisedModule):
         if targets is not None and (targets.shape[0] != b or targets.shape[1] != T):
             raise ValueError(f"targets: expected ({b}, {T}, 3, 117, 24), got {tuple(targets.shape)}")
         zs = self._latents(z, b, T, window.images, generator) if targets is None else None
+        if targets is None and not torch.is_grad_enabled() and not any(m.training for m in self.modules()):
+            return self._unroll_inference(window, conds, zs, T)
         images, states, kls = [], [], []
         for t in range(T):
             out = self.step(window, None if conds is None else conds[:, t], None if zs is None else zs[:, t],
@@ -315,6 +319,79 @@ class ForwardModel(NormalisedModule):
                 kls.append(out.kl)
         return Rollout(torch.stack(images, 1), torch.stack(states, 1) if states else None,
                        torch.stack(kls, 1) if kls else None)
+
+    def _unroll_inference(self, window: Window, conds: torch.Tensor | None, zs: torch.Tensor | None,
+                          T: int) -> Rollout:
+        """`unroll`'s loop for inference (no autograd, every module in eval mode): the same operations on
+        the same operands as T calls of `step`, so the same bits, without their bookkeeping.
+
+        What it leaves out (measured, docs/performance.md "MPC"): the (B, n_cond, 3, 117, 24) image window
+        that `_shift` re-concatenates every step (per-frame encoding reads only its last frame; at B = 1
+        a fresh 674 kB buffer, page-faulted in on every step), the eval-mode Dropout calls (identities),
+        re-normalising the n_cond window states every step (each state is z-scored once: (s - mean) / std
+        is exactly rounded, so the values are those `_encode` computes) and encoding the last frame,
+        which no step reads."""
+        c = self.config
+        b = window.images.shape[0]
+        shape = (b, c.nfeature, FEATURE_H, FEATURE_W)
+
+        def layers(seq: nn.Sequential) -> list[nn.Module]:
+            return [m for m in seq if not isinstance(m, (nn.Dropout, nn.Dropout2d))]
+
+        def run(mods: list[nn.Module], x: torch.Tensor) -> torch.Tensor:
+            for m in mods:
+                x = m(x)
+            return x
+
+        stacked = c.frame_encoding == "stacked"
+        enc = layers(self.encoder.net if stacked else self.frame_encoder.net)
+        dec = layers(self.decoder.net)
+        state_mlp = layers(self.state_encoder.net) if c.uses_states else None
+        cond_mlp = layers(self.cond_encoder.net) if c.condition_dim else None
+        z_bias = self.z_expander.bias.view(1, -1).expand(b, -1).view(shape)
+        image_window, last, features = window.images, window.last_image, window.features
+        raw = window.states
+        nstates = None if raw is None else self.normalise_states(raw)
+        images, states, pair = [], [], None
+        for t in range(T):
+            if stacked:
+                h = run(enc, image_window.flatten(1, 2))
+            else:
+                h = self.mixer(features.flatten(1, 2))
+            if state_mlp is not None:
+                h = h + run(state_mlp, nstates.flatten(1)).view(shape)
+            if cond_mlp is not None:
+                cond = conds[:, t]
+                cond = self.normalise_actions(cond) if c.variant == "cfm" else self.normalise_states(cond)
+                h = h + run(cond_mlp, cond).view(shape)
+            h = h + (z_bias if zs is None else self.z_expander(zs[:, t]).view_as(h))
+            h = h + self.unet(h)
+            base = torch.logit(last, eps=LOGIT_EPS) if c.image_residual == "logit" else last
+            image = torch.sigmoid(run(dec, h)[:, :, : self.decoder.rows] + base)
+            images.append(image)
+            state = None
+            if c.predicts_states:
+                state = self.denormalise_states(nstates[:, -1] + self.state_head(h))
+            elif c.variant == "cfm-km":
+                state = conds[:, t]
+            if state is not None:
+                states.append(state)
+                nstates = torch.cat([nstates[:, 1:], self.normalise_states(state).unsqueeze(1)], dim=1)
+            if t == T - 1:
+                break
+            if stacked:
+                image_window = torch.cat([image_window[:, 1:], image.unsqueeze(1)], dim=1)
+                last = image_window[:, -1]
+            else:
+                features = torch.cat([features[:, 1:], run(enc, image).unsqueeze(1)], dim=1)
+                # The step loop takes the logit of the window's last frame, a view whose B rows are not
+                # adjacent, and torch's logit rounds some elements of such a view differently (its
+                # vectorised loop runs per row); a row of a (B, 2, ...) buffer is a view of that kind.
+                if pair is None:
+                    pair = image.new_empty((b, 2, *image.shape[1:]))
+                last = pair[:, 1]
+                last.copy_(image)
+        return Rollout(torch.stack(images, 1), torch.stack(states, 1) if states else None, None)
 
     def _latents(self, z, b: int, T: int, like: torch.Tensor, generator) -> torch.Tensor | None:
         nz = self.config.nz

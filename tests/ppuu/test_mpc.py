@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ppuu import kinematics
-from ppuu.bench.mpc import _bench_scene, bench_mpc
+from ppuu.bench.mpc import _bench_scene, bench_mpc, bench_mpc_vs_cfm
 from ppuu.costs import KM_TERMS, KmCostConfig
 from ppuu.mpc import DfmKmMpc, DfmKmMpcConfig, SparseKmObjective
 from ppuu.raster_spec import CH_LANES, CH_OFFROAD, CH_VEHICLES, DEFAULT_SPEC
@@ -210,6 +210,26 @@ def test_bench_mpc_reports_timings():
     assert out["batch"] == 2 and out["ms_per_step"] > 0
     assert out["ms_per_ego"] == pytest.approx(out["ms_per_step"] / 2)
     assert out["pixels_per_frame"] > 100
+
+
+def test_bench_mpc_vs_cfm_times_both_planners_and_the_baseline(tmp_path):
+    """The A/B benchmark on tiny forward models: every controller timed, ratios against CFM-KM MPC, and
+    the baseline's (the step-by-step unroll) actions bit-identical to the inference loop's."""
+    from ppuu.models import ForwardModel, model_config, save_forward_model
+    from ppuu.train.synthetic import NORMALISER
+
+    for variant in ("cfm-km", "dfm-km"):
+        torch.manual_seed(0)
+        save_forward_model(tmp_path / variant, ForwardModel(model_config("tiny", variant), NORMALISER))
+    out = bench_mpc_vs_cfm(steps=1, rounds=1, cfm_km=str(tmp_path / "cfm-km"),
+                           dfm_km=str(tmp_path / "dfm-km"))
+    assert out["identical"] is True
+    assert set(out["ratios"]) == {"dfm_km_mpc_same_fm", "dfm_km_mpc_same_fm_step_loop", "dfm_km_mpc_learned",
+                                  "dfm_km_mpc_learned_step_loop"}
+    for k, r in out["ratios"].items():
+        f = out["controllers"][k]
+        assert r["wall"] == pytest.approx(f["ms"] / out["controllers"]["cfm_km_mpc"]["ms"])
+        assert f["predict_ms"] > 0 and f["optimise_ms"] > 0
 
 
 def test_min_pixel_drops_faint_pixels_and_barely_changes_the_plan():

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-forward-model": ("train_forward_model", "train a forward model (CFM, CFM-KM, DFM-KM)"),
     "train-policy": ("train_policy", "train a policy through a frozen forward model"),
     "campaign": ("campaign", "continue training runs for a wall-clock budget; the ledger; ship the best"),
+    "dagger": ("dagger", "collect a DAgger round: a planner labels the states a policy drives into"),
     "plot-training": ("plot_training", "loss curves of training runs (log.csv / val.csv) as an image"),
     "bench": ("bench", "performance figures of the co-simulation"),
     "forward-model-quality": ("forward_model_quality", "forward models' prediction error on the val split"),

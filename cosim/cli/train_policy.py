@@ -74,6 +74,10 @@ def main(argv=None) -> int:
                    help="training windows drawn per episode (PPUU) or uniformly over all windows, so long "
                    "jam episodes weigh by their frames (default: window with --world logged, episode "
                    "otherwise)")
+    p.add_argument("--dagger", default=None, metavar="DIR",
+                   help="clone the teacher's labels of the DAgger rounds in DIR (`i80-cosim dagger`) instead "
+                   "of the log's actions; imitation steps only (--imitation-steps = --steps); --data gives "
+                   "the validation batch")
     p.add_argument("--init", default=None, help="start a fresh run from this policy checkpoint (a path, or "
                    "a shipped name such as cfm-km-pl-cpu-s1) instead of random weights")
     p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
@@ -158,6 +162,16 @@ def main(argv=None) -> int:
             drift = args.max_drift if args.max_drift is not None and args.max_drift > 0 else None
             source = open_dataset_source(args.data, "actual", args.seed, max_drift=drift,
                                          weighting=args.sampling or "episode")
+        if args.dagger is not None:
+            from ppuu.train.dagger import DaggerSource
+
+            if args.synthetic or args.world == "logged":
+                raise InputError("--dagger: clones from the rounds with --data's validation batch "
+                                 "(not with --synthetic or --world logged)")
+            if tcfg.imitation_steps < tcfg.steps:
+                raise InputError(f"--dagger: imitation steps only (--imitation-steps "
+                                 f"{tcfg.imitation_steps} < --steps {tcfg.steps})")
+            source = DaggerSource(args.dagger, source, seed=args.seed)
         check = load_check_batch(args.check_batch) if args.check_batch else None
         validator = None
         if args.closed_loop:

@@ -55,7 +55,8 @@ def run_episode(controller, *, slot: str = DEFAULT_SLOT, traffic: str = "replay"
     from cosim import specs
     from cosim.episode import Episode, EpisodeConfig
     from cosim.evaluate import Task, run_task
-    from cosim.results import EpisodeKey, EpisodeResult
+    from cosim.keys import episode_key
+    from cosim.results import EpisodeResult
     from cosim.world import get_world
 
     protocol = specs.validate_protocols(protocol)[0]
@@ -70,7 +71,7 @@ def run_episode(controller, *, slot: str = DEFAULT_SLOT, traffic: str = "replay"
         spec = specs.ControllerSpec(name)
     else:
         spec = specs.validate_controller(controller, options, predictor)
-    traffic = specs.validate_traffic(traffic)
+    traffic = specs.parse_traffic(traffic)
     specs.check_oracle(spec, traffic)
     specs.validate_sumo(sumo)
     specs.check_data_dir(None if data is None else str(data))
@@ -81,9 +82,8 @@ def run_episode(controller, *, slot: str = DEFAULT_SLOT, traffic: str = "replay"
     specs.check_vehicles(world, slot, [vehicle_id])
     if start_frame is None:
         start_frame = int(world.log(slot).track(vehicle_id).frames[0])
-    key = EpisodeKey(slot, int(vehicle_id), spec.name, traffic, seed, int(start_frame),
-                     checkpoint=spec.checkpoint, predictor=spec.predictor, options=spec.options, sumo=sumo,
-                     protocol=protocol, **world.identity(slot))
+    key = episode_key(world, slot, vehicle_id, start_frame, spec, traffic, seed=seed, sumo=sumo,
+                      protocol=protocol, max_steps=cap)
     config = EpisodeConfig(max_steps=cap)
     task = Task(key, config, None if data is None else str(data), spec.factory_options())
     if not instance:

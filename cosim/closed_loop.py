@@ -34,6 +34,7 @@ import numpy as np
 from cosim.episode import Episode, EpisodeConfig
 from cosim.errors import InputError
 from cosim.results import EpisodeKey, EpisodeResult
+from cosim.specs import ControllerSpec
 
 FAILURES = ("collision", "off_road")
 TIMEOUTS = ("timeout", "log_exhausted")
@@ -107,7 +108,7 @@ class ClosedLoopValidator:
                              f"({', '.join(names('policy'))})")
         self.method = method
         self.config = config
-        specs.validate_traffic(config.traffic)
+        self.traffic = specs.parse_traffic(config.traffic)
         n_slots = len(EgoList.load(config.egos_file or DEFAULT_PATH).slots)
         data, egos = split_egos("val", -(-config.episodes // n_slots), config.egos_file or None,
                                 config.data or None)
@@ -130,22 +131,28 @@ class ClosedLoopValidator:
         """Drive `policy` (a `ppuu.models.policy.PolicyNet`) on every ego: a copy of its weights, through a
         temporary checkpoint, so the policy itself (weights, train mode) is never touched."""
         with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
-            controller = self._controller(policy, tmp)
-            return [Episode(self.world, self._key(ego, self.method), controller, self.episode_config).run()
+            controller, spec = self._controller(policy, tmp)
+            return [Episode(self.world, self._key(ego, spec), controller, self.episode_config).run()
                     for ego in self.egos]
 
     def _controller(self, policy, tmp: str):
+        """(the controller of `policy`'s weights, its spec): the spec names the weights by their hash, as
+        an evaluation's key does, so each validation's records say which weights they judged."""
+        from ppuu.checkpoint_ref import resolve
         from ppuu.control.policy import PolicyController
         from ppuu.models.policy import save_policy
 
         path = Path(tmp) / "policy"
         save_policy(path, policy, provenance={"method": self.method})
-        return PolicyController(self.method, path)
+        ref = resolve("policy", str(path))
+        return PolicyController(self.method, ref.path), ControllerSpec(self.method, ref)
 
-    def _key(self, ego, controller: str) -> EpisodeKey:
-        return EpisodeKey(ego.slot, ego.vehicle_id, controller, traffic=self.config.traffic,
-                          seed=self.config.seed, start_frame=ego.start_frame, protocol=self.config.protocol,
-                          **self.world.identity(ego.slot))
+    def _key(self, ego, spec: ControllerSpec) -> EpisodeKey:
+        from cosim.keys import episode_key
+
+        return episode_key(self.world, ego.slot, ego.vehicle_id, ego.start_frame, spec, self.traffic,
+                           seed=self.config.seed, protocol=self.config.protocol,
+                           max_steps=self.episode_config.max_steps)
 
     def shadow(self, policy) -> dict:
         """The policy's actions against the expert's along the expert's drive of every ego: mean and RMS
@@ -154,9 +161,10 @@ class ClosedLoopValidator:
 
         gaps = []
         with tempfile.TemporaryDirectory(prefix="closed-loop-") as tmp:
-            follower = _Shadow(ExpertController(), self._controller(policy, tmp), gaps)
+            follower = _Shadow(ExpertController(), self._controller(policy, tmp)[0], gaps)
             for ego in self.egos:
-                result = Episode(self.world, self._key(ego, "expert"), follower, self.episode_config).run()
+                key = self._key(ego, ControllerSpec("expert"))
+                result = Episode(self.world, key, follower, self.episode_config).run()
                 if result.outcome == "error":
                     raise RuntimeError(f"expert shadow of {ego}: {result.error}")
         d = np.concatenate(gaps)

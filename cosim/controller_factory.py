@@ -4,9 +4,10 @@ Every controller (by its name in `ppuu.control.catalog`) is built the same way
 (`ppuu.control.base.configure`): 'name=value' options set fields of the frozen config dataclasses its
 factory declares (DFM-KM MPC: any `DfmKmMpcConfig` or `KmCostConfig` field; IDM: any `IdmConfig` or
 `LaneKeepingConfig` field; ...), a factory that takes a `static_map` gets the world's, one that takes a
-`predictor` gets the key's, and one that takes a `checkpoint` gets the path of a `name@path` spec. Specs
-are validated once before any episode runs (`cosim.specs`); the errors raised here are `InputError`s for
-the same reasons, in case a key is built by hand.
+`predictor` gets the key's, and one that takes a `checkpoint` gets the file of the spec's
+`ppuu.checkpoint_ref.CheckpointRef` (given or the shipped default), after checking that the file still
+holds the weights the key names.  Specs are validated once before any episode runs (`cosim.specs`); the
+errors raised here are `InputError`s for the same reasons, in case a key is built by hand.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import inspect
 
 from cosim.errors import InputError
+from ppuu.checkpoint_ref import CheckpointError, CheckpointRef
 from ppuu.control.base import configure, takes_checkpoint
 from ppuu.control.catalog import PluginError, entry, make_controller, names
 
@@ -33,9 +35,11 @@ def parse_options(text: str, flag: str = "--options") -> dict[str, str]:
 
 
 def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "",
-                      checkpoint: str = "") -> dict:
+                      checkpoint: str | CheckpointRef | None = "") -> dict:
     """Keyword arguments of controller `name`'s factory: its configs with `options` applied, the world's
-    static map, the predictor and the checkpoint path where the factory takes them."""
+    static map, the predictor and the checkpoint path where the factory takes them.  checkpoint: a path,
+    or a `CheckpointRef`, whose file must still hold its weights (InputError otherwise: a checkpoint
+    retrained after the key was made is not run under that key)."""
     try:
         factory = entry(name).factory  # a catalog name, or a plugin ('module:Class#CODEHASH') imported here
     except (KeyError, PluginError) as exc:
@@ -54,17 +58,28 @@ def controller_kwargs(name: str, world, *, options: str = "", predictor: str = "
     if "predictor" in params:
         kwargs["predictor"] = predictor or "constant-velocity"
     if checkpoint:
+        path = checkpoint.path if isinstance(checkpoint, CheckpointRef) else checkpoint
         if not takes_checkpoint(factory):
-            raise InputError(f"controller {name!r} takes no checkpoint (got {name}@{checkpoint})")
-        kwargs["checkpoint"] = checkpoint
+            raise InputError(f"controller {name!r} takes no checkpoint (got {name}@{path})")
+        if isinstance(checkpoint, CheckpointRef):
+            try:
+                path = checkpoint.verify()
+            except CheckpointError as exc:
+                raise InputError(f"controller {name!r}: {exc}") from None
+        kwargs["checkpoint"] = str(path)
     return kwargs
 
 
 def build_controller(key, world, options: dict | None = None):
     """The controller of `key.controller` with the overrides of `key.options` and `key.predictor`;
-    `options`: further factory keyword arguments (e.g. {'checkpoint': path})."""
+    `options`: further factory keyword arguments (`ControllerSpec.factory_options`: {'checkpoint':
+    CheckpointRef}, or a path).  A `CheckpointRef` must be the one the key names (its hash in
+    `key.checkpoint`): the key and the weights the worker loads are one."""
     extra = dict(options or {})
     checkpoint = extra.pop("checkpoint", "")
+    if isinstance(checkpoint, CheckpointRef) and checkpoint.key_hash != getattr(key, "checkpoint", ""):
+        raise InputError(f"episode key {key.id()}: checkpoint {key.checkpoint!r} is not the task's "
+                         f"{checkpoint.key_hash!r} ({checkpoint.path})")
     kwargs = controller_kwargs(key.controller, world, options=getattr(key, "options", ""),
                                predictor=getattr(key, "predictor", ""), checkpoint=checkpoint)
     kwargs.update(extra)
@@ -76,14 +91,14 @@ def build_controller(key, world, options: dict | None = None):
 
 def build_traffic_controller(spec: str, world):
     """The controller of a traffic spec 'name' or 'name@checkpoint' (default options)."""
-    name, _, checkpoint = spec.partition("@")
-    # 'REF#HASH' (cosim.specs.validate_traffic): the same checkpoint
-    if name in names("policy") and checkpoint:
-        from ppuu.checkpoints import CheckpointError
-        from ppuu.control.policy import resolve_policy
+    name, _, given = spec.partition("@")
+    checkpoint: str | CheckpointRef = given
+    # 'REF#HASH' (cosim.specs.parse_traffic): the same checkpoint, resolved as an ego's is
+    if name in names("policy") and given:
+        from ppuu.control.policy import policy_ref
 
         try:
-            checkpoint = str(resolve_policy(name, checkpoint))
+            checkpoint = policy_ref(name, given)
         except CheckpointError as exc:
             raise InputError(f"--traffic {spec!r}: {exc}") from None
     kwargs = controller_kwargs(name, world, checkpoint=checkpoint)

@@ -73,14 +73,16 @@ class EpisodeKey:
     every record and every id.  A new field needs a default (records written before it existed load
     with the default).
 
+    A key is made from validated specs and the world by `cosim.keys.episode_key`, the one place every
+    front end makes one (so each field means the same wherever a key comes from).
+
     Data identity: `data_hash` and `net_hash` say which trajectories and which SUMO net the episode ran
-    on, so that a resumed batch never reuses a result of other data.  Fill them from the world the
-    episode runs in::
+    on, so that a resumed batch never reuses a result of other data.  `episode_key` fills them from the
+    world the episode runs in (`cosim.world.World.identity`); for a key built earlier::
 
-        key = EpisodeKey(slot, vid, controller, ..., **world.identity(slot))
-        key = dataclasses.replace(key, **world.identity(key.slot))   # or, for a key built earlier
+        key = dataclasses.replace(key, **world.identity(key.slot))
 
-    (`cosim.world.World.identity`; `World.check_key(key)` raises if a key's hashes are not the world's).
+    (`World.check_key(key)` raises if a key's hashes are not the world's).
     Records written before these fields existed load with '' and never match a key that has them.
     """
 
@@ -97,7 +99,10 @@ class EpisodeKey:
     start_frame: int | None = None
     """First frame (None: the vehicle's first logged frame; a record holds the frame it resolved to)."""
     checkpoint: str = ""
-    """Hash of the controller's checkpoint, '' for none."""
+    """The weights the controller loads: the first 16 hex digits of the sha256 of its weights file
+    (`ppuu.checkpoint_ref.CheckpointRef.key_hash`; of the shipped default for a controller given without
+    a path), '' for a controller without a checkpoint.  A traffic or predictor name's '#HASH' is the first
+    12 of the same hash."""
     predictor: str = ""
     """Environment predictor of a planner ('constant-velocity', 'oracle', ...)."""
     options: str = ""

@@ -26,7 +26,8 @@ import numpy as np
 from cosim.episode import Episode, EpisodeConfig
 from cosim.errors import InputError
 from cosim.ngsim import VehicleTrack
-from cosim.results import EpisodeKey, append_result
+from cosim.results import append_result
+from cosim.specs import ControllerSpec, TrafficSpec
 from cosim.traffic.log import LogIndex
 from ppuu.costs import LANE_WIDTH
 from ppuu.kinematics import DT
@@ -99,23 +100,22 @@ def stress_log(cfg: StressConfig) -> LogIndex:
     ])
 
 
-def run_stress(world, controller_name: str, cfg: StressConfig, *, predictor: str = "", seed: int = 0,
-               options: str = "", controller_options: dict | None = None, record_frames: bool = False,
-               checkpoint: str = "", protocol: str = "strict"):
-    """Run one stress setting -> (passed, EpisodeResult, Episode).  checkpoint: the hash of the
-    controller's checkpoint (`ControllerSpec.checkpoint`), so that records of different weights differ."""
+def run_stress(world, spec: ControllerSpec, cfg: StressConfig, *, seed: int = 0, record_frames: bool = False,
+               protocol: str = "strict"):
+    """Run one stress setting of the controller of `spec` (`cosim.specs.validate_controller`: its key names
+    the weights it loads, so records of different weights differ) -> (passed, EpisodeResult, Episode)."""
     from cosim.controller_factory import build_controller
+    from cosim.keys import episode_key
 
     log = stress_log(cfg)
     world.add_log(cfg.name, log)
-    if predictor == "oracle" and cfg.follower != "replay":
+    if spec.predictor == "oracle" and cfg.follower != "replay":
         raise InputError("the oracle predictor needs replayed traffic (use follower='replay')")
     steps = int(round(cfg.duration / DT)) - CONTEXT
     # The cap is the scenario's length: in the key, so a timeout record says what it ran to.
-    key = EpisodeKey(cfg.name, EGO_ID, controller_name, "scenario", seed, 1, checkpoint=checkpoint,
-                     predictor=predictor, options=options, protocol=protocol, max_steps=steps,
-                     **world.identity(cfg.name))
-    controller = build_controller(key, world, controller_options or {})
+    key = episode_key(world, cfg.name, EGO_ID, 1, spec, TrafficSpec.label("scenario"), seed=seed,
+                      protocol=protocol, max_steps=steps)
+    controller = build_controller(key, world, dict(spec.factory_options()))
     ep_cfg = EpisodeConfig(max_steps=steps, success_x=float("inf"), record_frames=record_frames,
                            protocol_takeover=False)
     assignment = {LEADER_ID: "replay", FOLLOWER_ID: cfg.follower}
@@ -178,9 +178,8 @@ def main_stress(args) -> int:
     n_pass = n_alt = 0
     any_error = False
     for i, cfg in enumerate(settings):
-        passed, r, ep = run_stress(world, spec.name, cfg, predictor=predictor, seed=args.seed,
-                                   options=spec.options, controller_options=dict(spec.factory_options()),
-                                   record_frames=bool(args.video) and i == 0, checkpoint=spec.checkpoint,
+        first_video = bool(args.video) and i == 0
+        passed, r, ep = run_stress(world, spec, cfg, seed=args.seed, record_frames=first_video,
                                    protocol=protocol)
         n_pass += passed
         any_error |= r.outcome == "error"

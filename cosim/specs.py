@@ -1,7 +1,11 @@
 """Every user-given spec, parsed and validated once, before any episode runs.
 
 The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env) call these and turn an
-`InputError` into one line on stderr and exit status 2, with no record written.  What is checked:
+`InputError` into one line on stderr and exit status 2, with no record written.  The results are typed
+specs (`ControllerSpec`, `TrafficSpec`), parsed once here and carried as objects: `cosim.keys.episode_key`
+makes the episode key from them, the task carries the controller's `CheckpointRef` to the worker's
+factory (`cosim.controller_factory`), which checks the file still holds the weights the key names.
+What is checked:
 
 * controller: `NAME` or `NAME@CHECKPOINT`, optionally followed by `,OPTION=VALUE...` (a registered
   controller, or a plugin `module:Class` / entry-point name: importable, a controller; the checkpoint
@@ -10,11 +14,14 @@ The front ends (`scripts/run_cosim.py`, `scripts/evaluate.py`, the gymnasium env
   declared range, `ppuu.bounds`) and its predictor;
 * traffic: `NAME[:SHARE],...` with NAME replay, sumo or a controller spec, shares plain decimal numbers
   >= 0 (`cosim.traffic.base.TrafficMix.parse`); traffic controllers must not need the log's future;
+  -> a `TrafficSpec` (`parse_traffic`) whose items hold their resolved checkpoints;
 * checkpoints: every checkpoint a run will load (named by `--controller`, `--predictor` or `--traffic`,
-  and the shipped default of a controller given without one) is loaded here once, as the episode will
-  load it: JSON, weights, the model built from the config and the weights checked against it
-  (`check_checkpoint`).  A config that disagrees with its weights, a truncated or unreadable file, a
-  symlink loop, bad JSON: one line naming the flag and the file, before any episode;
+  and the shipped default of a controller given without one) is resolved to a
+  `ppuu.checkpoint_ref.CheckpointRef` (the file and its weights' hash: one convention for keys and
+  names) and loaded here once, as the episode will load it: JSON, weights, the model built from the
+  config and the weights checked against it (`check_checkpoint`).  A config that disagrees with its
+  weights, a truncated or unreadable file, a symlink loop, bad JSON: one line naming the flag and the
+  file, before any episode;
 * SUMO overrides (`--sumo`, `cosim.sumo.parse_sumo_overrides`);
 * counts (`--episodes`, `--workers`, `--max-steps`, `--seed`);
 * the evaluation protocol (`--protocol strict|ppuu|v`, `cosim.protocols`) and the step cap it implies;
@@ -33,37 +40,90 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import InputError
+from ppuu.checkpoint_ref import KEY_DIGITS, CheckpointRef
 from ppuu.observation import CONTEXT
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A validated controller spec."""
+    """A validated controller spec: what a key names and what the worker's factory builds from it."""
 
     name: str
     """Controller name: a catalog name, or a plugin's canonical 'module:Class#CODEHASH'
     (`ppuu.control.catalog.canonical`)."""
-    checkpoint_path: str = ""
-    """The checkpoint file of a `name@path` spec ('' for none)."""
-    checkpoint: str = ""
-    """The sha256 of the weights it loads, first 16 hex digits (what the episode key holds): of the
-    `name@path` file, or of the shipped default of a controller given without a path (so `cfm-km-pl` and
-    `cfm-km-pl@<its shipped file>` are one key); '' for a controller without a checkpoint."""
+    ref: CheckpointRef | None = None
+    """The checkpoint it loads (`ppuu.checkpoint_ref`): the file of a `name@path` spec, or the shipped
+    default of a controller given without one, resolved as traffic's are, so `cfm-km-pl` and
+    `cfm-km-pl@<its shipped file>` are one key and a retrained default is another; None for a
+    controller without a checkpoint."""
     options: str = ""
     """Controller overrides 'name=value,...' (validated)."""
     predictor: str = ""
     """Environment predictor ('' where the controller takes none)."""
 
+    @property
+    def checkpoint(self) -> str:
+        """What `EpisodeKey.checkpoint` holds: the weights' hash (`CheckpointRef.key_hash`), '' for none."""
+        return self.ref.key_hash if self.ref is not None else ""
+
+    @property
+    def checkpoint_path(self) -> str:
+        """The checkpoint file it loads ('' for none)."""
+        return str(self.ref.path) if self.ref is not None else ""
+
     def factory_options(self) -> tuple[tuple[str, object], ...]:
-        """Extra factory arguments for `cosim.evaluate.Task.controller_options`."""
-        return (("checkpoint", self.checkpoint_path),) if self.checkpoint_path else ()
+        """Extra factory arguments for `cosim.evaluate.Task.controller_options`: the `CheckpointRef`
+        itself, default or given, so the worker loads the file the key names and checks it still holds
+        those weights (`cosim.controller_factory.controller_kwargs`)."""
+        return (("checkpoint", self.ref),) if self.ref is not None else ()
 
 
-def file_hash(path: str | Path, digits: int = 16) -> str:
-    """The first `digits` hex digits of the file's sha256."""
-    from ppuu.checkpoints import sha256_file
+@dataclass(frozen=True)
+class TrafficItem:
+    """One item of a traffic mix, resolved."""
 
-    return sha256_file(path)[:digits]
+    name: str
+    """Its canonical name: 'replay', 'sumo', a controller ('idm'), a policy 'METHOD@REF#HASH'."""
+    share: str = ""
+    """The share as given ('' for none: the mix's default)."""
+    controller: str = ""
+    """The controller that drives it ('' for the providers replay and sumo)."""
+    ref: CheckpointRef | None = None
+    """A learned policy's checkpoint (None otherwise)."""
+
+    @property
+    def text(self) -> str:
+        """'NAME[:SHARE]' as the mix's canonical text holds it."""
+        return f"{self.name}:{self.share}" if self.share else self.name
+
+
+@dataclass(frozen=True)
+class TrafficSpec:
+    """A validated traffic mix (`parse_traffic`): its items in the canonical order."""
+
+    items: tuple[TrafficItem, ...]
+
+    @property
+    def text(self) -> str:
+        """The canonical mix text, what `EpisodeKey.traffic` holds (e.g. 'replay:0.5,idm:0.5')."""
+        return ",".join(item.text for item in self.items)
+
+    def __str__(self) -> str:
+        return self.text
+
+    @classmethod
+    def label(cls, name: str) -> TrafficSpec:
+        """A spec that only names its traffic (a scripted scenario assigns its vehicles' drivers itself:
+        'scenario'); not a mix `parse_traffic` accepts."""
+        return cls((TrafficItem(name),))
+
+
+def file_hash(path: str | Path, digits: int = KEY_DIGITS) -> str:
+    """The first `digits` hex digits of the file's sha256 (`ppuu.checkpoint_ref`'s convention: an episode
+    key's `checkpoint` for a checkpoint whose weights file this is)."""
+    from ppuu.checkpoint_ref import weights_sha256
+
+    return weights_sha256(path)[:digits]
 
 
 _CHECKED: set[tuple] = set()
@@ -132,7 +192,7 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     import inspect
 
     from cosim.controller_factory import parse_options
-    from ppuu.checkpoints import CheckpointError, paths
+    from ppuu.checkpoint_ref import CheckpointError, resolve
     from ppuu.control.base import configure, takes_checkpoint
     from ppuu.control.catalog import PluginError, default_checkpoint, entry
     from ppuu.control.catalog import canonical as canonical_name
@@ -141,13 +201,13 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     name, at, path = head.strip().partition("@")
     name, path = name.strip(), path.strip()
     try:
-        plugin = entry(name).kind == "plugin"
         name = canonical_name(name)
+        e = entry(name)
     except KeyError as exc:
         raise InputError(f"{flag} {spec!r}: unknown controller; {exc.args[0].partition('; ')[2]}") from None
     except PluginError as exc:
         raise InputError(f"{flag} {spec!r}: {exc}") from None
-    factory = entry(name).factory
+    factory = e.factory
     loads = None  # the checkpoint file the episodes will load: the given one, else the shipped default
     if at:
         if not takes_checkpoint(factory):
@@ -160,12 +220,15 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
             loads = default_checkpoint(name)  # the key names the weights the default loads (review item a)
         except CheckpointError as exc:
             raise InputError(f"{flag} {spec!r}: {exc}") from None
-    checkpoint = ""
-    if loads is not None and plugin:
-        checkpoint = file_hash(loads)
-    elif loads is not None:
-        check_checkpoint(flag, spec, name, loads)
-        checkpoint = file_hash(paths(loads)[0])
+    ref = None
+    if loads is not None:
+        if e.kind != "plugin":  # a plugin's file is hashed, not loaded: its format is its own
+            check_checkpoint(flag, spec, name, loads)
+        try:
+            # Resolved as a traffic item's checkpoint is: the file and the weights it holds now.
+            ref = resolve(e.checkpoint_kind, str(loads))
+        except CheckpointError as exc:
+            raise InputError(f"{flag} {spec!r}: {exc}") from None
     parsed = parse_options(inline, f"{flag} {spec!r}: options")
     given = parse_options(options)
     twice = sorted(set(parsed) & set(given))
@@ -193,7 +256,7 @@ def validate_controller(spec: str, options: str = "", predictor: str = "", flag:
     else:
         predictor = ""
     canonical = ",".join(f"{k}={v}" for k, v in parsed.items())
-    return ControllerSpec(name, path if at else "", checkpoint, canonical, predictor)
+    return ControllerSpec(name, ref, canonical, predictor)
 
 
 def split_method(text: str) -> tuple[str, str]:
@@ -216,54 +279,59 @@ def _predictors() -> tuple[str, ...]:
     return PREDICTORS
 
 
-def validate_traffic(text: str) -> str:
-    """The traffic mix text, checked (`TrafficMix.parse`) and in its canonical item order (replay, sumo,
-    then controllers by name: the order decides which car gets which driver); traffic controller specs are
-    checked like
-    `--controller` (checkpoints exist, no oracle).  Learned-policy items are made canonical,
-    'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH' (`ppuu.control.policy.canonical_policy`), so the episode
-    key (and each record) names the checkpoint and its weights: results of a retrained checkpoint never
-    mix with the old ones on resume."""
+def parse_traffic(text: str) -> TrafficSpec:
+    """The traffic mix, checked (`TrafficMix.parse`) and resolved into a `TrafficSpec`, items in the
+    canonical order (replay, sumo, then controllers by name: the order decides which car gets which
+    driver).  Traffic controller specs are checked like `--controller` (checkpoints exist, no oracle).
+    A learned policy's item is canonical, 'cfm-km-pl' -> 'cfm-km-pl@cfm-km-pl-cpu-s1#HASH'
+    (`ppuu.control.policy.policy_ref`), so the episode key (and each record) names the checkpoint and its
+    weights: results of a retrained checkpoint never mix with the old ones on resume."""
     from cosim.traffic.base import PROVIDERS, TrafficMix, mix_order
     from ppuu.control.catalog import names
 
     TrafficMix.parse(text)
     items = []
-    order = []
     for item in (t.strip() for t in text.split(",")):
         head, sep, share = item.rpartition(":")
         name = head.strip() if sep else item
-        base, _, ref = name.partition("@")
+        base, _, given = name.partition("@")
+        ref = None
         if base in names("policy"):
-            from ppuu.control.policy import canonical_policy, policy_path
+            from ppuu.control.policy import policy_ref
 
             try:
-                name = canonical_policy(base, ref)
-                path = policy_path(base, ref)
+                ref = policy_ref(base, given)
             except _LOAD_ERRORS as exc:
                 raise InputError(f"--traffic {item!r}: {_one_line(exc)}") from None
-            check_checkpoint("--traffic", item, base, path)  # loaded and checked, once per file
+            check_checkpoint("--traffic", item, base, ref.path)  # loaded and checked, once per file
+            name = f"{base}@{ref.canonical}"
         elif name not in PROVIDERS:
             validate_controller(name, flag="--traffic")
-        items.append(f"{name}:{share.strip()}" if sep else name)
-        order.append((name, 0.0))
+        items.append(TrafficItem(name, share.strip() if sep else "", "" if name in PROVIDERS else base, ref))
     # In the canonical order of `TrafficMix.parse` (replay, sumo, controllers by name): one key per mix.
-    out = ",".join(item for _, item in sorted(zip(order, items, strict=True), key=lambda p: mix_order(p[0])))
+    out = TrafficSpec(tuple(sorted(items, key=lambda i: mix_order((i.name, 0.0)))))
     try:
-        TrafficMix.parse(out)
+        TrafficMix.parse(out.text)
     except InputError:  # e.g. 'cfm-km-pl' and 'cfm-km-pl@cfm-km-pl-cpu-s1' are the same item
-        raise InputError(f"--traffic {text!r}: names one checkpoint twice (canonical: {out!r})") from None
+        raise InputError(f"--traffic {text!r}: names one checkpoint twice (canonical: {out.text!r})"
+                         ) from None
     return out
 
 
-def check_oracle(spec: ControllerSpec, traffic: str) -> None:
+def validate_traffic(text: str) -> str:
+    """`parse_traffic(text).text`: the canonical mix text (what `EpisodeKey.traffic` holds)."""
+    return parse_traffic(text).text
+
+
+def check_oracle(spec: ControllerSpec, traffic: TrafficSpec | str) -> None:
     """The oracle predictor needs every other vehicle replayed (it reads their logged future)."""
     from cosim.traffic.base import TrafficMix
 
     if spec.predictor == "oracle":
-        names = [n for n, s in TrafficMix.parse(traffic).fractions if s > 0]
+        text = str(traffic)
+        names = [n for n, s in TrafficMix.parse(text).fractions if s > 0]
         if names != ["replay"]:
-            raise InputError(f"--predictor oracle needs --traffic replay (the log's future), got {traffic!r}")
+            raise InputError(f"--predictor oracle needs --traffic replay (the log's future), got {text!r}")
 
 
 def validate_protocols(text: str, flag: str = "--protocol", many: bool = False) -> list[str]:

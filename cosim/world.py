@@ -86,7 +86,7 @@ class World:
     def identity(self, slot: str) -> dict[str, str]:
         """The data-identity fields of an `EpisodeKey` for an episode in `slot` of this world:
         {"data_hash": ..., "net_hash": ...} (HASH_DIGITS hex digits of `slot_sha256` and `net_sha256`).
-        Use as `EpisodeKey(..., **world.identity(slot))` or
+        `cosim.keys.episode_key` puts them into every key it makes; for a key built earlier,
         `dataclasses.replace(key, **world.identity(key.slot))`."""
         from cosim.results import HASH_DIGITS
 

@@ -17,7 +17,6 @@ generic: policies use it as the forward models do.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -27,28 +26,15 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+# Naming and identity (the file pair, the weights' hash, the error) live in the torch-free
+# `ppuu.checkpoint_ref`, so that flag checks can name checkpoints without importing torch; they are
+# re-exported here, where every loader has found them.
+from ppuu.checkpoint_ref import CheckpointError, paths, sha256_file
+
+__all__ = ["FORMAT", "CheckpointError", "load", "load_model", "load_state", "paths", "read_meta", "save",
+           "save_module", "sha256_file"]
+
 FORMAT = "ppuu-checkpoint/1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used; the message is one line naming the file."""
-
-
-def paths(path: str | os.PathLike) -> tuple[Path, Path]:
-    """(weights, json) paths of a checkpoint given either file or the common stem."""
-    p = Path(path)
-    if p.suffix in (".safetensors", ".json"):
-        p = p.with_suffix("")
-    return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """sha256 (hex) of a file's bytes, read in 1 MiB blocks (checkpoints, recordings, datasets, nets)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _dtype_name(t: torch.Tensor) -> str:

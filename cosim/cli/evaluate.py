@@ -95,7 +95,7 @@ def prepare(args) -> list:
     from cosim import specs
     from cosim.episode import EpisodeConfig
     from cosim.evaluate import Task
-    from cosim.results import EpisodeKey
+    from cosim.keys import episode_key
     from cosim.world import get_world
 
     specs.check_count("--episodes", args.episodes)
@@ -114,21 +114,19 @@ def prepare(args) -> list:
         predictor, _, options = rest.partition(":")
         methods.append(specs.validate_controller(controller, options.replace("+", ","), predictor))
     modes = args.traffic.split(";") if ";" in args.traffic else args.traffic.split(",")
-    modes = [specs.validate_traffic(m) for m in modes if m.strip()]
+    modes = [specs.parse_traffic(m) for m in modes if m.strip()]
     slots, data, egos = ego_grid(args)
     world = get_world(data)
     tasks = []
     for slot in slots:
-        identity = world.identity(slot)
         for vid, start in egos(world, slot):
             for spec in methods:
                 for traffic in modes:
-                    if (spec.name == "expert" or spec.predictor == "oracle") and traffic != "replay":
+                    if (spec.name == "expert" or spec.predictor == "oracle") and traffic.text != "replay":
                         continue
                     for protocol in protocols:
-                        key = EpisodeKey(slot, vid, spec.name, traffic, args.seed, start,
-                                         checkpoint=spec.checkpoint, predictor=spec.predictor,
-                                         options=spec.options, sumo=args.sumo, protocol=protocol, **identity)
+                        key = episode_key(world, slot, vid, start, spec, traffic, seed=args.seed,
+                                          sumo=args.sumo, protocol=protocol, max_steps=caps[protocol])
                         tasks.append(Task(key, EpisodeConfig(max_steps=caps[protocol]), data,
                                           spec.factory_options()))
     return tasks

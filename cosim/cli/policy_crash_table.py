@@ -7,7 +7,7 @@
   python scripts/policy_crash_table.py runs/policies.jsonl --table docs/data/policy-crash-rates.md
 
 evaluate.py's own table groups episodes by controller name, so the three seeds of a method would be
-pooled; here the records are split by their checkpoint hash (cosim.specs.file_hash of the file), one
+pooled; here the records are split by their checkpoint hash (`ppuu.checkpoint_ref`, the key's), one
 failure rate per seed, then the mean and (sample) standard deviation over the seeds per method and
 traffic (cosim.tables, shared with scripts/table1.py).  Failure = any outcome but success (collision,
 off-road, timeout / end of log), the paper's "episode failure rate".
@@ -32,16 +32,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     from cosim.results import read_results
-    from cosim.specs import file_hash
     from cosim.table_writers import format_of, render, write_config, write_table
     from cosim.tables import group, summarise, table
-    from ppuu.models.policy import ASSETS
+    from ppuu.checkpoint_ref import ASSET_DIRS, resolve, shipped, shipped_seed
 
-    pdir = Path(args.policies) if args.policies else ASSETS
+    pdir = Path(args.policies) if args.policies else ASSET_DIRS["policy"]
     seed_of = {}
-    for f in sorted(pdir.glob("*-cpu-s*.safetensors")):
-        method, _, seed = f.stem.rpartition("-cpu-s")
-        seed_of[(method, file_hash(f))] = int(seed)
+    for f in sorted(pdir.glob("*.safetensors")):
+        named = shipped_seed(f.stem)  # METHOD-cpu-sSEED; other files (the check batch) are no policy
+        if named is not None:
+            seed_of[(named[0], resolve("policy", str(f)).key_hash)] = named[1]
 
     def cell(r):
         seed = seed_of.get((r.controller, r.checkpoint))
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     print(render(rows, "md"))
     if args.table:
         write_table(args.table, render(rows, format_of(args.table, args.format)))
-        seeds = {f"{m}-cpu-s{s}": h for (m, h), s in sorted(seed_of.items())}
+        seeds = {shipped("policy", m, s): h for (m, h), s in sorted(seed_of.items())}
         write_config(args.table, args, checkpoints=seeds,
                      cells=[{"method": c.method, "traffic": c.traffic, "seeds": list(c.seeds),
                              "episodes": list(c.episodes)} for c in cells])

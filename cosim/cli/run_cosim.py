@@ -88,7 +88,7 @@ def prepare(args) -> tuple:
     from cosim import specs
     from cosim.episode import EpisodeConfig
     from cosim.evaluate import Task
-    from cosim.results import EpisodeKey
+    from cosim.keys import episode_key
     from cosim.world import get_world
 
     specs.check_gui(args.gui)
@@ -104,7 +104,7 @@ def prepare(args) -> tuple:
 
         check_video_path(args.video)  # .mp4 without the video extra: refused here, before any episode
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
-    traffic = specs.validate_traffic(args.traffic)
+    traffic = specs.parse_traffic(args.traffic)
     specs.check_oracle(spec, traffic)
     if args.sublane is not None and not (args.sublane > 0):
         raise InputError(f"--sublane {args.sublane}: expected a lateral resolution > 0 [m]")
@@ -117,14 +117,12 @@ def prepare(args) -> tuple:
     if args.vehicle:
         specs.check_vehicles(world, args.slot, args.vehicle)
     vehicles = args.vehicle or world.pick_vehicles(args.slot, args.episodes)
-    identity = world.identity(args.slot)
     config = EpisodeConfig(max_steps=max_steps, gui=args.gui)
     tasks = []
     for vid in vehicles:
         start = int(world.log(args.slot).track(vid).frames[0])
-        key = EpisodeKey(args.slot, int(vid), spec.name, traffic, args.seed, start,
-                         checkpoint=spec.checkpoint, predictor=spec.predictor, options=spec.options,
-                         sumo=sumo, protocol=protocol, **identity)
+        key = episode_key(world, args.slot, vid, start, spec, traffic, seed=args.seed, sumo=sumo,
+                          protocol=protocol, max_steps=max_steps)
         tasks.append(Task(key, config, args.data, spec.factory_options()))
     return world, tasks, spec
 

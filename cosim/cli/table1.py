@@ -195,9 +195,9 @@ def build_tasks(runs: list[Run], data: str | None):
     from cosim import specs
     from cosim.episode import EpisodeConfig
     from cosim.evaluate import Task
-    from cosim.results import EpisodeKey
+    from cosim.keys import episode_key
     from cosim.world import get_world
-    from ppuu.models.policy import ASSETS
+    from ppuu.checkpoint_ref import ASSET_DIRS, paths, shipped
 
     world = get_world(data)
     cache: dict = {}
@@ -206,25 +206,25 @@ def build_tasks(runs: list[Run], data: str | None):
         key = (m, seed if m in LEARNED else 0)
         if key not in cache:
             _, name, predictor = method_of(m)
-            spec = f"{name}@{ASSETS / f'{LEARNED[m]}-cpu-s{seed}.safetensors'}" if m in LEARNED else name
+            # The seed's shipped checkpoint by its path (the key holds its weights' hash, not the path);
+            # a seed that was not shipped is refused by the validation as a missing file.
+            spec = name
+            if m in LEARNED:
+                spec = f"{name}@{paths(ASSET_DIRS['policy'] / shipped('policy', LEARNED[m], seed))[0]}"
             cache[key] = specs.validate_controller(spec, "", predictor, flag="--methods")
         return cache[key]
 
     def traffic_spec(t: str, seed: int) -> str:
         key = ("traffic", t, seed if t in POLICIES else 0)
         if key not in cache:
-            cache[key] = specs.validate_traffic(f"{t}@{t}-cpu-s{seed}" if t in POLICIES else t)
+            cache[key] = specs.parse_traffic(f"{t}@{shipped('policy', t, seed)}" if t in POLICIES else t)
         return cache[key]
 
     tasks, cells = [], {}
-    identity = {}
     for r in runs:
         spec = controller(r.method, r.seed)
-        if r.slot not in identity:
-            identity[r.slot] = world.identity(r.slot)
-        key = EpisodeKey(r.slot, r.vehicle_id, spec.name, traffic_spec(r.traffic, r.seed), r.seed,
-                         r.start_frame, checkpoint=spec.checkpoint, predictor=spec.predictor,
-                         options=spec.options, max_steps=r.max_steps, protocol=r.protocol, **identity[r.slot])
+        key = episode_key(world, r.slot, r.vehicle_id, r.start_frame, spec, traffic_spec(r.traffic, r.seed),
+                          seed=r.seed, max_steps=r.max_steps, protocol=r.protocol)
         tasks.append(Task(key, EpisodeConfig(max_steps=r.max_steps), data, spec.factory_options()))
         cap = r.max_steps if r.capped else None
         cells[key.id()] = (label_of(r.method, r.protocol), r.traffic, r.seed, cap)
@@ -233,8 +233,10 @@ def build_tasks(runs: list[Run], data: str | None):
 
 def fits(r, max_steps: int | None) -> bool:
     """Whether a record is an episode run with at most `max_steps` steps: it ended (not a timeout) within
-    them, or timed out exactly there.  The step cap is not part of the episode key, so a record of a run
-    with another --max-steps / --scale cap must not stand in for this one."""
+    them, or timed out exactly there.  The cap is in the episode key (`EpisodeKey.max_steps`), so a
+    record found by its key's id has it; this guards the records from before it was
+    (`cosim.results.with_caps` reads them as of a cap they fit) and a reference protocol's uncapped run,
+    which must not have timed out."""
     if max_steps is None:  # a reference protocol's uncapped run: the log's end is its only limit
         return r.outcome != "timeout"
     return r.steps <= max_steps and (r.outcome != "timeout" or r.steps == max_steps)

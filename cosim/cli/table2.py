@@ -119,6 +119,7 @@ def main(argv=None) -> int:
 
     from cosim.errors import EXIT_BAD_INPUT, InputError
     from ppuu.batch import Batch
+    from ppuu.checkpoint_ref import paths, shipped
     from ppuu.checkpoints import CheckpointError
     from ppuu.control.cfm_km_mpc import CfmKmMpcController
     from ppuu.control.dfm_km_mpc import DfmKmMpcController, PlanSchedule
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
         pdir = Path(args.policies) if args.policies else ASSETS
 
         def ckpt(method, seed):
-            path = pdir / f"{method}-cpu-s{seed}.safetensors"
+            path = paths(pdir / shipped("policy", method, seed))[0]
             if not path.exists():
                 raise InputError(f"--policies {pdir}: no {path.name}")
             return path

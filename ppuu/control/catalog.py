@@ -57,6 +57,10 @@ class Entry:
     default_checkpoint: Callable[[], Path] | None = None
     """For a factory that takes a `checkpoint`: the path it loads without one (a shipped file), so that
     an episode key names those weights."""
+    checkpoint_kind: str = ""
+    """What its checkpoint is (`ppuu.checkpoint_ref.KINDS`): 'policy' for a policy, 'file' for a plugin
+    (any format, hashed only), 'forward-model' for a planner with a default checkpoint; filled from the
+    kind where not given."""
 
     @property
     def factory(self) -> Factory:
@@ -68,6 +72,14 @@ class Entry:
             raise ValueError(f"catalog entry {self.name}: kind {self.kind!r} not one of {', '.join(KINDS)}")
         if (self.kind == "policy") != bool(self.fm_variant):
             raise ValueError(f"catalog entry {self.name}: a policy, and only a policy, names its fm_variant")
+        if not self.checkpoint_kind:
+            kind = {"policy": "policy", "plugin": "file"}.get(self.kind, "forward-model")
+            object.__setattr__(self, "checkpoint_kind", kind)  # frozen: filled once, here
+        from ppuu.checkpoint_ref import KINDS as CHECKPOINT_KINDS
+
+        if self.checkpoint_kind not in CHECKPOINT_KINDS:
+            raise ValueError(f"catalog entry {self.name}: checkpoint_kind {self.checkpoint_kind!r} not one "
+                             f"of {', '.join(CHECKPOINT_KINDS)}")
 
 
 def _resolve(target: str):
@@ -76,10 +88,11 @@ def _resolve(target: str):
 
 
 def _shipped(method: str) -> Callable[[], Path]:
+    """The default checkpoint of a policy: its shipped seed-1 file (`ppuu.checkpoint_ref.shipped`)."""
     def path() -> Path:
-        from ppuu.models.policy import shipped_policy
+        from ppuu.checkpoint_ref import shipped, shipped_path
 
-        return shipped_policy(method, 1)
+        return shipped_path("policy", shipped("policy", method, 1))
 
     return path
 

@@ -31,72 +31,56 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from ppuu import checkpoints
+from ppuu import checkpoint_ref, checkpoints
 from ppuu.batch import Batch, with_ego
+from ppuu.checkpoint_ref import NAME_DIGITS, CheckpointRef
 from ppuu.control.base import Requirements
-from ppuu.models import shipped_checkpoint
 from ppuu.models.policy import ASSETS, load_policy, shipped_policy
 from ppuu.observation import Observation
 
 CHECK_BATCH = ASSETS / "check-batch.safetensors"
 """The shipped check batch (8 val-split contexts of the learning data, uint8 frames)."""
 
-HASH_DIGITS = 12
-"""Hex digits of the weights' sha256 in a canonical policy spec (as `ppuu.control.predictors`)."""
+HASH_DIGITS = NAME_DIGITS
+"""Hex digits of the weights' sha256 in a canonical policy spec (`ppuu.checkpoint_ref.NAME_DIGITS`)."""
 
 
-def _split_ref(ref: str) -> tuple[str, str]:
-    """'REF#HASH' -> (REF, HASH or '')."""
-    ref, _, digest = str(ref).partition("#")
-    return ref.strip(), digest.strip()
+def policy_ref(method: str, ref: str = "") -> CheckpointRef:
+    """The `CheckpointRef` of a policy reference 'REF[#HASH]' of `method`: '' the shipped seed-1 one, a
+    path (with or without the suffix) or a shipped name ('cfm-km-pl-cpu-s2'); a given HASH must match
+    the weights.  The checkpoint must be a policy, and one trained for `method` where its provenance
+    says (`CheckpointError` naming the file otherwise)."""
+    name, _ = checkpoint_ref.parse(ref)
+    try:
+        out = checkpoint_ref.resolve("policy", ref, default=checkpoint_ref.shipped("policy", method, 1),
+                                     label=f"{method}@{ref}")
+    except checkpoints.CheckpointError as exc:
+        if name and "no shipped" in str(exc):  # a name that is neither a file nor shipped: what is
+            have = sorted(p.stem for p in ASSETS.glob(f"{method}-*.safetensors"))
+            raise checkpoints.CheckpointError(f"{method}@{name}: no such checkpoint file or shipped policy "
+                                              f"(shipped: {', '.join(have) or 'none'})") from None
+        raise
+    meta = checkpoints.read_meta(out.path, kind="policy")
+    trained = meta.get("provenance", {}).get("method")
+    if trained is not None and trained != method:
+        raise checkpoints.CheckpointError(f"{out.path}: a {trained} policy, not {method}")
+    return out
 
 
 def policy_path(method: str, ref: str = "") -> Path:
-    """The checkpoint a policy reference names: '' the shipped seed-1 one, a path (with or without the
-    suffix), or the name of a shipped one (a stem in ppuu/assets/policy, e.g. 'cfm-km-pl-cpu-s2'); a
-    '#HASH' suffix is ignored here (`resolve_policy` checks it)."""
-    ref, _ = _split_ref(ref)
-    if not ref:
-        return shipped_policy(method, 1)
-    wpath, jpath = checkpoints.paths(ref)
-    if wpath.exists() or jpath.exists():
-        return wpath
-    if "/" not in ref and "\\" not in ref:
-        shipped, _ = checkpoints.paths(ASSETS / ref)
-        if shipped.exists():
-            return shipped
-        have = sorted(p.stem for p in ASSETS.glob(f"{method}-*.safetensors"))
-        raise checkpoints.CheckpointError(f"{method}@{ref}: no such checkpoint file or shipped policy "
-                                          f"(shipped: {', '.join(have) or 'none'})")
-    raise checkpoints.CheckpointError(f"{method}@{ref}: no checkpoint at {wpath}")
-
-
-def _policy_hash(method: str, path: Path) -> str:
-    meta = checkpoints.read_meta(path, kind="policy")
-    trained = meta.get("provenance", {}).get("method")
-    if trained is not None and trained != method:
-        raise checkpoints.CheckpointError(f"{path}: a {trained} policy, not {method}")
-    return str(meta["weights_sha256"])[:HASH_DIGITS]
+    """The checkpoint file a policy reference names (`policy_ref`; a '#HASH' suffix must match)."""
+    return policy_ref(method, ref).path
 
 
 def canonical_policy(method: str, ref: str = "") -> str:
-    """'METHOD[@REF[#HASH]]' in canonical form 'METHOD@REF#HASH': REF the shipped checkpoint's name
-    (for a file in ppuu/assets/policy) or the path as given, HASH the first HASH_DIGITS hex digits of
-    its weights' sha256 (from its JSON).  A given HASH must match (`CheckpointError` naming both)."""
-    path = policy_path(method, ref)
-    name, digest = _split_ref(ref)
-    have = _policy_hash(method, path)
-    if digest and digest != have:
-        raise checkpoints.CheckpointError(f"{method}@{ref}: the checkpoint's weights are {have}, not "
-                                          f"{digest} (it was retrained or replaced)")
-    if not name or path.resolve().parent == ASSETS.resolve():
-        name = path.with_suffix("").name
-    return f"{method}@{name}#{have}"
+    """'METHOD[@REF[#HASH]]' in canonical form 'METHOD@REF#HASH': REF the shipped checkpoint's name (for
+    a file in ppuu/assets/policy) or the path as given, HASH the first HASH_DIGITS hex digits of its
+    weights' sha256.  A given HASH must match (`CheckpointError` naming both)."""
+    return f"{method}@{policy_ref(method, ref).canonical}"
 
 
 def resolve_policy(method: str, ref: str) -> Path:
     """The checkpoint path of a policy reference 'REF[#HASH]' (a given HASH must match its weights)."""
-    canonical_policy(method, ref)  # raises on a stale hash
     return policy_path(method, ref)
 
 
@@ -105,7 +89,7 @@ def resolve_fm(spec: str | os.PathLike) -> Path:
     wpath, jpath = checkpoints.paths(spec)
     if wpath.exists() or jpath.exists():
         return wpath
-    return shipped_checkpoint(str(spec))
+    return checkpoint_ref.shipped_path("forward-model", str(spec))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -42,7 +42,9 @@ def test_a_default_checkpoint_has_the_identity_of_its_shipped_file(name, shipped
     explicit = specs.validate_controller(f"{name}@{shipped}")
     assert bare.checkpoint == explicit.checkpoint == specs.file_hash(shipped) != ""
     assert _key(bare) == _key(explicit)
-    assert bare.factory_options() == ()  # the worker loads its own shipped default
+    # The worker gets the same reference either way: it loads the file the key names and checks it.
+    assert bare.factory_options() == explicit.factory_options() == (("checkpoint", bare.ref),)
+    assert bare.ref.path.resolve() == shipped.resolve() and bare.ref.key_hash == bare.checkpoint
 
 
 def test_other_weights_give_another_key(tmp_path):
@@ -52,6 +54,63 @@ def test_other_weights_give_another_key(tmp_path):
     # The same file by its JSON or its weights: one identity.
     copy = _copy(POLICY_ASSETS / "cfm-km-pl-cpu-s2", tmp_path / "mine")
     assert specs.validate_controller(f"cfm-km-pl@{copy.with_suffix('.json')}").checkpoint == s2.checkpoint
+
+
+def _retrain_in_place(dst: Path, src_stem: str) -> None:
+    """Other weights at the same path, written over the old file (same size, same inode: a retrain that
+    writes in place, which no stat-keyed cache may mistake for the old weights)."""
+    for suffix in (".safetensors", ".json"):
+        with open(dst.with_suffix(suffix), "r+b") as fh:
+            fh.truncate(0)
+            fh.write((POLICY_ASSETS / f"{src_stem}{suffix}").read_bytes())
+
+
+def test_a_retrained_default_checkpoint_gives_a_new_key_and_the_old_key_is_refused(tmp_path, monkeypatch,
+                                                                                     world):
+    """The stale-resume bug: `--controller cfm-km-pl` (no path) loads the catalog's shipped default.  Its
+    key must name those weights, exactly as the traffic item 'cfm-km-pl' does: after a retrain of the
+    default a resumed batch finds no record of the old weights under the new key, and a task made before
+    the retrain is not run on the new weights under the old key."""
+    from dataclasses import replace
+
+    import ppuu.control.catalog as catalog
+    from cosim.controller_factory import build_controller
+    from cosim.results import EpisodeResult, append_result, completed_ids
+
+    default = _copy(POLICY_ASSETS / "cfm-km-pl-cpu-s2", tmp_path / "cfm-km-pl-default")
+    monkeypatch.setitem(catalog.CATALOG, "cfm-km-pl",
+                        replace(catalog.CATALOG["cfm-km-pl"], default_checkpoint=lambda: default))
+    old = specs.validate_controller("cfm-km-pl")
+    assert old.checkpoint == specs.file_hash(POLICY_ASSETS / "cfm-km-pl-cpu-s2.safetensors") != ""
+    assert old.ref.path == default
+    out = tmp_path / "r.jsonl"
+    old_key = EpisodeKey("0500-0515", 1, old.name, "replay", 0, 10, checkpoint=old.checkpoint)
+    append_result(out, EpisodeResult.failed(old_key, "stands for a finished record"))
+
+    _retrain_in_place(default, "cfm-km-pl-cpu-s3")
+    new = specs.validate_controller("cfm-km-pl")
+    assert new.checkpoint == specs.file_hash(POLICY_ASSETS / "cfm-km-pl-cpu-s3.safetensors")
+    assert new.checkpoint != old.checkpoint and _key(new) != _key(old)
+    new_key = EpisodeKey("0500-0515", 1, new.name, "replay", 0, 10, checkpoint=new.checkpoint)
+    assert new_key.id() not in completed_ids(out)  # resume reruns it: no record of the old weights counts
+    # The task made before the retrain: its worker finds other weights than its key names and refuses.
+    with pytest.raises(InputError, match="retrained or replaced"):
+        build_controller(old_key, world, dict(old.factory_options()))
+    assert build_controller(new_key, world, dict(new.factory_options())).checkpoint == default
+    # A reference that is not the key's is refused too: the key and the weights loaded are one.
+    with pytest.raises(InputError, match="is not the task's"):
+        build_controller(old_key, world, dict(new.factory_options()))
+
+
+def test_the_ego_and_the_traffic_name_one_checkpoint_with_one_hash():
+    """One convention: the sha256 of the weights file, 16 hex digits in the key's `checkpoint`, its first
+    12 in the traffic item's name (the committed records hold both lengths)."""
+    ego = specs.validate_controller("cfm-km-pl")
+    traffic = specs.parse_traffic("cfm-km-pl")
+    (item,) = traffic.items
+    assert item.ref == ego.ref  # the same file, the same weights
+    assert item.name == f"cfm-km-pl@cfm-km-pl-cpu-s1#{ego.checkpoint[:12]}" == traffic.text
+    assert len(ego.checkpoint) == 16 and item.controller == "cfm-km-pl"
 
 
 def test_controllers_without_checkpoints_keep_an_empty_identity():

@@ -67,9 +67,11 @@ def test_summary_counts_errors_and_names_them():
         ClosedLoopConfig(episodes=0)
 
 
-def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_file, slot_dir):
+def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_file, slot_dir, tmp_path):
     from cosim.episode import Episode
+    from cosim.specs import ControllerSpec, file_hash
     from ppuu.control.baselines import ExpertController
+    from ppuu.models.policy import save_policy
 
     torch.manual_seed(0)
     policy = PolicyNet(policy_config("tiny"), NORMALISER)
@@ -90,13 +92,18 @@ def test_expert_shadow_measures_the_policy_against_the_experts_own_drive(ego_fil
             return a
 
     for ego in validator.egos:
-        Episode(validator.world, validator._key(ego, "expert"), Recorder(), validator.episode_config).run()
+        key = validator._key(ego, ControllerSpec("expert"))
+        Episode(validator.world, key, Recorder(), validator.episode_config).run()
     mean = sum(expert_actions) / len(expert_actions)
     assert out["shadow_steps"] == len(expert_actions) == 40
     assert out["shadow_accel_bias"] == pytest.approx(const[0] - mean[0], abs=1e-9)
     assert out["shadow_turn_bias"] == pytest.approx(const[1] - mean[1], abs=1e-9)
     assert out["shadow_accel_rmse"] >= abs(out["shadow_accel_bias"])
     assert set(validator(0, policy, final=True)) >= {"closed_loop_success", "shadow_accel_bias"}
+    # The validation's records name the weights they judged, as an evaluation's key does (the bytes of a
+    # checkpoint are a function of its weights, so a save of the same policy has the same hash).
+    save_policy(tmp_path / "same", policy, provenance={"method": "dfm-km-pl"})
+    assert {r.checkpoint for r in validator.run(policy)} == {file_hash(tmp_path / "same.safetensors")}
 
 
 def test_summary_counts_every_outcome_in_one_bucket():

@@ -16,8 +16,7 @@ def test_stress_records_carry_the_checkpoint_hash_of_each_policy_seed():
     hashes = []
     for seed in (1, 2):
         spec = validate_controller(f"cfm-km-pl@{shipped_policy('cfm-km-pl', seed)}")
-        _, result, _ = run_stress(world, spec.name, cfg, controller_options=dict(spec.factory_options()),
-                                  checkpoint=spec.checkpoint)
+        _, result, _ = run_stress(world, spec, cfg)
         assert result.error == ""
         assert result.checkpoint == spec.checkpoint != ""
         assert json.loads(result.to_json())["checkpoint"] == spec.checkpoint

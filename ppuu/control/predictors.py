@@ -44,10 +44,10 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ppuu import checkpoints, kinematics
+from ppuu import checkpoint_ref, checkpoints, kinematics
 from ppuu.control.policy import resolve_fm
 from ppuu.kinematics import reference_trajectory
-from ppuu.models import ForwardModel, load_forward_model, shipped_checkpoint
+from ppuu.models import ForwardModel, load_forward_model
 from ppuu.observation import Neighbours, Observation
 from ppuu.raster import StaticMap, render_static, render_vehicles
 from ppuu.raster_spec import CH_LANES, CH_OFFROAD
@@ -183,7 +183,7 @@ class LearnedDfmKmPredictor:
         return ref, frames
 
 
-HASH_DIGITS = 12
+HASH_DIGITS = checkpoint_ref.NAME_DIGITS
 
 
 def _split(spec: str) -> tuple[str, str]:
@@ -200,12 +200,7 @@ def resolve(spec: str) -> Path:
     if not name:
         raise checkpoints.CheckpointError(f"predictor {spec!r}: expected dfm-km@CHECKPOINT (a path or a "
                                           f"shipped name)")
-    wpath, jpath = checkpoints.paths(name)
-    if wpath.exists() or jpath.exists():
-        return wpath
-    if "/" not in name and "\\" not in name:
-        return shipped_checkpoint(name)
-    raise checkpoints.CheckpointError(f"predictor {spec!r}: no checkpoint at {wpath}")
+    return checkpoint_ref.locate("forward-model", name, label=f"predictor {spec!r}")
 
 
 @functools.lru_cache(maxsize=4)
@@ -215,25 +210,25 @@ def _load(path: str, mtime_ns: int) -> ForwardModel:
 
 
 def weights_hash(spec: str) -> str:
-    """The first HASH_DIGITS hex digits of the weights' sha256 (as recorded in the checkpoint JSON), of
-    a dfm-km forward model (another kind or variant is refused here, before any episode runs)."""
+    """The first HASH_DIGITS hex digits of the weights' sha256 (`ppuu.checkpoint_ref`: the file's, which
+    its JSON records), of a dfm-km forward model (another kind or variant is refused here, before any
+    episode runs)."""
     path = resolve(spec)
     meta = checkpoints.read_meta(path, kind="forward-model")
     variant = meta["config"].get("variant") if isinstance(meta["config"], dict) else None
     if variant != "dfm-km":
         raise checkpoints.CheckpointError(f"predictor {spec!r}: {path.name} is a {variant} model; the "
                                           f"predictor needs a dfm-km one")
-    return str(meta["weights_sha256"])[:HASH_DIGITS]
+    return checkpoint_ref.resolve("forward-model", str(path)).name_hash
 
 
 def canonical(spec: str) -> str:
-    """'dfm-km@NAME' -> 'dfm-km@NAME#HASH' (the checkpoint must exist; a given hash must match)."""
-    name, digest = _split(spec)
-    have = weights_hash(spec)
-    if digest and digest != have:
-        raise checkpoints.CheckpointError(f"predictor {spec!r}: the checkpoint's weights are {have}, not "
-                                          f"{digest} (it was retrained or replaced)")
-    return f"{_prefix(spec)}{name}#{have}"
+    """'dfm-km@NAME' -> 'dfm-km@NAME#HASH' (the checkpoint must exist; a given hash must match; a shipped
+    file is named by its stem however it was given)."""
+    weights_hash(spec)  # exists, a dfm-km model
+    ref = checkpoint_ref.resolve("forward-model", spec[len(_prefix(spec)):] if spec.startswith(_prefix(spec))
+                                 else spec, label=f"predictor {spec!r}")
+    return f"{_prefix(spec)}{ref.canonical}"
 
 
 def load_checked(spec: str) -> ForwardModel:

@@ -63,9 +63,6 @@ def load_forward_model(path: str | os.PathLike, device: str | torch.device = "cp
 
 def shipped_checkpoint(name: str) -> Path:
     """ppuu/assets/forward/NAME.safetensors (e.g. 'dfm-km-cpu'); a clear error naming what exists."""
-    wpath, _ = checkpoints.paths(ASSETS / name)
-    if not wpath.exists():
-        have = sorted(p.stem for p in ASSETS.glob("*.safetensors")) if ASSETS.exists() else []
-        raise checkpoints.CheckpointError(f"no shipped forward model {name!r} in {ASSETS}; available: "
-                                          f"{', '.join(have) or 'none'}")
-    return wpath
+    from ppuu import checkpoint_ref
+
+    return checkpoint_ref.shipped_path("forward-model", name)

@@ -240,9 +240,6 @@ def load_policy(path: str | os.PathLike, device: str | torch.device = "cpu") -> 
 def shipped_policy(method: str, seed: int = 1) -> Path:
     """ppuu/assets/policy/METHOD-cpu-sSEED.safetensors; a clear error naming what exists (the methods
     themselves are listed in ppuu.control.catalog, which this package does not import)."""
-    wpath, _ = checkpoints.paths(ASSETS / f"{method}-cpu-s{seed}")
-    if not wpath.exists():
-        have = sorted(p.stem for p in ASSETS.glob("*.safetensors")) if ASSETS.exists() else []
-        raise checkpoints.CheckpointError(f"no shipped policy {wpath.stem!r} in {ASSETS}; available: "
-                                          f"{', '.join(have) or 'none'}")
-    return wpath
+    from ppuu import checkpoint_ref
+
+    return checkpoint_ref.shipped_path("policy", checkpoint_ref.shipped("policy", method, seed))

@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from cosim.episode import Episode, EpisodeConfig
-from cosim.results import EpisodeKey
+from cosim.keys import episode_key
+from cosim.specs import ControllerSpec, parse_traffic
 from cosim.sumo import SumoSession
 from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.sumo_driven import SumoProvider
@@ -100,7 +101,7 @@ def bench_cosim(world, slot: str, vid: int, traffic: str, frames: int) -> dict:
     start = int(world.log(slot).track(vid).frames[0])
     # The IDM drives the whole way in a jam (a constant-speed car would crash within seconds) and costs
     # ~0.03 ms, so the figure is the co-simulation's own.
-    key = EpisodeKey(slot, vid, "idm", traffic, 0, start)
+    key = episode_key(world, slot, vid, start, ControllerSpec("idm"), parse_traffic(traffic))
     r = Episode(world, key, IdmController(), EpisodeConfig(max_steps=frames)).run()
     return {"ms_per_step": r.ms_per_step, "steps_per_s": 1e3 / r.ms_per_step, "steps": r.steps,
             "outcome": r.outcome, "ms_controller": r.ms_controller}
@@ -135,14 +136,13 @@ def bench_agents(world, slot: str, vid: int, frames: int, traffic: str = "idm", 
     in one `act` per step.  `controller`: that controller, built by the caller (non-default options);
     default: built from `traffic`."""
     from cosim.controller_factory import build_traffic_controller
-    from cosim.specs import validate_traffic
-
     log = world.log(slot)
     for v in log.tracks:  # the per-vehicle log states are built once per process: not part of a step
         log.agent_log(v)
     start = int(log.track(vid).frames[0])
-    name = validate_traffic(traffic)  # canonical (a learned policy: its checkpoint and weights hash)
-    key = EpisodeKey(slot, vid, "idm", name, 0, start)
+    spec = parse_traffic(traffic)  # canonical (a learned policy: its checkpoint and weights hash)
+    name = spec.text
+    key = episode_key(world, slot, vid, start, ControllerSpec("idm"), spec)
     if controller is None and traffic != "idm":
         controller = build_traffic_controller(name, world)
     counting = _Counting(controller)
@@ -379,7 +379,7 @@ def bench_planner(world, slot: str, vid: int, batch_sizes=(1, 150), repeats: int
 
     start = int(world.log(slot).track(vid).frames[0])
     rec = _Recorder()
-    Episode(world, EpisodeKey(slot, vid, "recorder", "replay", 0, start), rec,
+    Episode(world, episode_key(world, slot, vid, start, ControllerSpec("recorder")), rec,
             EpisodeConfig(max_steps=max(batch_sizes))).run()
     out = {}
     for b in batch_sizes:

@@ -68,7 +68,8 @@ import numpy as np
 
 from cosim.episode import Episode, EpisodeConfig
 from cosim.errors import InputError
-from cosim.results import EpisodeKey
+from cosim.keys import episode_key
+from cosim.specs import ControllerSpec
 from ppuu.kinematics import ACTION_HIGH, ACTION_LOW, DT
 from ppuu.observation import CENTRE, CONTEXT, REAR, shift
 from ppuu.raster_spec import DEFAULT_SPEC
@@ -465,7 +466,7 @@ class I80Env(gym.Env):
     def __init__(self, slot: str | None = None, traffic: str | None = None, data_dir: str | None = None,
                  max_steps: int | None = None, render_mode: str | None = None,
                  normalise_actions: bool | None = None, config: dict | None = None) -> None:
-        from cosim.specs import validate_traffic
+        from cosim.specs import parse_traffic
         from cosim.world import get_world
 
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -474,7 +475,8 @@ class I80Env(gym.Env):
                          normalise_actions=normalise_actions)
         self.settings = cfg
         """The checked configuration (`EnvConfig`); `config` is it as a dict."""
-        self.traffic = validate_traffic(cfg.traffic)
+        self._traffic_spec = parse_traffic(cfg.traffic)
+        self.traffic = self._traffic_spec.text
         self.world = get_world(data_dir)
         self.slot = cfg.slot
         self.episode_config = EpisodeConfig(max_steps=cfg.max_steps,
@@ -495,7 +497,6 @@ class I80Env(gym.Env):
             if missing:
                 raise InputError(f"config['vehicles']: {missing[0]} is not a vehicle of slot {cfg.slot}")
             self._vehicles = np.array(cfg.vehicles, dtype=np.int64)
-        self._identity = self.world.identity(cfg.slot)
         self._bounds = tuple(float(b) for b in self.world.roadmap.bounds)
         self._traffic_controllers: dict = {}
         """Traffic controllers, built once and kept across episodes (per-agent state follows ids)."""
@@ -590,7 +591,9 @@ class I80Env(gym.Env):
         if vid is None:
             vid = int(self._vehicles[self.np_random.integers(len(self._vehicles))])
         sumo_seed = int(self.np_random.integers(2**31 - 1))
-        key = EpisodeKey(self.slot, vid, "external", self.traffic, sumo_seed, start, **self._identity)
+        # No max_steps: the env's keys stay what they were (the episode's config holds the cap).
+        key = episode_key(self.world, self.slot, vid, start, ControllerSpec("external"), self._traffic_spec,
+                          seed=sumo_seed)
         self._episode = Episode(self.world, key, _External(), self.episode_config,
                                 traffic_controllers=self._traffic_controllers)
         self._loop = self._episode.steps()

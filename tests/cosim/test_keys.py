@@ -54,9 +54,9 @@ def test_a_traffic_spec_carries_its_items_resolved_in_the_canonical_order():
 
 
 FRONT_ENDS = (*sorted((ROOT / "cosim" / "cli").glob("*.py")),
-              *(ROOT / "cosim" / f"{m}.py" for m in ("api", "closed_loop", "scenarios", "world")))
-"""The modules that turn user input into episodes (the env and the benchmarks are on their way: issue 17
-item 3)."""
+              *(ROOT / "cosim" / f"{m}.py" for m in ("api", "closed_loop", "scenarios", "world", "env",
+                                                       "bench", "dagger")))
+"""The modules that turn user input into episodes (the env, the benchmarks and DAgger rounds included)."""
 
 
 def test_front_ends_make_keys_only_through_episode_key():

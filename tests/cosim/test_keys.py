@@ -55,7 +55,8 @@ def test_a_traffic_spec_carries_its_items_resolved_in_the_canonical_order():
 
 FRONT_ENDS = (*sorted((ROOT / "cosim" / "cli").glob("*.py")),
               *(ROOT / "cosim" / f"{m}.py" for m in ("api", "closed_loop", "scenarios", "world", "env",
-                                                       "bench", "dagger")))
+                                                       "bench", "dagger", "bench_extras",
+                                                       "bench_highway")))
 """The modules that turn user input into episodes (the env, the benchmarks and DAgger rounds included)."""
 
 

@@ -529,7 +529,8 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     fm = fm.to(device).eval()
     for p in fm.parameters():
         p.requires_grad_(False)
-    use_u = method != "dfm-km-pl" and train_cfg.u_reg > 0
+    # The regulariser weighs MPUR steps only: an imitation-only run (cloning, DAgger) needs no statistics.
+    use_u = method != "dfm-km-pl" and train_cfg.u_reg > 0 and train_cfg.imitation_steps < train_cfg.steps
     run_info = {"method": method, "policy": policy_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed,
                 "minutes": minutes, "data": source.description, "fm": (provenance or {}).get("fm")}
     if init is not None:

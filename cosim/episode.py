@@ -3,27 +3,35 @@
 The loop owns the *controlled agents* (DESIGN.md §5): the ego (agent 0, an `AgentGroup` of one whose
 actions come from the episode's controller or from outside) and every controller-driven traffic vehicle
 (one `ControlledTraffic` group per controller named in the traffic mix).  Replayed and SUMO-driven
-vehicles are traffic providers that the loop only places and observes.  Per step (frame f -> f+1):
+vehicles are traffic providers that the loop only places and observes.  The ego is not a code path but
+an index: each step every vehicle is a row of one `VehicleStates` (`Episode._everyone`: the providers'
+vehicles, the traffic groups' agents, the ego last), and the judge, the neighbour search, the
+observation builder and the render call take the agents' rows of it.  Per step (frame f -> f+1):
 
 1. every group advances its agents: the acting ones by one array step of the kinematic model with the
    actions of the last step, the others (still in their `CONTEXT` logged frames) to their log's state;
    traffic vehicles enter where and when the log has them;
 2. every provider places its vehicles for f+1, every group its agents (one placement pass); SUMO steps;
-3. one judge for all agents: oriented-box collisions of every controlled agent with every other vehicle
-   (agent-agent and agent-other; SUMO's list is logged as a cross-check for the ego), off-road (a
-   footprint corner outside the drivable area), success (the ego's front passes `success_x`), the log's
-   end; that is the 'strict' protocol, and the key's `protocol` may name the reference code's instead
-   (`cosim.protocols`: a later take-over, the rear at 323.8 m as the success line, pixel collisions of
-   a shrunk footprint, reference-point off-road, no step cap).  Only the ego's outcome ends the
-   episode: controlled traffic that crashes (into anything) or leaves the road is removed and counted
-   (`traffic_collisions`, `traffic_off_road`), and traffic leaves at the end of the road;
-4. one batched render of every agent's raster (`Rasteriser.render` with each agent excluded from its own
-   view; with the ego alone, the NumPy single-ego path), written into the groups' context ring buffers;
-5. one `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
+3. one judge for every acting agent (`Episode._judge`): one broad phase for all, then oriented-box
+   collisions of every controlled agent with every other vehicle (agent-agent and agent-other; SUMO's
+   list is logged as a cross-check for the ego), off-road (a footprint corner outside the drivable
+   area), success (the ego's front passes `success_x`), the log's end; that is the 'strict' protocol,
+   and the key's `protocol` may name the reference code's instead for the ego (`cosim.protocols`: a
+   later take-over, the rear at 323.8 m as the success line, pixel collisions of a shrunk footprint,
+   reference-point off-road, no step cap).  Only the ego's outcome ends the episode: controlled traffic
+   that crashes (into anything but the ego, whose crash is the ego's) or leaves the road is removed and
+   counted (`traffic_collisions`, `traffic_off_road`), and traffic leaves at the end of the road;
+4. one render call for every agent's raster (`EgoRenderer.render`, each agent excluded from its own
+   view: the batched torch path, or with the ego alone the NumPy single-ego path), written into the
+   groups' context ring buffers;
+5. one observation builder (`Episode._observation`, with the one neighbour search `neighbours`) and one
+   `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
    whoever drives it (`Episode.run`: the episode's controller; the gymnasium env: the agent).  A traffic
    agent whose action is not finite (NaN, inf) is removed as a crashed agent, counted in
    `traffic_collisions` and named in `traffic_events` ('bad_action'); the episode goes on.  A bad action
    of the ego, or actions of the wrong shape, end the episode with an error.
+
+Timing is a context manager (`StepClock`), so the loop reads as the loop.
 
 Success line: the evaluated section ends where the log no longer fills the raster ahead: the log covers
 x <= 503 m (the study area), the raster looks `RasterSpec.length / 2` = 36.1 m ahead of the ego's centre,
@@ -43,7 +51,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import torch
 
 from cosim import collision, protocols
 from cosim.ego import EGO_ID
@@ -134,6 +141,7 @@ def controller_labels(others: VehicleStates, providers: list, parts: list[Vehicl
 
 
 def merge_states(parts: list[VehicleStates]) -> VehicleStates:
+    """One `VehicleStates` of the parts' vehicles, in the parts' order (a single part is returned as is)."""
     parts = [p for p in parts if len(p)]
     if not parts:
         return VehicleStates.empty()
@@ -148,58 +156,59 @@ def merge_states(parts: list[VehicleStates]) -> VehicleStates:
     )
 
 
-def neighbours_many(centres: np.ndarray, own: np.ndarray, everyone: VehicleStates,
-                    radius: float = NEIGHBOUR_RADIUS) -> Neighbours:
-    """Neighbours (padded to the largest count m) of n agents with geometric centres (n, 2) [m] among
-    `everyone`; own (n,): each agent's own index in `everyone` (excluded from its neighbours)."""
+def _rows(blocks: list[np.ndarray]) -> np.ndarray:
+    """The groups' row blocks as one array (a single block as it is: no copy per step for the ego alone)."""
+    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+
+
+def neighbours(centres: np.ndarray, own: np.ndarray, everyone: VehicleStates,
+               radius: float = NEIGHBOUR_RADIUS) -> tuple[Neighbours, np.ndarray]:
+    """The one neighbour search: the vehicles of `everyone` whose centre is within `radius` [m] of each
+    of n agents' geometric centres (n, 2) [m], in `everyone`'s order, padded to the largest count m.
+    own (n,): each agent's own index in `everyone` (never its own neighbour).  -> (Neighbours (n, m),
+    their indices (n, m) into `everyone`; padding rows hold arbitrary indices, `valid` False)."""
     n = len(centres)
     if len(everyone) == 0 or n == 0:
         z = np.zeros((n, 0))
-        return Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), z, z, z, z.astype(bool))
+        nb = Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), z, z, z, z.astype(bool))
+        return nb, np.zeros((n, 0), dtype=np.int64)
     c = everyone.centre
     d = c[None] - centres[:, None]
     near = np.einsum("nvk,nvk->nv", d, d) < radius * radius
     near[np.arange(n), own] = False
-    m = int(near.sum(1).max())
-    order = np.argsort(~near, axis=1, kind="stable")[:, :m]  # the near ones first, in index order
-    valid = np.take_along_axis(near, order, axis=1)
+    if n == 1:  # the same indices as the sort below, without it (the ego alone: every replay step)
+        order = np.flatnonzero(near[0])[None]
+        valid = np.ones(order.shape, dtype=bool)
+    else:
+        m = int(near.sum(1).max())
+        order = np.argsort(~near, axis=1, kind="stable")[:, :m]  # the near ones first, in index order
+        valid = np.take_along_axis(near, order, axis=1)
     return Neighbours(c[order], everyone.heading[order], everyone.speed[order], everyone.length[order],
-                      everyone.width[order], valid)
+                      everyone.width[order], valid), order
 
 
-def neighbours_of(centre: np.ndarray, others: VehicleStates, radius: float = NEIGHBOUR_RADIUS) -> tuple:
-    """(Neighbours with n=1, their ids) of the vehicles within `radius` of `centre`."""
-    if len(others) == 0:
-        z = np.zeros((1, 0))
-        return Neighbours(np.zeros((1, 0, 2)), np.zeros((1, 0, 2)), z, z, z, z.astype(bool)), ()
-    c = others.centre
-    near = np.flatnonzero(np.linalg.norm(c - centre, axis=1) < radius)
-    nb = Neighbours(
-        c[near][None], others.heading[near][None], others.speed[near][None],
-        others.length[near][None], others.width[near][None], np.ones((1, len(near)), dtype=bool),
-    )
-    return nb, tuple(others.ids[i] for i in near)
-
-
-def oracle_future(log: LogIndex, ids: tuple, frame: int, horizon: int) -> Neighbours:
-    """The log's positions of the vehicles `ids` at frames frame+1..frame+horizon: arrays (1, T, m, ...)."""
-    m = len(ids)
-    vids = np.array([int(i) for i in ids], dtype=np.int64)
-    order = {v: k for k, v in enumerate(vids.tolist())}
-    centre = np.zeros((horizon, m, 2))
-    heading = np.tile([1.0, 0.0], (horizon, m, 1))
-    speed, length, width = np.zeros((horizon, m)), np.ones((horizon, m)), np.ones((horizon, m))
-    valid = np.zeros((horizon, m), dtype=bool)
-    sorted_ids = np.sort(vids)
-    for t in range(horizon):
-        rows = log.at(frame + 1 + t, sorted_ids)
-        for r, vid in enumerate(rows.vehicle_id.tolist()):
-            k = order[vid]
-            centre[t, k] = shift(rows.front[r], rows.heading[r], rows.length[r], FRONT, CENTRE)
-            heading[t, k] = rows.heading[r]
-            speed[t, k], length[t, k], width[t, k] = rows.speed[r], rows.length[r], rows.width[r]
-            valid[t, k] = True
-    return Neighbours(centre[None], heading[None], speed[None], length[None], width[None], valid[None])
+def oracle_future(log: LogIndex, ids: list[tuple], frame: int, horizon: int) -> Neighbours:
+    """The log's states of each agent's neighbours `ids[a]` (vehicle ids, str) at frames
+    frame+1..frame+horizon: arrays (n, T, m, ...), m the largest neighbour count; a neighbour absent from
+    the log at a frame (or padding) is invalid there, with heading (1, 0), unit size and zero speed."""
+    n, m = len(ids), max((len(i) for i in ids), default=0)
+    centre = np.zeros((n, horizon, m, 2))
+    heading = np.tile([1.0, 0.0], (n, horizon, m, 1))
+    speed, length, width = np.zeros((n, horizon, m)), np.ones((n, horizon, m)), np.ones((n, horizon, m))
+    valid = np.zeros((n, horizon, m), dtype=bool)
+    for a, agent_ids in enumerate(ids):
+        vids = np.array([int(i) for i in agent_ids], dtype=np.int64)
+        order = {v: k for k, v in enumerate(vids.tolist())}
+        sorted_ids = np.sort(vids)
+        for t in range(horizon):
+            rows = log.at(frame + 1 + t, sorted_ids)
+            for r, vid in enumerate(rows.vehicle_id.tolist()):
+                k = order[vid]
+                centre[a, t, k] = shift(rows.front[r], rows.heading[r], rows.length[r], FRONT, CENTRE)
+                heading[a, t, k] = rows.heading[r]
+                speed[a, t, k], length[a, t, k], width[a, t, k] = rows.speed[r], rows.length[r], rows.width[r]
+                valid[a, t, k] = True
+    return Neighbours(centre, heading, speed, length, width, valid)
 
 
 @dataclass
@@ -221,6 +230,43 @@ class StepTimings:
     traffic_act: float = 0.0
     """The traffic controllers' `act` calls."""
     steps: int = 0
+
+
+class StepClock:
+    """The timing of one step as a context manager, so that the loop reads as the loop:
+    `with clock("judge"): ...` adds the block's wall time [ms] to that part of the step (a part may be
+    entered several times; blocks do not nest); `commit` adds the step's parts to a `StepTimings`."""
+
+    __slots__ = ("start", "parts", "_part", "_t0")
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.parts = dict.fromkeys(STEP_PARTS, 0.0)
+        self._part = ""
+        self._t0 = 0.0
+
+    def __call__(self, part: str) -> StepClock:
+        self._part = part
+        return self
+
+    def __enter__(self) -> None:
+        self._t0 = time.perf_counter()
+
+    def __exit__(self, *exc) -> None:
+        self.parts[self._part] += (time.perf_counter() - self._t0) * 1e3
+
+    def elapsed_ms(self) -> float:
+        """Wall time [ms] since the step began."""
+        return (time.perf_counter() - self.start) * 1e3
+
+    def commit(self, timings: StepTimings) -> None:
+        for part, ms in self.parts.items():
+            setattr(timings, part, getattr(timings, part) + ms)
+        timings.steps += 1
+
+
+STEP_PARTS = tuple(f for f in StepTimings.__dataclass_fields__ if f != "steps")
+"""The timed parts of a step (`StepTimings`' fields but the count)."""
 
 
 class Episode:
@@ -328,104 +374,58 @@ class Episode:
     def steps(self):
         """The loop as a generator: yields the ego's `Observation` whenever its action is due, receives
         the action (shape (1, 2)) through `send`, and returns the outcome (StopIteration.value)."""
-        key, cfg, log, track = self.key, self.config, self.log, self.track
-        first = int(track.frames[0])
-        k0 = self.start_frame - first
+        key, cfg, track = self.key, self.config, self.track
+        k0 = self.start_frame - int(track.frames[0])
         if k0 < 0 or k0 + self.takeover_step + 1 >= len(track.frames):
             raise ValueError(f"start frame {self.start_frame} leaves no context for vehicle {key.vehicle_id}"
                              f" (protocol {self.protocol}: take-over {self.takeover_step} frames later)")
         assign = self._assignment()
         sumo_cfg = replace(parse_sumo_overrides(key.sumo, cfg.sumo), seed=key.seed)
-        need = requirements_of(self.controller)
-        horizon, needs_oracle = need.horizon, need.needs_oracle
-        if needs_oracle and any(p != "replay" for p in assign.values()):
+        if requirements_of(self.controller).needs_oracle and any(p != "replay" for p in assign.values()):
             raise ValueError("the oracle predictor needs replay traffic (the log's future)")
-        exit_x = float(self.world.roadmap.bounds[2]) - EXIT_MARGIN
-        tm = self.timings
         with SumoSession(self.world.net_file, config=sumo_cfg, gui=cfg.gui) as session:
-            providers, groups = [], []
-            for name in sorted(set(assign.values()), key=lambda n: (n not in PROVIDERS, n)):
-                ids = [v for v, p in assign.items() if p == name]
-                if name == "replay":
-                    providers.append(ReplayProvider(session, log, ids, keep_route=cfg.keep_route))
-                elif name == "sumo":
-                    providers.append(SumoProvider(session, log, ids))
-                else:
-                    groups.append(ControlledTraffic(name, session, log, ids, self._traffic_controller(name),
-                                                    keep_route=cfg.keep_route, exit_x=exit_x))
-            self._providers, self._groups = providers, groups
-            ego = AgentGroup(EGO_ID, session, None, keep_route=cfg.keep_route, capacity=1)
-            ego.add(EGO_ID, log.agent_log(key.vehicle_id), self.start_frame, track.length, track.width)
-            ego.entered = 0
-            ego.handover_age = self.takeover_step
-            frame = self.start_frame
-            step = 0
+            providers, agents = self._populate(session, assign)
+            ego, traffic = agents[0], agents[1:]
+            frame, step = self.start_frame, 0
             while True:
-                t_step = time.perf_counter()
-                controlled = step >= self.takeover_step
-                if ego.advance(frame):
+                clock = StepClock()
+                controlled = step >= self.takeover_step  # the ego acts (ego.k == 1) from here on
+                with clock("advance"):
+                    exhausted = self._advance(agents, frame)
+                if exhausted:
                     return "log_exhausted"
-                if frame >= log.last_frame - 1:
-                    # The log's last two frames carry no action (states come from displacements), so the
-                    # expert, and the oracle's future, end here.
-                    return "log_exhausted"
-                for g in groups:
-                    ended = g.advance(frame)
-                    if ended:
-                        g.remove(ended)
-                    g.enter(frame)
-                t1 = time.perf_counter()
-                for p in providers:
-                    p.place(frame)
-                for g in groups:
-                    g.place()
-                ego.place()
-                t2 = time.perf_counter()
-                session.step()
-                t3 = time.perf_counter()
-                parts = [p.observe() for p in providers]
-                others = merge_states(parts + [g.observe() for g in groups])  # everyone but the ego
-                outcome = self._judge(ego, others, session, controlled)
-                if groups and self._judge_traffic(groups, others, frame):
-                    others = merge_states(parts + [g.observe() for g in groups])
-                t4 = time.perf_counter()
-                raster = self._render(ego, groups, others, step)
-                t5 = time.perf_counter()
-                if self.trace is not None:
-                    self.trace.rasters.append(raster)
-                    self.trace.boxes.append((others.centre, others.heading, others.length, others.width))
-                    self.trace.ego_boxes.append((self._ego_centre(ego), ego.state[0, 2:4].copy(),
-                                                 float(ego.length[0]), float(ego.width[0])))
-                    self.trace.labels.append(controller_labels(others, providers, parts, groups))
+                with clock("place"):
+                    for p in providers:
+                        p.place(frame)
+                    for g in (*traffic, ego):  # SUMO's result depends on the order of the moves
+                        g.place()
+                with clock("sumo"):
+                    session.step()
+                with clock("judge"):
+                    parts = [p.observe() for p in providers]
+                    everyone, offsets = self._everyone(parts, agents)
+                    outcome, removed = self._judge(agents, everyone, offsets, session, frame)
+                    if removed:
+                        everyone, offsets = self._everyone(parts, agents)
+                with clock("render"):
+                    raster = self._render(agents, everyone, offsets, step)
                 ego_front_x = float(shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)[0])
-                if controlled:
-                    self._steps += 1
-                    self._speeds.append(float(ego.state[0, 4]))
-                    # Costs are computed in one batch at the end (or on demand, `last_costs`).
-                    self._cost_inputs.append((raster, float(ego.state[0, 4])))
-                    self._final_x = ego_front_x
+                self._record(step, raster, everyone, providers, parts, agents, ego_front_x, controlled)
                 if outcome is not None or (cfg.max_steps is not None and self._steps >= cfg.max_steps):
                     if controlled:
-                        self._ms_loop += (time.perf_counter() - t_step) * 1e3
+                        self._ms_loop += clock.elapsed_ms()
                     return outcome if outcome is not None else "timeout"
-                if groups:
-                    self._act_traffic(groups, ego, others, step, frame)
-                t6 = time.perf_counter()
+                for g, off in zip(traffic, offsets[1:], strict=True):
+                    self._act_traffic(g, off, everyone, step, frame, clock)
                 obs = None
                 if ego.k:
                     if self._x_takeover is None:
                         self._x_takeover = ego_front_x
-                    obs = self._ego_observation(ego, others, step, frame, horizon, needs_oracle)
-                t7 = time.perf_counter()
+                    with clock("observe"):
+                        obs = self._observation(ego, offsets[0], everyone, step, frame, partial_expert=False)
                 if controlled:
-                    tm.advance += (t1 - t_step) * 1e3
-                    tm.place += (t2 - t1) * 1e3
-                    tm.sumo += (t3 - t2) * 1e3
-                    tm.judge += (t4 - t3) * 1e3
-                    tm.render += (t5 - t4) * 1e3
-                    tm.observe += (t7 - t6) * 1e3
-                    tm.steps += 1
-                    self._ms_loop += (t7 - t_step) * 1e3
+                    clock.commit(self.timings)
+                    self._ms_loop += clock.elapsed_ms()
                 if obs is not None:
                     action = np.asarray((yield obs), dtype=np.float64)
                     if action.shape != (1, 2) or not np.all(np.isfinite(action)):
@@ -435,91 +435,139 @@ class Episode:
                 frame += 1
                 step += 1
 
+    def _populate(self, session: SumoSession, assign: dict[int, str]) -> tuple[list, list[AgentGroup]]:
+        """The providers (replay, SUMO) and the controlled agents' groups: the ego's first (agent 0, a
+        group of one whose actions come through `steps`), then one per traffic controller, by name."""
+        cfg, log = self.config, self.log
+        exit_x = float(self.world.roadmap.bounds[2]) - EXIT_MARGIN
+        providers, groups = [], []
+        for name in sorted(set(assign.values()), key=lambda n: (n not in PROVIDERS, n)):
+            ids = [v for v, p in assign.items() if p == name]
+            if name == "replay":
+                providers.append(ReplayProvider(session, log, ids, keep_route=cfg.keep_route))
+            elif name == "sumo":
+                providers.append(SumoProvider(session, log, ids))
+            else:
+                groups.append(ControlledTraffic(name, session, log, ids, self._traffic_controller(name),
+                                                keep_route=cfg.keep_route, exit_x=exit_x))
+        ego = AgentGroup(EGO_ID, session, None, keep_route=cfg.keep_route, capacity=1)
+        ego.add(EGO_ID, log.agent_log(self.key.vehicle_id), self.start_frame, self.track.length,
+                self.track.width)
+        ego.entered = 0
+        ego.handover_age = self.takeover_step
+        ego.requirements = requirements_of(self.controller)
+        self._providers, self._groups = providers, groups
+        return providers, [ego] + groups
+
+    def _advance(self, agents: list[AgentGroup], frame: int) -> bool:
+        """Every agent's state for `frame` and the traffic that enters at it; True where the episode ends
+        for want of log (the ego's track, or the log's last two frames, which carry no action: the expert
+        and the oracle's future end there)."""
+        ego = agents[0]
+        if ego.advance(frame) or frame >= self.log.last_frame - 1:
+            return True
+        for g in agents[1:]:
+            ended = g.advance(frame)
+            if ended:
+                g.remove(ended)
+            g.enter(frame)
+        return False
+
     @staticmethod
-    def _ego_centre(ego: AgentGroup) -> np.ndarray:
-        return shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, CENTRE)
+    def _everyone(parts: list[VehicleStates], agents: list[AgentGroup]) -> tuple[VehicleStates, list[int]]:
+        """Every vehicle now: the providers' (`parts`), the traffic groups' agents, the ego last; and the
+        index in it of each group's row 0 (in `agents`' order, so `offsets[0]` is the ego's row)."""
+        traffic = [g.observe() for g in agents[1:]]
+        everyone = merge_states(parts + traffic + [agents[0].observe()])
+        offsets, i = [len(everyone) - 1], sum(len(p) for p in parts)
+        for g in agents[1:]:
+            offsets.append(i)
+            i += g.n
+        return everyone, offsets
 
-    def _ego_observation(self, ego: AgentGroup, others: VehicleStates, step: int, frame: int, horizon: int,
-                         needs_oracle: bool) -> Observation:
-        centre = self._ego_centre(ego)
-        nb, nb_ids = neighbours_of(centre, others)
-        lane_offset, lane_heading = self.world.lane_frame(ego.state[:1, :2])
-        rasters, states = ego.context(step)
-        expert = ego.logs[0].action_at(frame)
-        return Observation(
-            rasters=rasters, states=states, length=ego.length[:1].copy(), width=ego.width[:1].copy(),
-            lane_offset=lane_offset, lane_heading=lane_heading, neighbours=nb,
-            expert_action=expert[None] if np.isfinite(expert).all() else None,
-            oracle_future=oracle_future(self.log, nb_ids, frame, horizon) if needs_oracle else None,
-            ids=(EGO_ID,),
-        )
+    def _record(self, step: int, raster: np.ndarray, everyone: VehicleStates, providers: list,
+                parts: list[VehicleStates], agents: list[AgentGroup], ego_front_x: float,
+                controlled: bool) -> None:
+        """The step's trace (videos) and, on controlled steps, what the record summarises."""
+        ego = agents[0]
+        if self.trace is not None:
+            others = VehicleStates(everyone.ids[:-1], everyone.front[:-1], everyone.heading[:-1],
+                                   everyone.speed[:-1], everyone.accel[:-1], everyone.length[:-1],
+                                   everyone.width[:-1], everyone.lane_id[:-1])
+            self.trace.rasters.append(raster)
+            self.trace.boxes.append((others.centre, others.heading, others.length, others.width))
+            self.trace.ego_boxes.append((ego.centres(1)[0], ego.state[0, 2:4].copy(), float(ego.length[0]),
+                                         float(ego.width[0])))
+            self.trace.labels.append(controller_labels(others, providers, parts, agents[1:]))
+        if controlled:
+            self._steps += 1
+            self._speeds.append(float(ego.state[0, 4]))
+            # Costs are computed in one batch at the end (or on demand, `last_costs`).
+            self._cost_inputs.append((raster, float(ego.state[0, 4])))
+            self._final_x = ego_front_x
 
-    def _render(self, ego: AgentGroup, groups: list[AgentGroup], others: VehicleStates,
+    def _observation(self, g: AgentGroup, offset: int, everyone: VehicleStates, step: int, frame: int,
+                     partial_expert: bool = True) -> Observation:
+        """The one observation builder: group `g`'s k acting agents (rows [0, k), `everyone`'s rows
+        offset..offset+k-1) at this step.  expert_action: the log's actions (k, 2), a row NaN where that
+        agent's log has none; with `partial_expert` False (the ego, whose observation leaves the loop)
+        None unless every row has one, so that a controller that needs it says so.  The oracle future
+        where the group's controller needs it (`AgentGroup.requirements`)."""
+        k = g.k
+        need = g.requirements
+        nb, index = neighbours(g.centres(k), offset + np.arange(k), everyone)
+        lane_offset, lane_heading = self.world.lane_frame(g.state[:k, :2])
+        rasters, states = g.context(step)
+        expert = np.array([g.logs[r].action_at(frame) for r in range(k)], dtype=np.float64).reshape(k, 2)
+        if not partial_expert and not np.isfinite(expert).all():
+            expert = None
+        oracle = None
+        if need.needs_oracle:
+            ids = [tuple(everyone.ids[i] for i in index[a][nb.valid[a]]) for a in range(k)]
+            oracle = oracle_future(self.log, ids, frame, need.horizon)
+        return Observation(rasters=rasters, states=states, length=g.length[:k].copy(),
+                           width=g.width[:k].copy(), lane_offset=lane_offset, lane_heading=lane_heading,
+                           neighbours=nb, expert_action=expert, oracle_future=oracle, ids=tuple(g.ids[:k]))
+
+    def _render(self, agents: list[AgentGroup], everyone: VehicleStates, offsets: list[int],
                 step: int) -> np.ndarray:
-        """Every agent's raster of this step into its group's ring buffer; returns the ego's."""
-        renderer = self.world.renderer
-        n_traffic = sum(g.n for g in groups)
-        if n_traffic == 0:
-            raster = renderer.render_one(self._ego_centre(ego), ego.state[0, 2:4], float(ego.length[0]),
-                                         float(ego.width[0]), others)
-            ego.append(step, raster[None])
-            return raster
-        everyone = merge_states([others, ego.observe()])
-        states = np.concatenate([ego.state[:1]] + [g.state[: g.n] for g in groups])
-        lengths = np.concatenate([ego.length[:1]] + [g.length[: g.n] for g in groups])
-        widths = np.concatenate([ego.width[:1]] + [g.width[: g.n] for g in groups])
-        # Indices of the agents in `everyone` (others = providers, then the groups in order; ego last).
-        n_prov = len(others) - n_traffic
-        own = np.concatenate([[len(everyone) - 1], n_prov + np.arange(n_traffic)]).astype(np.int64)
+        """Every agent's raster of this step (one render call, each agent excluded from its own view)
+        into its group's ring buffer; returns the ego's."""
+        n = [g.n for g in agents]
+        states = _rows([g.state[: g.n] for g in agents])
+        lengths = _rows([g.length[: g.n] for g in agents])
+        widths = _rows([g.width[: g.n] for g in agents])
+        own = _rows([off + np.arange(k) for off, k in zip(offsets, n, strict=True)])
         centres = shift(states[:, :2], states[:, 2:4], lengths, REAR, CENTRE)
-        out = renderer.render(centres, states[:, 2:4], lengths, widths, everyone,
-                              exclude=torch.from_numpy(own))
-        ego.append(step, out[:1])
-        i = 1
-        for g in groups:
-            if g.n:
-                joined = g.append(step, out[i : i + g.n])
+        out = self.world.renderer.render(centres, states[:, 2:4], lengths, widths, everyone, exclude=own)
+        i = 0
+        for g, k in zip(agents, n, strict=True):
+            if k:
+                joined = g.append(step, out[i : i + k])
                 if joined and g.controller is not None:
                     g.controller.reset(tuple(g.ids[r] for r in joined))
-                i += g.n
+                i += k
         return out[0]
 
-    def _act_traffic(self, groups: list[AgentGroup], ego: AgentGroup, others: VehicleStates, step: int,
-                     frame: int) -> None:
-        """One `act` per traffic group on its acting agents; the actions apply in the next step."""
-        everyone = None
-        offset = len(others) - sum(g.n for g in groups)
-        for g in groups:
-            k = g.k
-            if k == 0:
-                g.set_actions(np.zeros((0, 2)))
-                offset += g.n
-                continue
-            t0 = time.perf_counter()
-            if everyone is None:
-                everyone = merge_states([others, ego.observe()])
-            centres = shift(g.state[:k, :2], g.state[:k, 2:4], g.length[:k], REAR, CENTRE)
-            nb = neighbours_many(centres, offset + np.arange(k), everyone)
-            lane_offset, lane_heading = self.world.lane_frame(g.state[:k, :2])
-            rasters, states = g.context(step)
-            expert = np.stack([g.logs[r].action_at(frame) for r in range(k)])
-            obs = Observation(rasters=rasters, states=states, length=g.length[:k].copy(),
-                              width=g.width[:k].copy(), lane_offset=lane_offset, lane_heading=lane_heading,
-                              neighbours=nb, expert_action=expert, ids=tuple(g.ids[:k]))
-            t1 = time.perf_counter()
+    def _act_traffic(self, g: AgentGroup, offset: int, everyone: VehicleStates, step: int, frame: int,
+                     clock: StepClock) -> None:
+        """The group's one `act` on its acting agents; the actions apply in the next step.  An agent whose
+        action is not finite is removed (`_drop_bad_actions`)."""
+        k = g.k
+        if k == 0:
+            g.set_actions(np.zeros((0, 2)))
+            return
+        with clock("observe"):
+            obs = self._observation(g, offset, everyone, step, frame)
+        with clock("traffic_act"):
             actions = np.asarray(g.controller.act(obs), dtype=np.float64)
-            t2 = time.perf_counter()
-            if actions.shape != (k, 2):
-                raise ValueError(f"traffic controller {g.name!r} returned actions of shape {actions.shape} "
-                                 f"for its {k} acting agents (expected ({k}, 2))")
-            n_before = g.n
-            finite = np.isfinite(actions).all(axis=1)
-            if not finite.all():
-                actions = self._drop_bad_actions(g, actions, finite, frame)
-            g.set_actions(actions)
-            self.timings.observe += (t1 - t0) * 1e3
-            self.timings.traffic_act += (t2 - t1) * 1e3
-            offset += n_before  # `everyone` still holds the rows removed just now
+        if actions.shape != (k, 2):
+            raise ValueError(f"traffic controller {g.name!r} returned actions of shape {actions.shape} "
+                             f"for its {k} acting agents (expected ({k}, 2))")
+        finite = np.isfinite(actions).all(axis=1)
+        if not finite.all():
+            actions = self._drop_bad_actions(g, actions, finite, frame)
+        g.set_actions(actions)
 
     def _drop_bad_actions(self, g: AgentGroup, actions: np.ndarray, finite: np.ndarray,
                           frame: int) -> np.ndarray:
@@ -547,59 +595,131 @@ class Episode:
                              f"counting its {CONTEXT} context frames")
         return max(CONTEXT, first_valid - k0 + CONTEXT)
 
-    def _judge(self, ego: AgentGroup, others: VehicleStates, session: SumoSession, controlled: bool):
-        """The ego's outcome of the step just simulated, or None to go on."""
-        if not controlled:
-            return None
-        if any(EGO_ID in pair for pair in session.collisions()):
-            self._sumo_collisions += 1
-        if self.protocol != "strict":
-            return self._judge_reference(ego, others)
-        centre = self._ego_centre(ego)
-        heading = ego.state[0, 2:4]
-        length, width = float(ego.length[0]), float(ego.width[0])
-        near = self._near(centre, length, width, others)
-        if len(near):
-            hit = collision.overlaps(centre, heading, length, width, others.centre[near],
-                                     others.heading[near], others.length[near], others.width[near],
-                                     tolerance=self.config.collision_tolerance)
+    def _judge(self, agents: list[AgentGroup], everyone: VehicleStates, offsets: list[int],
+               session: SumoSession, frame: int) -> tuple[str | None, bool]:
+        """The one judge of the step just simulated, for every acting agent (the ego from its take-over,
+        each traffic agent from its controller's): -> (the ego's outcome or None to go on, whether any
+        traffic agent was removed).
+
+        Broad phase for all agents at once (a window along and across the road, then bounding circles),
+        so the exact tests run on the few pairs that could touch; an agent's own box is its kinematic
+        state's, the others' boxes are their reported states.  The ego is judged against everyone under
+        the key's protocol (strict: oriented boxes, footprint corners on the road, its front past the
+        success line; 'ppuu' / 'v': `_judge_reference`).  Traffic agents are judged against everyone but
+        the ego (a crash with the ego is the ego's), by the strict rules: every agent in a crash leaves
+        (a provider's vehicle stays with its provider), as does one with a corner off the road or past
+        its group's end (`AgentGroup.leaving`); the episode goes on."""
+        ego, traffic = agents[0], agents[1:]
+        if ego.k and any(EGO_ID in pair for pair in session.collisions()):
+            self._sumo_collisions += 1  # SUMO's own list: a cross-check of the ego's collisions
+        own = _rows([off + np.arange(g.k) for g, off in zip(agents, offsets, strict=True)])
+        remove: set[int] = set()
+        outcome = None
+        if len(own):
+            centres = _rows([g.centres(g.k) for g in agents])
+            n_prov = len(everyone) - 1 - sum(g.n for g in traffic)
+            outcome = self._judge_rows(ego, everyone, own, centres, n_prov, remove, frame)
+        removed = False
+        for g, off in zip(traffic, offsets[1:], strict=True):
+            rows = {i - off for i in remove if off <= i < off + g.n} | set(g.leaving(frame))
+            if rows:
+                g.remove(sorted(rows))
+                removed = True
+        return outcome, removed
+
+    def _judge_rows(self, ego: AgentGroup, everyone: VehicleStates, own: np.ndarray, centres: np.ndarray,
+                    n_prov: int, remove: set[int], frame: int) -> str | None:
+        """`_judge` on the acting agents, rows `own` (a,) of `everyone` (the ego's first where it acts),
+        with geometric centres (a, 2) [m] from their kinematic states; `everyone`'s rows from n_prov on are
+        controlled agents, the ego the last.  -> the ego's outcome; traffic agents to remove are added to
+        `remove` (indices into `everyone`)."""
+        a, e = len(own), int(ego.k)  # judged agents; e: 1 where the first of them is the ego
+        heading, length, width = everyone.heading[own], everyone.length[own], everyone.width[own]
+        c = everyone.centre
+        d = c[None] - centres[:, None]  # (a, V, 2)
+        cand = ((np.abs(d[..., 0]) < 0.5 * length[:, None] + CRASH_WINDOW_X)
+                & (np.abs(d[..., 1]) < CRASH_WINDOW_Y))
+        cand[np.arange(a), own] = False
+        cand[e:, len(everyone) - 1] = False  # the ego (the last row, acting or not) is no traffic crash
+        ai, b = np.nonzero(cand)  # row-major: per agent, the others in index order
+        strict = self.protocol == "strict"
+        outcome, ego_hit = None, False
+        if len(ai):
+            reach = 0.5 * (np.hypot(everyone.length[b], everyone.width[b]) + np.hypot(length[ai], width[ai]))
+            dd = d[ai, b]
+            close = dd[:, 0] * dd[:, 0] + dd[:, 1] * dd[:, 1] < reach * reach
+            ai, b = ai[close], b[close]
+            exact = ai >= (0 if strict else e)  # pairs the oriented-box test decides
+            hit = np.zeros(len(ai), dtype=bool)
+            if exact.any():
+                s, o = ai[exact], b[exact]
+                hit[exact] = collision.overlaps_pairs(
+                    centres[s], heading[s], length[s], width[s], c[o], everyone.heading[o],
+                    everyone.length[o], everyone.width[o], tolerance=self.config.collision_tolerance)
             if hit.any():
-                j = near[np.flatnonzero(hit)[0]]
-                kind = collision.classify(centre, heading, length, others.centre[j])
-                self._collision = (kind, others.ids[j])
-                return "collision"
-        corners = collision.box_corners(centre[None], heading[None], length, width)[0]
-        if not self.world.roadmap.contains(corners).all():
-            return "off_road"
-        line = SUCCESS_X if self.config.success_x is None else self.config.success_x
-        if shift(ego.state[0, :2], heading, length, REAR, FRONT)[0] >= line:
-            return "success"
-        return None
+                ego_hit = self._crashes(ai, b, hit, own, e, strict, centres, heading, length, everyone,
+                                        n_prov, remove, frame)
+                outcome = "collision" if ego_hit else None
+        if e and not strict:
+            outcome = self._judge_reference(ego, everyone, b[ai == 0])
+        # Off-road: a footprint corner outside the drivable area (the ego's test under 'strict' only, and
+        # only where it did not crash; traffic agents that crashed have left already).
+        test = [r for r in range(e, a) if int(own[r]) not in remove]
+        if e and strict and not ego_hit:
+            test.insert(0, 0)
+        if test:
+            t = np.array(test)
+            corners = collision.box_corners(centres[t], heading[t], length[t], width[t])
+            inside = self.world.roadmap.contains(corners.reshape(-1, 2)).reshape(-1, 4).all(1)
+            for r in t[~inside].tolist():
+                if r < e:
+                    outcome = "off_road"
+                    continue
+                i = int(own[r])
+                self._traffic_off_road += 1
+                self.traffic_events.append((frame, "off_road", everyone.ids[i], *everyone.front[i].tolist()))
+                remove.add(i)
+        if e and strict and outcome is None:
+            line = SUCCESS_X if self.config.success_x is None else self.config.success_x
+            if shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)[0] >= line:
+                outcome = "success"
+        return outcome
 
-    def _near(self, centre: np.ndarray, length: float, width: float, others: VehicleStates) -> np.ndarray:
-        """Indices of `others` that could touch a box of this size at `centre` (the judge's broad phase: a
-        cheap window first, then bounding circles, so the exact box test runs only on the few vehicles
-        that could touch)."""
-        if not len(others):
-            return np.zeros(0, dtype=np.int64)
-        d = others.centre - centre
-        near = np.flatnonzero((np.abs(d[:, 0]) < 0.5 * length + CRASH_WINDOW_X)
-                              & (np.abs(d[:, 1]) < CRASH_WINDOW_Y))
-        if len(near):
-            reach = 0.5 * (np.hypot(others.length[near], others.width[near]) + np.hypot(length, width))
-            dn = d[near]
-            near = near[dn[:, 0] * dn[:, 0] + dn[:, 1] * dn[:, 1] < reach * reach]
-        return near
+    def _crashes(self, ai: np.ndarray, b: np.ndarray, hit: np.ndarray, own: np.ndarray, e: int, strict: bool,
+                 centres: np.ndarray, heading: np.ndarray, length: np.ndarray, everyone: VehicleStates,
+                 n_prov: int, remove: set[int], frame: int) -> bool:
+        """The crashes among the pairs (agent ai[p] of the judged rows, row b[p] of `everyone`) that `hit`:
+        the ego's first one (under 'strict') is its collision, classified and named; each pair of a
+        traffic agent is counted once and its agents are added to `remove`.  -> whether the ego crashed."""
+        ego_hit = False
+        if e and strict:
+            first = np.flatnonzero(hit & (ai == 0))
+            if len(first):
+                j = int(b[first[0]])
+                kind = collision.classify(centres[0], heading[0], length[0], everyone.centre[j])
+                self._collision = (kind, everyone.ids[j])
+                ego_hit = True
+        traffic_hits = hit & (ai >= e)
+        pairs = {(min(x, y), max(x, y)) for x, y in zip(own[ai[traffic_hits]].tolist(),
+                                                       b[traffic_hits].tolist(), strict=True)}
+        for x, y in sorted(pairs):
+            self._traffic_collisions += 1
+            self.traffic_events.append((frame, "collision", (everyone.ids[x], everyone.ids[y]),
+                                        *everyone.front[x].tolist()))
+            # Every agent involved leaves (acting or still following its log); a replayed or SUMO-driven
+            # vehicle stays with its provider.
+            remove.update(i for i in (x, y) if i >= n_prov)
+        return ego_hit
 
-    def _judge_reference(self, ego: AgentGroup, others: VehicleStates):
+    def _judge_reference(self, ego: AgentGroup, others: VehicleStates, near: np.ndarray) -> str | None:
         """The judge of the reference protocols ('ppuu', 'v'; `cosim.protocols`): pixel collisions of the
         shrunk footprint (under 'v' ending the episode only together with an ahead collision),
-        reference-point off-road, the rear at SUCCESS_REAR_X."""
+        reference-point off-road, the rear at SUCCESS_REAR_X.  near: indices of `others` that passed the
+        broad phase (`_judge`), in index order."""
         state = ego.state[0]
-        centre = self._ego_centre(ego)
+        centre = ego.centres(1)[0]
         heading = state[2:4]
         length, width = float(ego.length[0]), float(ego.width[0])
-        near = self._near(centre, length, width, others)
         if len(near):
             pixel = collision.pixel_collisions(centre, heading, length, width, float(state[4]),
                                                others.centre[near], others.heading[near],
@@ -628,68 +748,6 @@ class Episode:
         elif shift(state[:2], heading, length, REAR, FRONT)[0] >= self.config.success_x:
             return "success"
         return None
-
-    def _judge_traffic(self, groups: list[AgentGroup], others: VehicleStates, frame: int) -> bool:
-        """Crashes, off-road and exits of the controlled traffic: the agents involved are removed and the
-        events counted (the episode goes on).  The ego's own crashes are the ego's judge's.  True if any
-        agent was removed."""
-        n_traffic = sum(g.n for g in groups)
-        if n_traffic == 0:
-            return False
-        n_prov = len(others) - n_traffic
-        # Global index (into `others`) -> (group, row) of every agent; the controlled ones are judged.
-        owner = []
-        for gi, g in enumerate(groups):
-            owner += [(gi, r) for r in range(g.n)]
-        ctrl = np.array([n_prov + j for j, (gi, r) in enumerate(owner) if r < groups[gi].k], dtype=np.int64)
-        remove: set[int] = set()
-        if len(ctrl):
-            c = others.centre
-            d = c[None] - c[ctrl][:, None]  # (a, V, 2)
-            la = others.length[ctrl]
-            cand = ((np.abs(d[..., 0]) < 0.5 * la[:, None] + CRASH_WINDOW_X)
-                    & (np.abs(d[..., 1]) < CRASH_WINDOW_Y))
-            cand[np.arange(len(ctrl)), ctrl] = False
-            ai, bi = np.nonzero(cand)
-            if len(ai):
-                a, b = ctrl[ai], bi
-                reach = 0.5 * (np.hypot(others.length[a], others.width[a]) + np.hypot(others.length[b],
-                                                                                      others.width[b]))
-                dd = c[b] - c[a]
-                keep = np.einsum("pk,pk->p", dd, dd) < reach * reach
-                a, b = a[keep], b[keep]
-                hit = collision.overlaps_pairs(c[a], others.heading[a], others.length[a], others.width[a],
-                                               c[b], others.heading[b], others.length[b], others.width[b],
-                                               tolerance=self.config.collision_tolerance)
-                hits = zip(a[hit].tolist(), b[hit].tolist(), strict=True)
-                pairs = {(min(x, y), max(x, y)) for x, y in hits}
-                for x, y in sorted(pairs):
-                    self._traffic_collisions += 1
-                    self.traffic_events.append((frame, "collision", (others.ids[x], others.ids[y]),
-                                                *others.front[x].tolist()))
-                    # Every agent involved leaves (acting or still following its log); a replayed or
-                    # SUMO-driven vehicle stays with its provider.
-                    remove.update(i for i in (x, y) if i >= n_prov)
-            # Off-road: a footprint corner outside the drivable area.
-            alive = np.array([i for i in ctrl.tolist() if i not in remove], dtype=np.int64)
-            if len(alive):
-                corners = collision.box_corners(c[alive], others.heading[alive], others.length[alive],
-                                                others.width[alive])
-                inside = self.world.roadmap.contains(corners.reshape(-1, 2)).reshape(-1, 4).all(1)
-                for i in alive[~inside].tolist():
-                    self._traffic_off_road += 1
-                    self.traffic_events.append((frame, "off_road", others.ids[i], *others.front[i].tolist()))
-                    remove.add(i)
-        by_group: dict[int, list[int]] = {}
-        for i in remove:
-            gi, r = owner[i - n_prov]
-            by_group.setdefault(gi, []).append(r)
-        for gi, g in enumerate(groups):
-            rows = set(by_group.get(gi, [])) | set(g.leaving(frame))
-            if rows:
-                g.remove(sorted(rows))
-                by_group[gi] = sorted(rows)
-        return bool(by_group)
 
     def _result(self, outcome: str, error: str = "") -> EpisodeResult:
         steps = self._steps

@@ -48,8 +48,19 @@ class EgoRenderer:
 
     def render(self, centres: np.ndarray, headings: np.ndarray, lengths: np.ndarray, widths: np.ndarray,
                others: VehicleStates, exclude=None) -> np.ndarray:
-        """(n, 4, 117, 24) uint8 rasters of n egos (geometric centres (n, 2) [m], unit headings (n, 2),
-        sizes (n,) [m]) among `others` (which should not contain the egos, or pass `exclude`)."""
+        """(n, 4, 117, 24) uint8 rasters of n agents (geometric centres (n, 2) [m], unit headings (n, 2),
+        sizes (n,) [m]) among the vehicles `others`; exclude: None, or (n,) each agent's own index in
+        `others` (-1: none), left out of its own view.
+
+        One call for any n.  One agent (the ego alone, the replay step) takes the NumPy single-ego path,
+        `Rasteriser.render_single` (~0.15 ms; the batched torch path costs ~0.7 ms of per-op overhead at
+        n = 1); more take the batched torch path."""
+        if len(centres) == 1:
+            own = -1 if exclude is None else int(np.asarray(exclude).reshape(-1)[0])
+            return self._render_single(centres[0], headings[0], float(lengths[0]), float(widths[0]), others,
+                                       own)[None]
+        if exclude is not None and not isinstance(exclude, torch.Tensor):
+            exclude = torch.from_numpy(np.asarray(exclude, dtype=np.int64))
         out = self.rasteriser.render(
             torch.as_tensor(np.asarray(centres, dtype=np.float32)),
             torch.as_tensor(np.asarray(headings, dtype=np.float32)),
@@ -59,14 +70,19 @@ class EgoRenderer:
         )
         return out.numpy()
 
-    def render_one(self, centre, heading, length: float, width: float, others: VehicleStates) -> np.ndarray:
-        """(4, 117, 24) uint8 raster of one ego: the per-step path, `Rasteriser.render_single` (NumPy,
-        ~0.15 ms; the batched torch path costs ~0.7 ms of per-op overhead at n = 1)."""
+    def _render_single(self, centre, heading, length: float, width: float, others: VehicleStates,
+                       own: int) -> np.ndarray:
+        """(4, 117, 24) uint8 raster of one agent among `others` but row `own` (-1: none)."""
         h = np.asarray(heading, dtype=np.float64)
         h = h / math.hypot(h[0], h[1])
         centre = np.asarray(centre, dtype=np.float64)
-        boxes = np.column_stack([others.centre, others.heading, others.length, others.width]) if len(others) \
-            else np.zeros((0, 6))
-        # A cheap pre-cull along x; render_single's own (exact) cull then sees tens of vehicles.
-        near = np.abs(boxes[:, 0] - centre[0]) < CULL_RADIUS
-        return self.rasteriser.render_single(centre, h, float(length), float(width), boxes[near])
+        if not len(others):
+            return self.rasteriser.render_single(centre, h, length, width, np.zeros((0, 6)))
+        c = others.centre
+        # A cheap pre-cull along x (before gathering the boxes); render_single's own (exact) cull then
+        # sees tens of vehicles.
+        near = np.abs(c[:, 0] - centre[0]) < CULL_RADIUS
+        if own >= 0:
+            near[own] = False
+        boxes = np.column_stack([c[near], others.heading[near], others.length[near], others.width[near]])
+        return self.rasteriser.render_single(centre, h, length, width, boxes)

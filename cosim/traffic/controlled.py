@@ -38,14 +38,15 @@ from cosim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
 from cosim.traffic.log import AgentLog, LogIndex
 from ppuu import kinematics
 from ppuu.control.base import requirements_of
-from ppuu.observation import CONTEXT, FRONT, REAR, shift
+from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, shift
 from ppuu.raster_spec import DEFAULT_SPEC
 
 
 def states_of(ids: Sequence[str], state: np.ndarray, length: np.ndarray, width: np.ndarray) -> VehicleStates:
     """`VehicleStates` (front-bumper reference, as SUMO reports) of kinematic states (n, 5)."""
     n = len(ids)
-    heading = state[:, 2:4]
+    # Copies, not views of `state`: the rows move (hand-over, removal) and step on after the read.
+    heading = state[:, 2:4].copy()
     front = shift(state[:, :2], heading, length, REAR, FRONT)
     return VehicleStates(tuple(ids), front, heading, state[:, 4].copy(), np.zeros(n), length.copy(),
                          width.copy(), ("",) * n)
@@ -62,6 +63,8 @@ class AgentGroup:
         """Provider name in records (the controller's name, or 'ego')."""
         self.session = session
         self.controller = controller
+        self.requirements = requirements_of(controller)
+        """What the group's controller needs (the ego's group, driven from outside, is told its driver's)."""
         self.keep_route = keep_route
         self.exit_x = exit_x
         """Agents whose front passes this x [m] leave (the end of the road)."""
@@ -216,6 +219,10 @@ class AgentGroup:
             veh.moveToXY(sid, "", -1, x, y, angle=a, keepRoute=keep)
             veh.setPreviousSpeed(sid, max(v, 0.0))
 
+    def centres(self, k: int) -> np.ndarray:
+        """(k, 2) geometric centres [m] of rows [0, k), from their kinematic states."""
+        return shift(self.state[:k, :2], self.state[:k, 2:4], self.length[:k], REAR, CENTRE)
+
     def observe(self) -> VehicleStates:
         """The agents' states now (front-bumper reference)."""
         n = self.n
@@ -262,7 +269,7 @@ class AgentGroup:
             return []
         front_x = shift(self.state[:n, :2], self.state[:n, 2:4], self.length[:n], REAR, FRONT)[:, 0]
         out = set(np.flatnonzero(front_x >= self.exit_x).tolist())
-        if requirements_of(self.controller).needs_log:
+        if self.requirements.needs_log:
             out.update(r for r in range(self.k) if not np.isfinite(self.logs[r].action_at(frame)).all())
         return sorted(out)
 
@@ -279,14 +286,14 @@ class ControlledTraffic(AgentGroup):
                          capacity=max(4, min(len(ids), 64)))
         self.log = log
         self.vehicle_ids = ids
-        self._mask = log.row_mask(ids)
+        self._rows = log.view(ids)
         self._seen: set[int] = set()
         install_routes_and_types(session)
 
     def enter(self, frame: int) -> int:
         """Add the group's vehicles that are in the log at `frame` and have not entered before (on the
         episode's first frame: every one already on the road).  Returns how many entered."""
-        rows = self.log.at(frame, mask=self._mask)
+        rows = self._rows.at(frame)
         count = 0
         for i in range(len(rows.vehicle_id)):
             vid = int(rows.vehicle_id[i])

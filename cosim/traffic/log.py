@@ -70,19 +70,16 @@ class LogIndex:
         self.first_frame = int(self.frames[0])
         self.last_frame = int(self.frames[-1])
 
-    def row_mask(self, vehicle_ids) -> np.ndarray:
-        """Boolean mask over all rows of the given vehicles (precompute it once, pass it to `at`)."""
-        return np.isin(self._cols["vehicle_id"], np.asarray(list(vehicle_ids), dtype=np.int64))
+    def view(self, vehicle_ids) -> LogView:
+        """The rows of the given vehicles only (a provider's), for per-frame lookups without a mask."""
+        keep = np.isin(self._cols["vehicle_id"], np.asarray(list(vehicle_ids), dtype=np.int64))
+        return LogView(self.frames[keep], {k: v[keep] for k, v in self._cols.items()})
 
-    def at(self, frame: int, vehicle_ids: np.ndarray | None = None, mask: np.ndarray | None = None
-           ) -> FrameSlice:
-        """The log's vehicles at `frame`, optionally restricted to an id array or a `row_mask`."""
+    def at(self, frame: int, vehicle_ids: np.ndarray | None = None) -> FrameSlice:
+        """The log's vehicles at `frame`, optionally restricted to an id array (per step: `view`)."""
         lo, hi = np.searchsorted(self.frames, [frame, frame + 1])
         cols = {k: v[lo:hi] for k, v in self._cols.items()}
-        if mask is not None:
-            keep = mask[lo:hi]
-            cols = {k: v[keep] for k, v in cols.items()}
-        elif vehicle_ids is not None:
+        if vehicle_ids is not None:
             keep = np.isin(cols["vehicle_id"], vehicle_ids)
             cols = {k: v[keep] for k, v in cols.items()}
         return FrameSlice(**cols)
@@ -101,6 +98,20 @@ class LogIndex:
             return self.tracks[int(vehicle_id)]
         except KeyError:
             raise KeyError(f"vehicle {vehicle_id} is not in the log") from None
+
+
+class LogView:
+    """Some vehicles' rows of a `LogIndex` (`LogIndex.view`), in its frame order: a frame's rows are one
+    slice of each column, so a provider's per-step lookup gathers nothing."""
+
+    def __init__(self, frames: np.ndarray, cols: dict[str, np.ndarray]) -> None:
+        self.frames = frames
+        self._cols = cols
+
+    def at(self, frame: int) -> FrameSlice:
+        """These vehicles' rows at `frame` (views of the columns)."""
+        lo, hi = np.searchsorted(self.frames, [frame, frame + 1]).tolist()
+        return FrameSlice(**{k: v[lo:hi] for k, v in self._cols.items()})
 
 
 @dataclass(frozen=True)

@@ -29,37 +29,42 @@ class ReplayProvider:
         self.log = log
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
         self.keep_route = keep_route
-        self._mask = log.row_mask(self.vehicle_ids)
+        self._rows = log.view(self.vehicle_ids)
         self.active: set[int] = set()
         self._seen: set[int] = set()
         self._current = None
+        self._sids: tuple[str, ...] = ()
         install_routes_and_types(session)
 
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
-        rows = self.log.at(frame, mask=self._mask)
+        rows = self._rows.at(frame)
         ids = rows.vehicle_id.tolist()
         present = set(ids)
-        for vid in self.active - present:  # log ended (or a gap): the vehicle leaves
+        active = self.active
+        for vid in active - present:  # log ended (or a gap): the vehicle leaves
             veh.remove(sumo_id(vid))
         move, set_speed, keep = veh.moveToXY, veh.setPreviousSpeed, self.keep_route
-        for vid, sid, (x, y), angle, speed, length, width in zip(
-            ids, rows.sumo_id.tolist(), rows.front.tolist(), rows.angle.tolist(), rows.speed.tolist(),
-            rows.length.tolist(), rows.width.tolist(), strict=True,
-        ):
-            if vid not in self.active:
+        sids = rows.sumo_id.tolist()
+        # Per vehicle only what every step needs (this loop is most of the replay step beyond SUMO's own
+        # calls); a new vehicle's route, type and size are looked up where it enters.
+        for i, (vid, sid, (x, y), angle, speed) in enumerate(zip(
+            ids, sids, rows.front.tolist(), rows.angle.tolist(), rows.speed.tolist(), strict=True,
+        )):
+            if vid not in active:
                 self._seen.add(vid)
                 track = self.log.track(vid)
                 vtype = VCLASS_TYPES.get(int(track.v_class), "car")
                 veh.add(sid, route_for(x, int(track.lane[0])), typeID=vtype, depart="now", departSpeed="0")
-                veh.setLength(sid, length)
-                veh.setWidth(sid, width)
+                veh.setLength(sid, float(rows.length[i]))
+                veh.setWidth(sid, float(rows.width[i]))
                 veh.setSpeedMode(sid, 0)
                 veh.setLaneChangeMode(sid, 0)
             move(sid, "", -1, x, y, angle=angle, keepRoute=keep)
             set_speed(sid, speed)
         self.active = present
         self._current = rows
+        self._sids = tuple(sids)
 
     @property
     def entered(self) -> int:
@@ -73,7 +78,7 @@ class ReplayProvider:
             return VehicleStates.empty()
         n = len(rows.vehicle_id)
         return VehicleStates(
-            tuple(rows.sumo_id.tolist()), rows.front, rows.heading, rows.speed,
+            self._sids, rows.front, rows.heading, rows.speed,
             np.zeros(n), rows.length, rows.width, ("",) * n,
         )
 

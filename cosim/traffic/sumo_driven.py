@@ -29,7 +29,7 @@ class SumoProvider:
         self.session = session
         self.log = log
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
-        self._mask = log.row_mask(self.vehicle_ids)
+        self._rows = log.view(self.vehicle_ids)
         self._entered: set[int] = set()
         self._pending_release: list[tuple[str, float]] = []
         self.driving: list[str] = []
@@ -49,7 +49,7 @@ class SumoProvider:
                 veh.setLaneChangeMode(sid, DEFAULT_LANE_CHANGE_MODE)
                 veh.setSpeed(sid, -1)
         self._pending_release = []
-        rows = self.log.at(frame, mask=self._mask)
+        rows = self._rows.at(frame)
         new = rows.first | ~np.isin(rows.vehicle_id, list(self._entered))
         for i in np.flatnonzero(new):
             vid = int(rows.vehicle_id[i])

@@ -12,7 +12,7 @@ observation builder and the render call take the agents' rows of it.  Per step (
    actions of the last step, the others (still in their `CONTEXT` logged frames) to their log's state;
    traffic vehicles enter where and when the log has them;
 2. every provider places its vehicles for f+1, every group its agents (one placement pass); SUMO steps;
-3. one judge for every acting agent (`Episode._judge`): one broad phase for all, then oriented-box
+3. one judge for every acting agent (`cosim.judge.Judge.step`): one broad phase for all, then oriented-box
    collisions of every controlled agent with every other vehicle (agent-agent and agent-other; SUMO's
    list is logged as a cross-check for the ego), off-road (a footprint corner outside the drivable
    area), success (the ego's front passes `success_x`), the log's end; that is the 'strict' protocol,
@@ -24,24 +24,27 @@ observation builder and the render call take the agents' rows of it.  Per step (
 4. one render call for every agent's raster (`EgoRenderer.render`, each agent excluded from its own
    view: the batched torch path, or with the ego alone the NumPy single-ego path), written into the
    groups' context ring buffers;
-5. one observation builder (`Episode._observation`, with the one neighbour search `neighbours`) and one
-   `act` per group on the (k, 2) actions of its k acting agents; the ego's observation is yielded to
-   whoever drives it (`Episode.run`: the episode's controller; the gymnasium env: the agent).  A traffic
-   agent whose action is not finite (NaN, inf) is removed as a crashed agent, counted in
-   `traffic_collisions` and named in `traffic_events` ('bad_action'); the episode goes on.  A bad action
-   of the ego, or actions of the wrong shape, end the episode with an error.
+5. one observation builder (`Episode._observation`, with the one neighbour search
+   `cosim.step.neighbours`) and one `act` per group on the (k, 2) actions of its k acting agents; the
+   ego's observation is yielded to whoever drives it (`Episode.run`: the episode's controller; the
+   gymnasium env: the agent).  A traffic agent whose action is not finite (NaN, inf) is removed as a
+   crashed agent (`Judge.drop_bad_actions`), counted in `traffic_collisions` and named in
+   `traffic_events` ('bad_action'); the episode goes on.  A bad action of the ego, or actions of the
+   wrong shape, end the episode with an error.
 
 Timing is a context manager (`StepClock`), so the loop reads as the loop.
 
-Success line: the evaluated section ends where the log no longer fills the raster ahead: the log covers
-x <= 503 m (the study area), the raster looks `RasterSpec.length / 2` = 36.1 m ahead of the ego's centre,
-so beyond x = 503 - 36.1 = 466.9 m the ego would see empty road where the log has cars (PPUU uses the same
-rule on its screen).  An episode ends at the first of: collision, off-road, success, `max_steps`
-(timeout), or the log running out of frames (log_exhausted).  Under the reference protocols ('ppuu',
-'v') the take-over, the success line, the collision and off-road tests and the cap are theirs
-(`cosim.protocols`, whose docstring defines them); under 'v' a pixel collision that is not also an
-ahead collision does not end the episode, but makes its outcome 'collision' (V's success_rate) while
-`success_alt` says whether it arrived without an ahead collision.
+The module map: this module is the loop (set-up, the step, the observation builder, the render call, the
+record); `cosim.judge` the judge and its counters (and the success line, `SUCCESS_X` = 466.9 m: its
+docstring says why); `cosim.step` the helpers of a step that hold no episode state (the vehicle set, the
+neighbour search, the oracle's future, the trace labels, `StepClock`).
+
+An episode ends at the first of: collision, off-road, success, `max_steps` (timeout), or the log running
+out of frames (log_exhausted).  Under the reference protocols ('ppuu', 'v') the take-over, the success
+line, the collision and off-road tests and the cap are theirs (`cosim.protocols`, whose docstring defines
+them); under 'v' a pixel collision that is not also an ahead collision does not end the episode, but
+makes its outcome 'collision' (V's success_rate) while `success_alt` says whether it arrived without an
+ahead collision.
 """
 
 from __future__ import annotations
@@ -52,9 +55,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from cosim import collision, protocols
+from cosim import protocols
 from cosim.ego import EGO_ID
+from cosim.judge import SUCCESS_X, Judge
 from cosim.results import EpisodeKey, EpisodeResult
+from cosim.step import (
+    LOG_CONTEXT,
+    StepClock,
+    StepTimings,
+    controller_labels,
+    merge_states,
+    neighbours,
+    oracle_future,
+    stack_rows,
+)
 from cosim.sumo import SumoConfig, SumoSession, VehicleStates, parse_sumo_overrides
 from cosim.traffic.base import PROVIDERS, TrafficMix
 from cosim.traffic.controlled import AgentGroup, ControlledTraffic
@@ -63,22 +77,15 @@ from cosim.traffic.replay import ReplayProvider
 from cosim.traffic.sumo_driven import SumoProvider
 from ppuu.control.base import requirements_of
 from ppuu.kinematics import DT
-from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, Neighbours, Observation, shift
-from ppuu.raster_spec import DEFAULT_SPEC
+from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, Observation, shift
 
-STUDY_END_X = 503.0
-"""End of the NGSIM study area [m]."""
-SUCCESS_X = STUDY_END_X - DEFAULT_SPEC.length / 2
-"""The ego succeeds when its front passes this x [m] (see the module docstring)."""
-NEIGHBOUR_RADIUS = 60.0
-"""Vehicles whose centre is within this distance [m] of the ego's are its neighbours."""
+# The episode's own names, and those its callers import from here that now live in `cosim.judge` (the
+# success line) and `cosim.step` (the trace labels' suffix, the step's timing, the neighbour search).
+__all__ = ["LOG_CONTEXT", "SUCCESS_X", "Episode", "EpisodeConfig", "EpisodeTrace", "StepClock", "StepTimings",
+           "neighbours"]
+
 EXIT_MARGIN = 10.0
 """Controlled traffic leaves when its front is this close [m] to the network's downstream end."""
-CRASH_WINDOW_X = 15.0
-"""Broad phase of the crash test: no vehicle is longer than 30 m, so a box whose centre is farther than
-half the agent's length plus this [m] along x cannot touch it ..."""
-CRASH_WINDOW_Y = 5.0
-"""... nor one farther than this [m] across (the road runs along x)."""
 
 
 @dataclass(frozen=True)
@@ -107,11 +114,6 @@ class EpisodeConfig:
     scripted scenario, whose timing is its definition, keeps only the protocol's judge)."""
 
 
-LOG_CONTEXT = " (log context)"
-"""Suffix of a controlled traffic vehicle's label while it still follows its log (its first CONTEXT
-frames, before its controller takes over)."""
-
-
 @dataclass
 class EpisodeTrace:
     """What a video needs: per step, the ego raster and every vehicle's box."""
@@ -124,149 +126,6 @@ class EpisodeTrace:
     labels: list = field(default_factory=list)
     """Per step, a tuple of n labels aligned with `boxes`: what drove each vehicle at that step (the
     provider name 'replay' / 'sumo', a traffic controller's name, or that name + LOG_CONTEXT)."""
-
-
-def controller_labels(others: VehicleStates, providers: list, parts: list[VehicleStates],
-                      groups: list[AgentGroup]) -> tuple[str, ...]:
-    """What drove each vehicle of `others` at this step (EpisodeTrace.labels).  A group's row drove
-    itself from its log until it had CONTEXT frames; it moves under its controller's action from the step
-    after it joined, when its age (frames recorded, this step's included) first exceeds CONTEXT."""
-    label: dict[str, str] = {}
-    for p, part in zip(providers, parts, strict=True):
-        label.update(dict.fromkeys(part.ids, p.name))
-    for g in groups:
-        for r in range(g.n):
-            label[g.ids[r]] = g.name if g.age[r] > CONTEXT else g.name + LOG_CONTEXT
-    return tuple(label.get(i, "?") for i in others.ids)
-
-
-def merge_states(parts: list[VehicleStates]) -> VehicleStates:
-    """One `VehicleStates` of the parts' vehicles, in the parts' order (a single part is returned as is)."""
-    parts = [p for p in parts if len(p)]
-    if not parts:
-        return VehicleStates.empty()
-    if len(parts) == 1:
-        return parts[0]
-    return VehicleStates(
-        sum((p.ids for p in parts), ()),
-        np.concatenate([p.front for p in parts]), np.concatenate([p.heading for p in parts]),
-        np.concatenate([p.speed for p in parts]), np.concatenate([p.accel for p in parts]),
-        np.concatenate([p.length for p in parts]), np.concatenate([p.width for p in parts]),
-        sum((p.lane_id for p in parts), ()),
-    )
-
-
-def _rows(blocks: list[np.ndarray]) -> np.ndarray:
-    """The groups' row blocks as one array (a single block as it is: no copy per step for the ego alone)."""
-    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
-
-
-def neighbours(centres: np.ndarray, own: np.ndarray, everyone: VehicleStates,
-               radius: float = NEIGHBOUR_RADIUS) -> tuple[Neighbours, np.ndarray]:
-    """The one neighbour search: the vehicles of `everyone` whose centre is within `radius` [m] of each
-    of n agents' geometric centres (n, 2) [m], in `everyone`'s order, padded to the largest count m.
-    own (n,): each agent's own index in `everyone` (never its own neighbour).  -> (Neighbours (n, m),
-    their indices (n, m) into `everyone`; padding rows hold arbitrary indices, `valid` False)."""
-    n = len(centres)
-    if len(everyone) == 0 or n == 0:
-        z = np.zeros((n, 0))
-        nb = Neighbours(np.zeros((n, 0, 2)), np.zeros((n, 0, 2)), z, z, z, z.astype(bool))
-        return nb, np.zeros((n, 0), dtype=np.int64)
-    c = everyone.centre
-    d = c[None] - centres[:, None]
-    near = np.einsum("nvk,nvk->nv", d, d) < radius * radius
-    near[np.arange(n), own] = False
-    if n == 1:  # the same indices as the sort below, without it (the ego alone: every replay step)
-        order = np.flatnonzero(near[0])[None]
-        valid = np.ones(order.shape, dtype=bool)
-    else:
-        m = int(near.sum(1).max())
-        order = np.argsort(~near, axis=1, kind="stable")[:, :m]  # the near ones first, in index order
-        valid = np.take_along_axis(near, order, axis=1)
-    return Neighbours(c[order], everyone.heading[order], everyone.speed[order], everyone.length[order],
-                      everyone.width[order], valid), order
-
-
-def oracle_future(log: LogIndex, ids: list[tuple], frame: int, horizon: int) -> Neighbours:
-    """The log's states of each agent's neighbours `ids[a]` (vehicle ids, str) at frames
-    frame+1..frame+horizon: arrays (n, T, m, ...), m the largest neighbour count; a neighbour absent from
-    the log at a frame (or padding) is invalid there, with heading (1, 0), unit size and zero speed."""
-    n, m = len(ids), max((len(i) for i in ids), default=0)
-    centre = np.zeros((n, horizon, m, 2))
-    heading = np.tile([1.0, 0.0], (n, horizon, m, 1))
-    speed, length, width = np.zeros((n, horizon, m)), np.ones((n, horizon, m)), np.ones((n, horizon, m))
-    valid = np.zeros((n, horizon, m), dtype=bool)
-    for a, agent_ids in enumerate(ids):
-        vids = np.array([int(i) for i in agent_ids], dtype=np.int64)
-        order = {v: k for k, v in enumerate(vids.tolist())}
-        sorted_ids = np.sort(vids)
-        for t in range(horizon):
-            rows = log.at(frame + 1 + t, sorted_ids)
-            for r, vid in enumerate(rows.vehicle_id.tolist()):
-                k = order[vid]
-                centre[a, t, k] = shift(rows.front[r], rows.heading[r], rows.length[r], FRONT, CENTRE)
-                heading[a, t, k] = rows.heading[r]
-                speed[a, t, k], length[a, t, k], width[a, t, k] = rows.speed[r], rows.length[r], rows.width[r]
-                valid[a, t, k] = True
-    return Neighbours(centre, heading, speed, length, width, valid)
-
-
-@dataclass
-class StepTimings:
-    """Accumulated wall time [ms] of the parts of the controlled steps (the bench's breakdown)."""
-
-    advance: float = 0.0
-    """Kinematic steps, log states, traffic entries."""
-    place: float = 0.0
-    """Providers' and agents' placement (moveToXY, add, remove)."""
-    sumo: float = 0.0
-    """simulationStep."""
-    judge: float = 0.0
-    """Reading the providers' states, crash / off-road / exit tests, removals."""
-    render: float = 0.0
-    """The batched render and the ring buffers."""
-    observe: float = 0.0
-    """Observations: neighbours, lane frame, context views."""
-    traffic_act: float = 0.0
-    """The traffic controllers' `act` calls."""
-    steps: int = 0
-
-
-class StepClock:
-    """The timing of one step as a context manager, so that the loop reads as the loop:
-    `with clock("judge"): ...` adds the block's wall time [ms] to that part of the step (a part may be
-    entered several times; blocks do not nest); `commit` adds the step's parts to a `StepTimings`."""
-
-    __slots__ = ("start", "parts", "_part", "_t0")
-
-    def __init__(self) -> None:
-        self.start = time.perf_counter()
-        self.parts = dict.fromkeys(STEP_PARTS, 0.0)
-        self._part = ""
-        self._t0 = 0.0
-
-    def __call__(self, part: str) -> StepClock:
-        self._part = part
-        return self
-
-    def __enter__(self) -> None:
-        self._t0 = time.perf_counter()
-
-    def __exit__(self, *exc) -> None:
-        self.parts[self._part] += (time.perf_counter() - self._t0) * 1e3
-
-    def elapsed_ms(self) -> float:
-        """Wall time [ms] since the step began."""
-        return (time.perf_counter() - self.start) * 1e3
-
-    def commit(self, timings: StepTimings) -> None:
-        for part, ms in self.parts.items():
-            setattr(timings, part, getattr(timings, part) + ms)
-        timings.steps += 1
-
-
-STEP_PARTS = tuple(f for f in StepTimings.__dataclass_fields__ if f != "steps")
-"""The timed parts of a step (`StepTimings`' fields but the count)."""
 
 
 class Episode:
@@ -294,10 +153,8 @@ class Episode:
         self.arrival = ""
         """The outcome the judge reached (under 'v' the record's outcome is 'collision' instead where a
         pixel collision happened on the way, `_result`)."""
-        self.pixel_collision = False
-        """A pixel collision happened (protocol 'v', where it need not end the episode)."""
-        self.ahead_collision = False
-        """V's geometric ahead collision happened (protocol 'v': success_alt is then False)."""
+        self.judge = Judge(world.roadmap, self.protocol, config.collision_tolerance, config.success_x)
+        """The one judge of every acting agent, and the crash counters the record keeps."""
         self.trace = EpisodeTrace() if config.record_frames else None
         self.timings = StepTimings()
         self._steps = 0
@@ -305,17 +162,8 @@ class Episode:
         self._speeds: list[float] = []
         self._ms_ctrl = 0.0
         self._ms_loop = 0.0
-        self._sumo_collisions = 0
         self._x_takeover: float | None = None
         self._final_x = float("nan")
-        self._collision = ("", "")
-        self._traffic_collisions = 0
-        self._traffic_off_road = 0
-        self.traffic_events: list[tuple] = []
-        """(frame, 'collision' | 'off_road' | 'bad_action', vehicle id(s), front x [m], front y [m]) of
-        every controlled traffic vehicle removed (by the judge, or for a non-finite action), for inspection
-        (the record keeps the counts)."""
-        self._vehicles: dict[str, int] = {}
         self._groups: list[AgentGroup] = []
         self._providers: list = []
 
@@ -339,6 +187,21 @@ class Episode:
         except Exception as exc:  # the batch survives a failed episode: the record carries the error
             loop.close()
             return self._result("error", error=f"{type(exc).__name__}: {exc}")
+
+    @property
+    def pixel_collision(self) -> bool:
+        """A pixel collision happened (protocol 'v', where it need not end the episode)."""
+        return self.judge.pixel_collision
+
+    @property
+    def ahead_collision(self) -> bool:
+        """V's geometric ahead collision happened (protocol 'v': success_alt is then False)."""
+        return self.judge.ahead_collision
+
+    @property
+    def traffic_events(self) -> list[tuple]:
+        """The controlled traffic vehicles removed, for inspection (`Judge.traffic_events`)."""
+        return self.judge.traffic_events
 
     @property
     def last_costs(self) -> dict:
@@ -404,7 +267,7 @@ class Episode:
                 with clock("judge"):
                     parts = [p.observe() for p in providers]
                     everyone, offsets = self._everyone(parts, agents)
-                    outcome, removed = self._judge(agents, everyone, offsets, session, frame)
+                    outcome, removed = self.judge.step(agents, everyone, offsets, session, frame)
                     if removed:
                         everyone, offsets = self._everyone(parts, agents)
                 with clock("render"):
@@ -534,10 +397,10 @@ class Episode:
         """Every agent's raster of this step (one render call, each agent excluded from its own view)
         into its group's ring buffer; returns the ego's."""
         n = [g.n for g in agents]
-        states = _rows([g.state[: g.n] for g in agents])
-        lengths = _rows([g.length[: g.n] for g in agents])
-        widths = _rows([g.width[: g.n] for g in agents])
-        own = _rows([off + np.arange(k) for off, k in zip(offsets, n, strict=True)])
+        states = stack_rows([g.state[: g.n] for g in agents])
+        lengths = stack_rows([g.length[: g.n] for g in agents])
+        widths = stack_rows([g.width[: g.n] for g in agents])
+        own = stack_rows([off + np.arange(k) for off, k in zip(offsets, n, strict=True)])
         centres = shift(states[:, :2], states[:, 2:4], lengths, REAR, CENTRE)
         out = self.world.renderer.render(centres, states[:, 2:4], lengths, widths, everyone, exclude=own)
         i = 0
@@ -552,7 +415,7 @@ class Episode:
     def _act_traffic(self, g: AgentGroup, offset: int, everyone: VehicleStates, step: int, frame: int,
                      clock: StepClock) -> None:
         """The group's one `act` on its acting agents; the actions apply in the next step.  An agent whose
-        action is not finite is removed (`_drop_bad_actions`)."""
+        action is not finite is removed (`Judge.drop_bad_actions`)."""
         k = g.k
         if k == 0:
             g.set_actions(np.zeros((0, 2)))
@@ -566,22 +429,8 @@ class Episode:
                              f"for its {k} acting agents (expected ({k}, 2))")
         finite = np.isfinite(actions).all(axis=1)
         if not finite.all():
-            actions = self._drop_bad_actions(g, actions, finite, frame)
+            actions = self.judge.drop_bad_actions(g, actions, finite, frame)
         g.set_actions(actions)
-
-    def _drop_bad_actions(self, g: AgentGroup, actions: np.ndarray, finite: np.ndarray,
-                          frame: int) -> np.ndarray:
-        """Remove group `g`'s acting agents whose action row is not finite, as crashed agents (counted in
-        `traffic_collisions`, each named in `traffic_events`); -> the actions (k', 2) of the rows left, in
-        their new row order."""
-        by_id = {g.ids[r]: actions[r] for r in np.flatnonzero(finite).tolist()}
-        bad = np.flatnonzero(~finite).tolist()
-        for r in bad:
-            front = shift(g.state[r, :2], g.state[r, 2:4], g.length[r], REAR, FRONT)
-            self._traffic_collisions += 1
-            self.traffic_events.append((frame, "bad_action", g.ids[r], *np.asarray(front, float).tolist()))
-        g.remove(bad)
-        return np.array([by_id[g.ids[r]] for r in range(g.k)], dtype=np.float64).reshape(g.k, 2)
 
     def _takeover_step(self) -> int:
         """`takeover_step` of the key's protocol (ValueError where the ego's rear never gets there)."""
@@ -595,160 +444,6 @@ class Episode:
                              f"counting its {CONTEXT} context frames")
         return max(CONTEXT, first_valid - k0 + CONTEXT)
 
-    def _judge(self, agents: list[AgentGroup], everyone: VehicleStates, offsets: list[int],
-               session: SumoSession, frame: int) -> tuple[str | None, bool]:
-        """The one judge of the step just simulated, for every acting agent (the ego from its take-over,
-        each traffic agent from its controller's): -> (the ego's outcome or None to go on, whether any
-        traffic agent was removed).
-
-        Broad phase for all agents at once (a window along and across the road, then bounding circles),
-        so the exact tests run on the few pairs that could touch; an agent's own box is its kinematic
-        state's, the others' boxes are their reported states.  The ego is judged against everyone under
-        the key's protocol (strict: oriented boxes, footprint corners on the road, its front past the
-        success line; 'ppuu' / 'v': `_judge_reference`).  Traffic agents are judged against everyone but
-        the ego (a crash with the ego is the ego's), by the strict rules: every agent in a crash leaves
-        (a provider's vehicle stays with its provider), as does one with a corner off the road or past
-        its group's end (`AgentGroup.leaving`); the episode goes on."""
-        ego, traffic = agents[0], agents[1:]
-        if ego.k and any(EGO_ID in pair for pair in session.collisions()):
-            self._sumo_collisions += 1  # SUMO's own list: a cross-check of the ego's collisions
-        own = _rows([off + np.arange(g.k) for g, off in zip(agents, offsets, strict=True)])
-        remove: set[int] = set()
-        outcome = None
-        if len(own):
-            centres = _rows([g.centres(g.k) for g in agents])
-            n_prov = len(everyone) - 1 - sum(g.n for g in traffic)
-            outcome = self._judge_rows(ego, everyone, own, centres, n_prov, remove, frame)
-        removed = False
-        for g, off in zip(traffic, offsets[1:], strict=True):
-            rows = {i - off for i in remove if off <= i < off + g.n} | set(g.leaving(frame))
-            if rows:
-                g.remove(sorted(rows))
-                removed = True
-        return outcome, removed
-
-    def _judge_rows(self, ego: AgentGroup, everyone: VehicleStates, own: np.ndarray, centres: np.ndarray,
-                    n_prov: int, remove: set[int], frame: int) -> str | None:
-        """`_judge` on the acting agents, rows `own` (a,) of `everyone` (the ego's first where it acts),
-        with geometric centres (a, 2) [m] from their kinematic states; `everyone`'s rows from n_prov on are
-        controlled agents, the ego the last.  -> the ego's outcome; traffic agents to remove are added to
-        `remove` (indices into `everyone`)."""
-        a, e = len(own), int(ego.k)  # judged agents; e: 1 where the first of them is the ego
-        heading, length, width = everyone.heading[own], everyone.length[own], everyone.width[own]
-        c = everyone.centre
-        d = c[None] - centres[:, None]  # (a, V, 2)
-        cand = ((np.abs(d[..., 0]) < 0.5 * length[:, None] + CRASH_WINDOW_X)
-                & (np.abs(d[..., 1]) < CRASH_WINDOW_Y))
-        cand[np.arange(a), own] = False
-        cand[e:, len(everyone) - 1] = False  # the ego (the last row, acting or not) is no traffic crash
-        ai, b = np.nonzero(cand)  # row-major: per agent, the others in index order
-        strict = self.protocol == "strict"
-        outcome, ego_hit = None, False
-        if len(ai):
-            reach = 0.5 * (np.hypot(everyone.length[b], everyone.width[b]) + np.hypot(length[ai], width[ai]))
-            dd = d[ai, b]
-            close = dd[:, 0] * dd[:, 0] + dd[:, 1] * dd[:, 1] < reach * reach
-            ai, b = ai[close], b[close]
-            exact = ai >= (0 if strict else e)  # pairs the oriented-box test decides
-            hit = np.zeros(len(ai), dtype=bool)
-            if exact.any():
-                s, o = ai[exact], b[exact]
-                hit[exact] = collision.overlaps_pairs(
-                    centres[s], heading[s], length[s], width[s], c[o], everyone.heading[o],
-                    everyone.length[o], everyone.width[o], tolerance=self.config.collision_tolerance)
-            if hit.any():
-                ego_hit = self._crashes(ai, b, hit, own, e, strict, centres, heading, length, everyone,
-                                        n_prov, remove, frame)
-                outcome = "collision" if ego_hit else None
-        if e and not strict:
-            outcome = self._judge_reference(ego, everyone, b[ai == 0])
-        # Off-road: a footprint corner outside the drivable area (the ego's test under 'strict' only, and
-        # only where it did not crash; traffic agents that crashed have left already).
-        test = [r for r in range(e, a) if int(own[r]) not in remove]
-        if e and strict and not ego_hit:
-            test.insert(0, 0)
-        if test:
-            t = np.array(test)
-            corners = collision.box_corners(centres[t], heading[t], length[t], width[t])
-            inside = self.world.roadmap.contains(corners.reshape(-1, 2)).reshape(-1, 4).all(1)
-            for r in t[~inside].tolist():
-                if r < e:
-                    outcome = "off_road"
-                    continue
-                i = int(own[r])
-                self._traffic_off_road += 1
-                self.traffic_events.append((frame, "off_road", everyone.ids[i], *everyone.front[i].tolist()))
-                remove.add(i)
-        if e and strict and outcome is None:
-            line = SUCCESS_X if self.config.success_x is None else self.config.success_x
-            if shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)[0] >= line:
-                outcome = "success"
-        return outcome
-
-    def _crashes(self, ai: np.ndarray, b: np.ndarray, hit: np.ndarray, own: np.ndarray, e: int, strict: bool,
-                 centres: np.ndarray, heading: np.ndarray, length: np.ndarray, everyone: VehicleStates,
-                 n_prov: int, remove: set[int], frame: int) -> bool:
-        """The crashes among the pairs (agent ai[p] of the judged rows, row b[p] of `everyone`) that `hit`:
-        the ego's first one (under 'strict') is its collision, classified and named; each pair of a
-        traffic agent is counted once and its agents are added to `remove`.  -> whether the ego crashed."""
-        ego_hit = False
-        if e and strict:
-            first = np.flatnonzero(hit & (ai == 0))
-            if len(first):
-                j = int(b[first[0]])
-                kind = collision.classify(centres[0], heading[0], length[0], everyone.centre[j])
-                self._collision = (kind, everyone.ids[j])
-                ego_hit = True
-        traffic_hits = hit & (ai >= e)
-        pairs = {(min(x, y), max(x, y)) for x, y in zip(own[ai[traffic_hits]].tolist(),
-                                                       b[traffic_hits].tolist(), strict=True)}
-        for x, y in sorted(pairs):
-            self._traffic_collisions += 1
-            self.traffic_events.append((frame, "collision", (everyone.ids[x], everyone.ids[y]),
-                                        *everyone.front[x].tolist()))
-            # Every agent involved leaves (acting or still following its log); a replayed or SUMO-driven
-            # vehicle stays with its provider.
-            remove.update(i for i in (x, y) if i >= n_prov)
-        return ego_hit
-
-    def _judge_reference(self, ego: AgentGroup, others: VehicleStates, near: np.ndarray) -> str | None:
-        """The judge of the reference protocols ('ppuu', 'v'; `cosim.protocols`): pixel collisions of the
-        shrunk footprint (under 'v' ending the episode only together with an ahead collision),
-        reference-point off-road, the rear at SUCCESS_REAR_X.  near: indices of `others` that passed the
-        broad phase (`_judge`), in index order."""
-        state = ego.state[0]
-        centre = ego.centres(1)[0]
-        heading = state[2:4]
-        length, width = float(ego.length[0]), float(ego.width[0])
-        if len(near):
-            pixel = collision.pixel_collisions(centre, heading, length, width, float(state[4]),
-                                               others.centre[near], others.heading[near],
-                                               others.length[near], others.width[near])
-            if pixel.any():
-                j = near[np.flatnonzero(pixel)[0]]
-                if not self.pixel_collision:
-                    self._collision = (collision.classify(centre, heading, length, others.centre[j]),
-                                       others.ids[j])
-                self.pixel_collision = True
-                if self.protocol == "ppuu":
-                    return "collision"
-            rears = shift(others.front[near], others.heading[near], others.length[near], FRONT, REAR)
-            ahead = collision.ahead_collisions(state[:2], length, width, rears, others.length[near],
-                                               others.width[near])
-            if ahead.any():
-                self.ahead_collision = True
-                if pixel.any():
-                    self._collision = ("ahead", others.ids[near[np.flatnonzero(ahead)[0]]])
-                    return "collision"
-        if not self.world.roadmap.contains(state[None, :2]).all():
-            return "off_road"
-        if self.config.success_x is None:
-            if state[0] > protocols.SUCCESS_REAR_X:
-                return "success"
-        elif shift(state[:2], heading, length, REAR, FRONT)[0] >= self.config.success_x:
-            return "success"
-        return None
-
     def _result(self, outcome: str, error: str = "") -> EpisodeResult:
         steps = self._steps
         if self._cost_inputs:
@@ -760,12 +455,13 @@ class Episode:
         x0, final_x = self._x_takeover, self._final_x
         self.arrival = outcome
         success_alt = outcome == "success"
+        judge = self.judge
         if self.protocol == "v":
             # V: success_rate needs no pixel collision at any step, success_rate_alt no ahead collision.
-            success_alt = outcome == "success" and not self.ahead_collision
-            if self.pixel_collision and outcome != "error":
+            success_alt = outcome == "success" and not judge.ahead_collision
+            if judge.pixel_collision and outcome != "error":
                 outcome = "collision"
-        kind, other = self._collision
+        kind, other = judge.collision
         vehicles = {p.name: p.entered for p in self._providers}
         for g in self._groups:
             vehicles[g.name] = vehicles.get(g.name, 0) + g.entered
@@ -777,9 +473,9 @@ class Episode:
             mean_speed=float(np.mean(self._speeds)) if steps else 0.0,
             cost_proximity=mean("proximity"), cost_lane=mean("lane"), cost_offroad=mean("offroad"),
             ms_per_step=(self._ms_loop + self._ms_ctrl) / max(steps, 1),
-            ms_controller=self._ms_ctrl / max(steps, 1), sumo_collisions=self._sumo_collisions,
+            ms_controller=self._ms_ctrl / max(steps, 1), sumo_collisions=judge.sumo_collisions,
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
-            traffic_collisions=self._traffic_collisions, traffic_off_road=self._traffic_off_road,
+            traffic_collisions=judge.traffic_collisions, traffic_off_road=judge.traffic_off_road,
             vehicles=",".join(f"{k}={v}" for k, v in sorted(vehicles.items())),
             success_alt=success_alt,
         )

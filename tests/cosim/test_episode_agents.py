@@ -60,10 +60,10 @@ def test_one_judge_for_the_ego_and_traffic(world):
     agents = [ego, traffic]
     everyone, offsets = ep._everyone([], agents)
     assert offsets == [len(everyone) - 1, 0] and everyone.ids[-1] == "ego"  # the ego is the last row
-    outcome, removed = ep._judge(agents, everyone, offsets, _NoSumo(), frame=5)
-    assert outcome == "collision" and ep._collision == ("ahead", "touches-ego")
+    outcome, removed = ep.judge.step(agents, everyone, offsets, _NoSumo(), frame=5)
+    assert outcome == "collision" and ep.judge.collision == ("ahead", "touches-ego")
     assert removed and sorted(traffic.ids) == ["fine", "touches-ego"]
-    assert ep._traffic_collisions == 1 and ep._traffic_off_road == 1
+    assert ep.judge.traffic_collisions == 1 and ep.judge.traffic_off_road == 1
     assert [e[:3] for e in ep.traffic_events] == [(5, "collision", ("a", "b")), (5, "off_road", "off")]
 
 
@@ -73,8 +73,8 @@ def test_the_ego_is_judged_from_its_take_over_only(world):
     ego = _group("ego", [("ego", 150.0, LANE_Y)], acting=False)
     traffic = _group("idm", [("touches-ego", 154.0, LANE_Y)])
     everyone, offsets = ep._everyone([], [ego, traffic])
-    assert ep._judge([ego, traffic], everyone, offsets, _NoSumo(), frame=5) == (None, False)
-    assert traffic.ids == ["touches-ego"] and ep._traffic_collisions == 0
+    assert ep.judge.step([ego, traffic], everyone, offsets, _NoSumo(), frame=5) == (None, False)
+    assert traffic.ids == ["touches-ego"] and ep.judge.traffic_collisions == 0
 
 
 def test_success_is_the_ego_front_past_the_line(world):
@@ -84,7 +84,7 @@ def test_success_is_the_ego_front_past_the_line(world):
     front = shift(ego.state[0, :2], ego.state[0, 2:4], ego.length[0], REAR, FRONT)
     assert front[0] >= line
     everyone, offsets = ep._everyone([], [ego])
-    assert ep._judge([ego], everyone, offsets, _NoSumo(), frame=5) == ("success", False)
+    assert ep.judge.step([ego], everyone, offsets, _NoSumo(), frame=5) == ("success", False)
 
 
 def _states(ids, fronts) -> VehicleStates:

@@ -57,9 +57,12 @@ def main(argv=None) -> int:
                    "(strict, ppuu, v; cosim.protocols)")
     p.add_argument("--closed-loop-shadow", action="store_true", help="also measure the policy's action "
                    "error along the expert's own drive of the same egos (shadow_accel_bias, ...)")
-    p.add_argument("--world", default="model", choices=("model", "logged"),
-                   help="dfm-km-pl's world: the frozen DFM-KM (model) or the log's other cars rendered at "
-                   "the policy's own poses (logged; ppuu.train.logged_world)")
+    p.add_argument("--world", default="model",
+                   choices=("model", "logged", "warped-dfm-km", "warped-logged"),
+                   help="what the policy unrolls through: its frozen forward model (model); dfm-km-pl: the "
+                   "log's other cars rendered at its own poses (logged; ppuu.train.logged_world); cfm-km-pl: "
+                   "the DFM-KM's (--fm a dfm-km model) or the log's reference-pose frames resampled to its "
+                   "KM pose (warped-dfm-km, warped-logged; ppuu.train.warped_world; beyond the paper)")
     p.add_argument("--anchor-weight", type=float, default=None,
                    help="weight of the behaviour-cloning anchor on the first action kept in the MPUR loss")
     p.add_argument("--km-offroad-weight", type=float, default=None,
@@ -69,11 +72,11 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
     p.add_argument("--max-drift", type=float, default=None,
                    help="only training windows whose states stay within this many metres of the log "
-                   "(default: 0.5 with --world logged, all otherwise; <= 0: all)")
+                   "(default: 0.5 with --world logged or warped-logged, all otherwise; <= 0: all)")
     p.add_argument("--sampling", default=None, choices=("episode", "window"),
                    help="training windows drawn per episode (PPUU) or uniformly over all windows, so long "
-                   "jam episodes weigh by their frames (default: window with --world logged, episode "
-                   "otherwise)")
+                   "jam episodes weigh by their frames (default: window with --world logged or "
+                   "warped-logged, episode otherwise)")
     p.add_argument("--dagger", default=None, metavar="DIR",
                    help="clone the teacher's labels of the DAgger rounds in DIR (`i80-cosim dagger`) instead "
                    "of the log's actions; imitation steps only (--imitation-steps = --steps); --data gives "
@@ -99,16 +102,29 @@ def main(argv=None) -> int:
     from ppuu.models.policy import policy_config
     from ppuu.train.common import FlagError, TensorBoardLogs, training_device
     from ppuu.train.forward import SyntheticSource, open_dataset_source
-    from ppuu.train.policy import FM_VARIANT, check_metrics, train_config, train_policy
+    from ppuu.train.policy import (
+        LOGGED_WORLDS,
+        check_metrics,
+        check_world,
+        train_config,
+        train_policy,
+        world_fm_variant,
+    )
 
     try:
         device = training_device(args.device, args.threads, args.minutes)
         tensorboard = TensorBoardLogs(args.out, args.tensorboard)  # fails here if not installed
+        try:
+            check_world(args.method, args.world)
+        except ValueError as exc:
+            raise InputError(f"--world {args.world}: {exc}") from None
         fm_path = resolve_fm(args.fm)
         fm = load_forward_model(fm_path, device=device)
-        if fm.config.variant != FM_VARIANT[args.method]:
-            raise InputError(f"--fm {args.fm}: {args.method} needs a {FM_VARIANT[args.method]} forward "
-                             f"model, this one is {fm.config.variant}")
+        want = world_fm_variant(args.method, args.world)
+        if fm.config.variant != want:
+            where = "" if args.world == "model" else f" with --world {args.world}"
+            raise InputError(f"--fm {args.fm}: {args.method} needs a {want} forward model{where}, this one "
+                             f"is {fm.config.variant}")
         pcfg = policy_config(args.preset)
         tcfg = train_config(args.preset)
         for flag, name in (("steps", "steps"), ("val_every", "val_every")):
@@ -136,12 +152,11 @@ def main(argv=None) -> int:
                 raise InputError(f"--km-offroad-weight: must be >= 0, got {args.km_offroad_weight}")
             tcfg = dataclasses.replace(tcfg, km_cost=dataclasses.replace(
                 tcfg.km_cost, offroad_weight=args.km_offroad_weight))
-        if args.world == "logged":
-            if args.method != "dfm-km-pl":
-                raise InputError(f"--world logged: trains dfm-km-pl only, not {args.method}")
-            if args.synthetic:
-                raise InputError("--world logged: needs --data (the dataset's logged cars), not --synthetic")
-            tcfg = dataclasses.replace(tcfg, world="logged")
+        logged = args.world in LOGGED_WORLDS
+        if logged and args.synthetic:
+            raise InputError(f"--world {args.world}: needs --data (the dataset's logged cars), not "
+                             f"--synthetic")
+        tcfg = dataclasses.replace(tcfg, world=args.world)
         init = None if args.init is None else policy_path(args.method, args.init)
         if args.imitation_steps is not None:
             if args.imitation_steps < 0:
@@ -151,7 +166,7 @@ def main(argv=None) -> int:
             source = SyntheticSource(args.seed)
             if source.normaliser != fm.normaliser:
                 print("note: --synthetic with a forward model trained on other statistics", file=sys.stderr)
-        elif args.world == "logged":
+        elif logged:
             from ppuu.train.logged_world import LoggedWorldSource
 
             ds = open_dataset_source(args.data, "actual", args.seed).dataset
@@ -165,9 +180,9 @@ def main(argv=None) -> int:
         if args.dagger is not None:
             from ppuu.train.dagger import DaggerSource
 
-            if args.synthetic or args.world == "logged":
-                raise InputError("--dagger: clones from the rounds with --data's validation batch "
-                                 "(not with --synthetic or --world logged)")
+            if args.synthetic or logged:
+                raise InputError(f"--dagger: clones from the rounds with --data's validation batch "
+                                 f"(not with --synthetic or --world {args.world})")
             if tcfg.imitation_steps < tcfg.steps:
                 raise InputError(f"--dagger: imitation steps only (--imitation-steps "
                                  f"{tcfg.imitation_steps} < --steps {tcfg.steps})")

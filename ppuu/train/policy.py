@@ -15,6 +15,17 @@ at step t it sees its current window and outputs a normalised action a_t; then
   network.  The policy's window holds the predicted (reference-centred) frames and its KM states, as
   the planner's inputs do.
 
+*Worlds* (`PolicyTrainConfig.world`, `WORLDS`): "model" - each method's own forward model, as above (the
+paper's); "logged" - dfm-km-pl against the log's other cars rendered at its own KM poses (`logged_unroll`,
+ppuu.train.logged_world); "warped-dfm-km" and "warped-logged" - cfm-km-pl through a *warped* world
+(ppuu.train.warped_world; beyond the paper): once per batch the frozen DFM-KM's T frames (z of the step, no
+gradient) or the log's frames are taken around the zero-action reference poses, and at each step frame t
+is resampled (grid_sample) to the ego's non-detached KM state, so the frame moves with the ego as a
+re-rendered world does and the PPUU cost at the raster centre has the right ego-dependence.  Its cost is
+cfm-km-pl's own (no C^km masks placed by the state: the frame already moves with it); no uncertainty
+regulariser (the world is no dropout model of the actions).  The names are those of
+ppuu.train.world_gradient.WORLDS, which measures each world's action gradient against the truth.
+
 The PPUU costs (ppuu.costs.ppuu_cost) are read off the predicted frames around the predicted ego pose;
 the speed that sizes the proximity mask is detached (paper: with a CFM the cost is not differentiable
 w.r.t. the ego state; gradients reach the policy through the frames).  Every per-step cost is discounted
@@ -71,10 +82,18 @@ from ppuu.train.common import (
     stop_reason,
 )
 from ppuu.train.forward import BatchSource
+from ppuu.train.unroll import PolicyWindow, Unroll
+from ppuu.train.warped_world import dfm_km_reference, logged_reference, warped_unroll
 
 STATE_KIND = "policy-train-state"
-WORLDS = ("model", "logged")
-"""What dfm-km-pl unrolls through (PolicyTrainConfig.world)."""
+WORLDS = ("model", "logged", "warped-dfm-km", "warped-logged")
+"""What a policy unrolls through (PolicyTrainConfig.world; module docstring)."""
+WORLD_METHOD = {"logged": "dfm-km-pl", "warped-dfm-km": "cfm-km-pl", "warped-logged": "cfm-km-pl"}
+"""The one method each world but "model" (every method's) trains."""
+WARPED_WORLDS = ("warped-dfm-km", "warped-logged")
+"""The worlds resampled to the ego's KM pose (ppuu.train.warped_world)."""
+LOGGED_WORLDS = ("logged", "warped-logged")
+"""The worlds read off the log: their source must be a `LoggedWorldSource`."""
 
 FM_VARIANT = fm_variants()
 """The forward-model variant each policy method learns through (ppuu.control.catalog)."""
@@ -136,9 +155,11 @@ class PolicyTrainConfig:
     """Steps of behaviour cloning before MPUR (module docstring; 0: none, as PPUU).  They count in
     `steps` and in the time budget."""
     world: str = "model"
-    """dfm-km-pl's world: "model" (the frozen DFM-KM's frames around the zero-action reference poses)
-    or "logged" (the log's other cars rendered at the policy's own KM poses, ppuu.train.logged_world;
-    the source must then be a `LoggedWorldSource`)."""
+    """What the policy unrolls through (`WORLDS`, module docstring): "model" (the method's frozen forward
+    model; dfm-km-pl: the DFM-KM's frames around the zero-action reference poses), "logged" (dfm-km-pl:
+    the log's other cars rendered at the policy's own KM poses, ppuu.train.logged_world), "warped-dfm-km"
+    or "warped-logged" (cfm-km-pl: the DFM-KM's or the log's reference-pose frames resampled to its KM
+    pose, ppuu.train.warped_world).  The logged ones need a `LoggedWorldSource`."""
     anchor_weight: float = 0.0
     """Weight of the behaviour-cloning anchor kept in the MPUR loss: the imitation error of the first
     unrolled action (ppuu.train.logged_world; 0: none, as PPUU)."""
@@ -208,38 +229,6 @@ def _discount(T: int, gamma: float, like: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(gamma, dtype=like.dtype, device=like.device).pow(t) / T
 
 
-class PolicyWindow:
-    """The policy's sliding inputs along an unroll: per-frame features (per-frame) or 4-channel frames
-    (stacked), oldest first; `push` appends the encoding of a new 4-channel frame (B, 4, H, W)."""
-
-    def __init__(self, policy: PolicyNet, frames4: torch.Tensor):
-        self.policy = policy
-        self.inputs = policy.inputs(frames4[:, -policy.config.n_cond:])
-
-    def push(self, frame4: torch.Tensor) -> None:
-        new = self.policy.encode_frames(frame4) if self.policy.per_frame else frame4
-        self.inputs = torch.cat([self.inputs[:, 1:], new[:, None]], dim=1)
-
-
-@dataclass(frozen=True)
-class Unroll:
-    """A policy unroll of T steps through the models."""
-
-    actions_n: torch.Tensor
-    """(B, T, 2) the policy's normalised outputs (unclamped)."""
-    executed_n: torch.Tensor
-    """(B, T, 2) the executed normalised actions: actions_n clamped to +-action_clip."""
-    actions: torch.Tensor
-    """(B, T, 2) the executed actions, raw (a0 [m/s^2], a1 [rad/s]): the outputs clamped to +-action_clip
-    std and un-normalised, as the controller executes them."""
-    images: torch.Tensor
-    """(B, T, 3, 117, 24) the predicted frames the costs are read from."""
-    states: torch.Tensor
-    """(B, T, 5) ego states after each action (CFM: predicted; KM methods: the kinematic model's)."""
-    ref_states: torch.Tensor | None
-    """(B, T, 5) the reference poses the frames are centred on (dfm-km-pl), else None."""
-
-
 def logged_unroll(policy: PolicyNet, batch: Batch, scenes, T: int) -> Unroll:
     """dfm-km-pl against the logged world (ppuu.train.logged_world): at step t the policy acts on its
     window, the kinematic model moves it, and the log's other cars of target frame t are rendered around
@@ -281,11 +270,46 @@ def split_item(item) -> tuple[Batch, object | None]:
     return (item.batch, scenes) if scenes is not None else (item, None)
 
 
+def check_world(method: str, world: str) -> None:
+    """Refuse (ValueError, one line) a world the method does not train through (`WORLD_METHOD`)."""
+    if world not in WORLDS:
+        raise ValueError(f"unknown world {world!r}; one of {', '.join(WORLDS)}")
+    want = WORLD_METHOD.get(world)
+    if want is not None and method != want:
+        raise ValueError(f"the {world} world trains {want} only, not {method}")
+
+
+def world_fm_variant(method: str, world: str) -> str:
+    """The forward-model variant a method learns through in a world: the warped DFM-KM predicts with a
+    dfm-km model; every other world takes the method's own (in warped-logged only its normaliser, which
+    becomes the policy's, is used)."""
+    return "dfm-km" if world == "warped-dfm-km" else FM_VARIANT[method]
+
+
+def warped_world_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, T: int,
+                        z: torch.Tensor | None, scenes, world: str) -> Unroll:
+    """cfm-km-pl through a warped world (module docstring): the T reference-pose frames of the batch -
+    the frozen DFM-KM's at latents z (B, T, nz; None: zeros), or the log's (scenes, warped-logged) -
+    resampled step by step to the policy's KM states (`ppuu.train.warped_world.warped_unroll`)."""
+    check_world(method, world)
+    if world == "warped-logged":
+        if scenes is None:
+            raise ValueError("the warped-logged world needs the batch's logged scenes (a LoggedWorldSource)")
+        ref = logged_reference(scenes, batch, T)
+    else:
+        ref = dfm_km_reference(fm, batch, T, z)
+    return warped_unroll(policy, batch, ref, T)
+
+
 def policy_unroll(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, T: int,
-                  z: torch.Tensor | None, scenes=None) -> Unroll:
+                  z: torch.Tensor | None, scenes=None, world: str = "model") -> Unroll:
     """Unroll the policy for T steps from the batch's context (module docstring).  z (B, T, nz) latent of
-    the forward model, None for zeros; scenes: the logged world of dfm-km-pl (`logged_unroll`), or None
-    for the forward model.  Differentiable w.r.t. the policy's parameters."""
+    the forward model, None for zeros; scenes: the logged world of dfm-km-pl (`logged_unroll`) or the log
+    of warped-logged, or None for the forward model; world: `PolicyTrainConfig.world` (only the warped
+    worlds change the path; "logged" follows from the scenes).  Differentiable w.r.t. the policy's
+    parameters."""
+    if world in WARPED_WORLDS:
+        return warped_world_unroll(method, policy, fm, batch, T, z, scenes, world)
     if scenes is not None:
         if method != "dfm-km-pl":
             raise ValueError(f"{method} cannot unroll through the logged world (dfm-km-pl only)")
@@ -441,7 +465,7 @@ def evaluate_policy(method: str, policy: PolicyNet, fm: ForwardModel, batch, cfg
             sub, scenes = split_item(batch.subset(part))
         else:
             sub, scenes = Batch(**{k: v[part] for k, v in batch.__dict__.items()}), None
-        u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None, scenes)
+        u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None, scenes, cfg.world)
         terms = method_cost(method, u, sub, cfg)
         if cfg.anchor_weight > 0:
             terms["anchor"] = anchor_loss(policy, u, sub)
@@ -498,10 +522,12 @@ def policy_normaliser(fm: ForwardModel, cfg: PolicyTrainConfig) -> Normaliser:
     return replace(fm.normaliser, action_mean=tuple(cfg.action_mean), action_std=tuple(cfg.action_std))
 
 
-def _check_fm(method: str, fm: ForwardModel) -> None:
-    want = FM_VARIANT[method]
+def _check_fm(method: str, fm: ForwardModel, world: str = "model") -> None:
+    want = world_fm_variant(method, world)
     if fm.config.variant != want:
-        raise ValueError(f"{method} learns through a {want} forward model, got a {fm.config.variant} one")
+        where = "" if world == "model" else f" in the {world} world"
+        raise ValueError(f"{method} learns through a {want} forward model{where}, got a "
+                         f"{fm.config.variant} one")
 
 
 def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainConfig, fm: ForwardModel,
@@ -523,14 +549,17 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; one of {', '.join(METHODS)}")
-    _check_fm(method, fm)
+    check_world(method, train_cfg.world)
+    _check_fm(method, fm, train_cfg.world)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     fm = fm.to(device).eval()
     for p in fm.parameters():
         p.requires_grad_(False)
     # The regulariser weighs MPUR steps only: an imitation-only run (cloning, DAgger) needs no statistics.
-    use_u = method != "dfm-km-pl" and train_cfg.u_reg > 0 and train_cfg.imitation_steps < train_cfg.steps
+    # A warped world is no dropout model of the actions: nothing for it to penalise.
+    use_u = (method != "dfm-km-pl" and train_cfg.world not in WARPED_WORLDS and train_cfg.u_reg > 0
+             and train_cfg.imitation_steps < train_cfg.steps)
     run_info = {"method": method, "policy": policy_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed,
                 "minutes": minutes, "data": source.description, "fm": (provenance or {}).get("fm")}
     if init is not None:
@@ -565,11 +594,9 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     T = train_cfg.n_pred
     val_batch = source.val_batch(train_cfg.val_samples, policy_cfg.n_cond, T).to(device)
     logged = getattr(val_batch, "scenes", None) is not None
-    if (train_cfg.world == "logged") != logged:
+    if (train_cfg.world in LOGGED_WORLDS) != logged:
         raise ValueError(f"world {train_cfg.world!r} does not match the source "
-                         f"{source.description.get('source')!r} (a LoggedWorldSource is the logged world)")
-    if logged and method != "dfm-km-pl":
-        raise ValueError(f"the logged world trains dfm-km-pl only, not {method}")
+                         f"{source.description.get('source')!r} (a LoggedWorldSource is a logged world)")
     if use_u and u_stats is None:
         # Statistics of the dropout variances under expert actions (PPUU estimates them before training),
         # on training batches of their own seed stream.
@@ -636,7 +663,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
             nan = torch.tensor(math.nan)
             terms, clip = {"cost": nan, "proximity": nan, "lane": nan, "offroad": nan}, nan
         else:
-            u = policy_unroll(method, policy, fm, batch, T, z, scenes)
+            u = policy_unroll(method, policy, fm, batch, T, z, scenes, train_cfg.world)
             terms = method_cost(method, u, batch, train_cfg)
             clip = clip_penalty(u)
             loss = terms["cost"] + train_cfg.clip_weight * clip
@@ -674,7 +701,11 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
 
 def check_metrics(method: str, policy: PolicyNet, fm: ForwardModel, batch: Batch, cfg) -> dict:
     """The metrics recorded for a shipped checkpoint: `evaluate_policy` on the check batch
-    (ppuu.control.policy.load_check_batch) plus the policy's raw (clamped, un-normalised) first actions."""
+    (ppuu.control.policy.load_check_batch) plus the policy's raw (clamped, un-normalised) first actions.
+    The check batch carries no log: a warped-logged policy is checked in its forward model's world, as a
+    logged-world dfm-km-pl is."""
+    if getattr(batch, "scenes", None) is None and cfg.world == "warped-logged":
+        cfg = replace(cfg, world="model")
     m = evaluate_policy(method, policy, fm, batch, cfg)
     frames = with_ego(batch.context_images, batch.ego_images)
     a = policy.act(frames, batch.context_states)

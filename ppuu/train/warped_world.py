@@ -153,7 +153,7 @@ def warped_unroll(policy, batch: Batch, world: ReferenceFrames, T: int):
     frame enters its window and the PPUU cost.  Returns a `ppuu.train.policy.Unroll` whose images are
     centred on its states (so `method_cost("cfm-km-pl", ...)` reads the cost at the raster centre) and
     whose ref_states are None.  Gradients reach the policy through the warp and through its window."""
-    from ppuu.train.policy import PolicyWindow, Unroll  # the trainer imports this module, not vice versa
+    from ppuu.train.unroll import PolicyWindow, Unroll
 
     ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
     clip = policy.config.action_clip

@@ -1,0 +1,42 @@
+"""What a policy unroll carries, shared by the trainer (ppuu.train.policy) and the worlds it unrolls
+through (ppuu.train.warped_world): the policy's sliding window of inputs and the unroll's record."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ppuu.models.policy import PolicyNet
+
+
+class PolicyWindow:
+    """The policy's sliding inputs along an unroll: per-frame features (per-frame) or 4-channel frames
+    (stacked), oldest first; `push` appends the encoding of a new 4-channel frame (B, 4, H, W)."""
+
+    def __init__(self, policy: PolicyNet, frames4: torch.Tensor):
+        self.policy = policy
+        self.inputs = policy.inputs(frames4[:, -policy.config.n_cond:])
+
+    def push(self, frame4: torch.Tensor) -> None:
+        new = self.policy.encode_frames(frame4) if self.policy.per_frame else frame4
+        self.inputs = torch.cat([self.inputs[:, 1:], new[:, None]], dim=1)
+
+
+@dataclass(frozen=True)
+class Unroll:
+    """A policy unroll of T steps through the models."""
+
+    actions_n: torch.Tensor
+    """(B, T, 2) the policy's normalised outputs (unclamped)."""
+    executed_n: torch.Tensor
+    """(B, T, 2) the executed normalised actions: actions_n clamped to +-action_clip."""
+    actions: torch.Tensor
+    """(B, T, 2) the executed actions, raw (a0 [m/s^2], a1 [rad/s]): the outputs clamped to +-action_clip
+    std and un-normalised, as the controller executes them."""
+    images: torch.Tensor
+    """(B, T, 3, 117, 24) the predicted frames the costs are read from."""
+    states: torch.Tensor
+    """(B, T, 5) ego states after each action (CFM: predicted; KM methods: the kinematic model's)."""
+    ref_states: torch.Tensor | None
+    """(B, T, 5) the reference poses the frames are centred on (dfm-km-pl), else None."""

@@ -43,6 +43,7 @@ from ppuu.control.policy import resolve_fm
 from ppuu.costs import ppuu_cost
 from ppuu.models import ForwardModel, load_forward_model
 from ppuu.observation import Observation
+from ppuu.units import ACTION_MEAN, ACTION_STD
 
 DEFAULT_FM = "cfm-km-cpu"
 """The shipped forward model CFM-KM MPC uses without a checkpoint."""
@@ -70,9 +71,9 @@ class CfmKmMpcConfig:
     """Inf-norm clip of each agent's gradient per iteration (reference: 1); inf disables."""
     action_clip: float = bounded(3.0, 0.0, 100.0, lo_open=True)
     """The executed action is clamped to mean +- action_clip * std."""
-    action_mean: tuple[float, float] = (0.0, 0.0)
+    action_mean: tuple[float, float] = ACTION_MEAN
     """Mean of (a0 [m/s^2], a1 [rad/s]) of the z-scoring of the plan."""
-    action_std: tuple[float, float] = (1.0, 0.05)
+    action_std: tuple[float, float] = ACTION_STD
     """Std of the same: the DFM-KM MPC's scale (ppuu.mpc; chosen, not fitted: the learning data's
     0.33 m/s^2 and 0.012 rad/s would cap the plan at 1 m/s^2 under the +-3 std clamp), so both planners
     and the policies share one action range and one meaning of the learning rate."""

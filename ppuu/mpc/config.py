@@ -22,6 +22,7 @@ import torch
 from ppuu import kinematics
 from ppuu.bounds import bounded
 from ppuu.costs import KmCostConfig
+from ppuu.units import ACTION_MEAN, ACTION_STD
 
 
 @dataclass(frozen=True)
@@ -40,9 +41,9 @@ class DfmKmMpcConfig:
     """Inf-norm clip of each ego's gradient per iteration (scaled so max |g| <= clip); inf disables."""
     warm_start: bool = False
     """Start from the previous plan shifted by one step (zero action appended) instead of zeros."""
-    action_mean: tuple[float, float] = (0.0, 0.0)
+    action_mean: tuple[float, float] = ACTION_MEAN
     """Mean of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (see the module docstring)."""
-    action_std: tuple[float, float] = (1.0, 0.05)
+    action_std: tuple[float, float] = ACTION_STD
     """Std of (a0 [m/s^2], a1 [rad/s]) for the z-scoring (chosen, not fitted: module docstring)."""
     action_clip: float = bounded(3.0, 0.0, 100.0, lo_open=True)
     """The returned plan is clamped to mean +- action_clip * std."""

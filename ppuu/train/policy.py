@@ -84,6 +84,7 @@ from ppuu.train.common import (
 from ppuu.train.forward import BatchSource
 from ppuu.train.unroll import PolicyWindow, Unroll
 from ppuu.train.warped_world import dfm_km_reference, logged_reference, warped_unroll
+from ppuu.units import ACTION_MEAN, ACTION_STD
 
 STATE_KIND = "policy-train-state"
 WORLDS = ("model", "logged", "warped-dfm-km", "warped-logged")
@@ -137,9 +138,9 @@ class PolicyTrainConfig:
     """MC-dropout samples of the regulariser (PPUU: 10)."""
     u_stats_batches: int = 50
     """Batches of expert actions the variance statistics are estimated on (PPUU: 50)."""
-    action_mean: tuple[float, float] = (0.0, 0.0)
+    action_mean: tuple[float, float] = ACTION_MEAN
     """Mean of (a0 [m/s^2], a1 [rad/s]) the policy's outputs are un-normalised with."""
-    action_std: tuple[float, float] = (1.0, 0.05)
+    action_std: tuple[float, float] = ACTION_STD
     """Std of the same; the +-3 std clamp bounds the executed action to +-3 m/s^2, +-0.15 rad/s.  The
     DFM-KM MPC's scale (ppuu.mpc: chosen, not fitted): the learning data's own std (0.33 m/s^2, 0.012
     rad/s) would cap braking at 1 m/s^2 and the turn at 0.035 rad/s - no escape from a braking leader.

@@ -45,6 +45,24 @@ class ConvEncoder(nn.Module):
         return self.net(x)
 
 
+def add_frame_encoder(module: nn.Module, config) -> None:
+    """The frame encoder shared by the forward models and the policy, registered on `module` under the
+    names their checkpoints use: `encoder` (frame_encoding "stacked": the n_cond frames' channels
+    stacked into one ConvEncoder, PPUU's) or `frame_encoder` + `mixer` (per-frame: each frame encoded
+    alone to `per_frame_channels` maps, then a 1x1 convolution mixes the n_cond of them into nfeature).
+    config: a ForwardModelConfig or PolicyConfig (nfeature, n_cond, channels, frame_encoding,
+    per_frame_channels, dropout).  Called where each model built its own before, so parameters are
+    created (and initialised from the RNG) in the same order."""
+    c, nf = config, config.nfeature
+    if c.frame_encoding == "stacked":
+        module.encoder = ConvEncoder(c.n_cond * c.channels, (nf // 4, nf // 2, nf), c.dropout)
+    else:
+        module.frame_encoder = ConvEncoder(c.channels, (nf // 4, nf // 2, c.per_frame_channels), c.dropout)
+        # Mixes the n_cond per-frame maps into one (the temporal part of the stacked encoder's first
+        # layer, moved after the spatial convolutions so each frame is encoded only once).
+        module.mixer = nn.Conv2d(c.n_cond * c.per_frame_channels, nf, 1)
+
+
 class MLP(nn.Module):
     """(B, in) -> (B, out): Linear layers of width `hidden`, Dropout and LeakyReLU(0.2) between them."""
 

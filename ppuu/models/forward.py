@@ -55,6 +55,7 @@ from ppuu.models.blocks import (
     NormalisedModule,
     StateHead,
     UNet,
+    add_frame_encoder,
     mc_dropout,
 )
 from ppuu.models.config import ForwardModelConfig
@@ -121,14 +122,7 @@ class ForwardModel(NormalisedModule):
         c = config
         nf = c.nfeature
         self.hidden = nf * FEATURE_H * FEATURE_W
-        if c.frame_encoding == "stacked":
-            self.encoder = ConvEncoder(c.n_cond * c.channels, (nf // 4, nf // 2, nf), c.dropout)
-        else:
-            cf = c.per_frame_channels
-            self.frame_encoder = ConvEncoder(c.channels, (nf // 4, nf // 2, cf), c.dropout)
-            # Mixes the n_cond per-frame maps into one (the temporal part of the stacked encoder's first
-            # layer, moved after the spatial convolutions so each frame is encoded only once).
-            self.mixer = nn.Conv2d(c.n_cond * cf, nf, 1)
+        add_frame_encoder(self, c)
         if c.uses_states:
             self.state_encoder = MLP(c.n_cond * c.state_dim, nf, self.hidden, layers=3, dropout=c.dropout)
         if c.condition_dim:

@@ -33,7 +33,7 @@ from torch import nn
 
 from ppuu import checkpoints
 from ppuu.batch import Normaliser
-from ppuu.models.blocks import FEATURE_H, FEATURE_W, MLP, ConvEncoder, NormalisedModule
+from ppuu.models.blocks import FEATURE_H, FEATURE_W, MLP, NormalisedModule, add_frame_encoder
 from ppuu.models.config import config_from_dict
 
 KIND = "policy"
@@ -120,11 +120,7 @@ class PolicyNet(NormalisedModule):
         c = config
         nf = c.nfeature
         self.feature_size = nf * FEATURE_H * FEATURE_W
-        if c.frame_encoding == "stacked":
-            self.encoder = ConvEncoder(c.n_cond * c.channels, (nf // 4, nf // 2, nf), c.dropout)
-        else:
-            self.frame_encoder = ConvEncoder(c.channels, (nf // 4, nf // 2, c.per_frame_channels), c.dropout)
-            self.mixer = nn.Conv2d(c.n_cond * c.per_frame_channels, nf, 1)
+        add_frame_encoder(self, c)
         self.state_encoder = MLP(c.n_cond * c.state_dim, nf, self.feature_size, layers=3, dropout=c.dropout)
         self.proj = nn.Linear(self.feature_size, c.hidden)
         layers: list[nn.Module] = []

@@ -17,21 +17,31 @@ import argparse
 import sys
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command's flags, their defaults `DaggerConfig`'s."""
+    from cosim.dagger import DaggerConfig  # torch-free: --help stays fast
+
+    d = DaggerConfig()  # the defaults, declared once there
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="directory of the rounds (round-K/ per round)")
-    p.add_argument("--round", type=int, default=0)
-    p.add_argument("--beta", type=float, default=1.0,
+    p.add_argument("--round", type=int, default=d.round)
+    p.add_argument("--beta", type=float, default=d.beta,
                    help="per-episode probability that the teacher drives (default %(default)s)")
-    p.add_argument("--student", default="", help="the student policy checkpoint (needed when beta < 1)")
-    p.add_argument("--method", default="cfm-km-pl", help="the student's method (default %(default)s)")
-    p.add_argument("--offroad-weight", type=float, default=28.8, help="the teacher's C^km off-road weight")
-    p.add_argument("--episodes", type=int, default=30, help="train-split egos (default %(default)s)")
-    p.add_argument("--max-steps", type=int, default=300)
-    p.add_argument("--traffic", default="replay")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--student", default=d.student,
+                   help="the student policy checkpoint (needed when beta < 1)")
+    p.add_argument("--method", default=d.method, help="the student's method (default %(default)s)")
+    p.add_argument("--offroad-weight", type=float, default=d.offroad_weight,
+                   help="the teacher's C^km off-road weight (default %(default)s)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="train-split egos (default %(default)s)")
+    p.add_argument("--max-steps", type=int, default=d.max_steps)
+    p.add_argument("--traffic", default=d.traffic)
+    p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--quiet", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
 
     from cosim.dagger import DaggerConfig, collect_round
     from cosim.errors import EXIT_BAD_INPUT, InputError

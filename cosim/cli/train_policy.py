@@ -22,7 +22,8 @@ import sys
 from pathlib import Path
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command's flags (a function of its own, so a test can read its defaults)."""
     from ppuu.control.catalog import names
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -86,6 +87,11 @@ def main(argv=None) -> int:
     p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
                    "TensorBoard scalars into DIR (needs the tensorboard package: the `tb` extra)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
 
     import dataclasses

@@ -17,9 +17,12 @@ from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig, check_metrics
 METHODS = names("policy")
 
 SEEDS = (1, 2, 3)
-SHIPPED = [(m, m) for m in METHODS] + [("dfm-km-pl", "dfm-km-pl-logged")]
-"""(method, checkpoint stem): ASSETS/STEM-cpu-sSEED; dfm-km-pl-logged: DFM-KM PL trained against the logged
-world (ppuu.train.logged_world, shipped by `i80-cosim campaign --ship`)."""
+SHIPPED = [(m, m, SEEDS) for m in METHODS] + [("dfm-km-pl", "dfm-km-pl-logged", SEEDS),
+                                               ("cfm-km-pl", "cfm-km-pl-warped", (1,))]
+"""(method, checkpoint stem, seeds): ASSETS/STEM-cpu-sSEED; dfm-km-pl-logged: DFM-KM PL trained against the
+logged world (ppuu.train.logged_world, shipped by `i80-cosim campaign --ship`); cfm-km-pl-warped: CFM-KM PL
+trained through the log's frames warped to its KM pose (`--world warped-logged`; seed 1 only so far)."""
+CASES = [(m, stem, s) for m, stem, seeds in SHIPPED for s in seeds]
 
 
 def _shipped(stem: str, seed: int):
@@ -31,8 +34,7 @@ def check_batch():
     return load_check_batch(CHECK_BATCH)
 
 
-@pytest.mark.parametrize(("method", "stem"), SHIPPED)
-@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize(("method", "stem", "seed"), CASES)
 def test_shipped_policy_reproduces_its_recorded_metric(method, stem, seed, check_batch):
     path = _shipped(stem, seed)
     if stem == method:
@@ -62,9 +64,9 @@ def test_shipped_policy_reproduces_its_recorded_metric(method, stem, seed, check
 
 def test_the_seeds_differ():
     # Three seeds of one method are three trainings, not one file thrice.
-    for _, stem in SHIPPED:
-        shas = {checkpoints.read_meta(_shipped(stem, s))["weights_sha256"] for s in SEEDS}
-        assert len(shas) == len(SEEDS)
+    for _, stem, seeds in SHIPPED:
+        shas = {checkpoints.read_meta(_shipped(stem, s))["weights_sha256"] for s in seeds}
+        assert len(shas) == len(seeds)
 
 
 def test_the_check_batch_has_its_provenance_beside_it():

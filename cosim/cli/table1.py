@@ -54,6 +54,7 @@ METHODS = {
     # option name: (table label, controller, predictor)
     **{m: (m, m, "") for m in POLICIES},
     "dfm-km-pl:logged": ("dfm-km-pl (logged world)", "dfm-km-pl", ""),
+    "cfm-km-pl:warped": ("cfm-km-pl (warped log)", "cfm-km-pl", ""),
     "cfm-km-mpc": ("cfm-km-mpc", "cfm-km-mpc", ""),
     "dfm-km-mpc": ("dfm-km-mpc (cv)", "dfm-km-mpc", "constant-velocity"),
     "dfm-km-mpc:dfm-km": ("dfm-km-mpc (dfm-km)", "dfm-km-mpc", LEARNED_PREDICTOR),
@@ -62,9 +63,12 @@ METHODS = {
 }
 """Ego methods: --methods name -> (label in the table, controller of ppuu.control.catalog, predictor)."""
 assert all(c in CATALOG for _, c, _ in METHODS.values()), "a table1 method names no catalog controller"
-LEARNED = {**{m: m for m in POLICIES}, "dfm-km-pl:logged": "dfm-km-pl-logged"}
+LEARNED = {**{m: m for m in POLICIES}, "dfm-km-pl:logged": "dfm-km-pl-logged",
+           "cfm-km-pl:warped": "cfm-km-pl-warped"}
 """Ego methods with shipped checkpoints per seed: --methods name -> checkpoint stem (ASSETS/STEM-cpu-sS;
-dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_world)."""
+dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_world; cfm-km-pl:warped:
+CFM-KM PL trained through the log's frames warped to its KM pose, ppuu.train.warped_world - seed 1 only
+so far, so not among the defaults)."""
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-pl:logged,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
 TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
 """Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,

@@ -67,8 +67,8 @@ LEARNED = {**{m: m for m in POLICIES}, "dfm-km-pl:logged": "dfm-km-pl-logged",
            "cfm-km-pl:warped": "cfm-km-pl-warped"}
 """Ego methods with shipped checkpoints per seed: --methods name -> checkpoint stem (ASSETS/STEM-cpu-sS;
 dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_world; cfm-km-pl:warped:
-CFM-KM PL trained through the log's frames warped to its KM pose, ppuu.train.warped_world - seed 1 only
-so far, so not among the defaults)."""
+CFM-KM PL trained through the log's frames warped to its KM pose, ppuu.train.warped_world; not among the
+defaults yet, as its rows are not in the committed grid)."""
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-pl:logged,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
 TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
 """Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,

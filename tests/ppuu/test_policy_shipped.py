@@ -18,10 +18,10 @@ METHODS = names("policy")
 
 SEEDS = (1, 2, 3)
 SHIPPED = [(m, m, SEEDS) for m in METHODS] + [("dfm-km-pl", "dfm-km-pl-logged", SEEDS),
-                                               ("cfm-km-pl", "cfm-km-pl-warped", (1,))]
+                                               ("cfm-km-pl", "cfm-km-pl-warped", SEEDS)]
 """(method, checkpoint stem, seeds): ASSETS/STEM-cpu-sSEED; dfm-km-pl-logged: DFM-KM PL trained against the
 logged world (ppuu.train.logged_world, shipped by `i80-cosim campaign --ship`); cfm-km-pl-warped: CFM-KM PL
-trained through the log's frames warped to its KM pose (`--world warped-logged`; seed 1 only so far)."""
+trained through the log's frames warped to its KM pose (`--world warped-logged`)."""
 CASES = [(m, stem, s) for m, stem, seeds in SHIPPED for s in seeds]
 
 

@@ -82,7 +82,7 @@ from ppuu.train.common import (
     stop_reason,
 )
 from ppuu.train.forward import BatchSource
-from ppuu.train.unroll import PolicyWindow, Unroll
+from ppuu.train.unroll import PolicyWindow, Unroll, kinematic_unroll
 from ppuu.train.warped_world import dfm_km_reference, logged_reference, warped_unroll
 from ppuu.units import ACTION_MEAN, ACTION_STD
 
@@ -235,26 +235,8 @@ def logged_unroll(policy: PolicyNet, batch: Batch, scenes, T: int) -> Unroll:
     window, the kinematic model moves it, and the log's other cars of target frame t are rendered around
     its new (detached) pose; that frame enters its window and the cost.  The reference poses are the KM
     states themselves, detached."""
-    ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
-    clip = policy.config.action_clip
-    pwin = PolicyWindow(policy, with_ego(ctx_i, ego))
-    win_s, s = ctx_s[:, -policy.config.n_cond:], ctx_s[:, -1]
-    acts_n, acts, images, states = [], [], [], []
-    for t in range(T):
-        a_n = policy.from_inputs(pwin.inputs, win_s)
-        a = policy.clamp_and_denormalise(a_n)
-        s = kinematics.step(s, a)
-        frame = scenes.render(t, s)
-        win_s = torch.cat([win_s[:, 1:], s[:, None]], dim=1)
-        acts_n.append(a_n)
-        acts.append(a)
-        states.append(s)
-        images.append(frame)
-        if t + 1 < T:
-            pwin.push(torch.cat([frame, ego], dim=1))
-    a_n = torch.stack(acts_n, 1)
-    st = torch.stack(states, 1)
-    return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), torch.stack(images, 1), st, st.detach())
+    u, st = kinematic_unroll(policy, batch, T, scenes.render)
+    return replace(u, ref_states=st.detach())
 
 
 def anchor_loss(policy: PolicyNet, u: Unroll, batch: Batch) -> torch.Tensor:

@@ -40,3 +40,32 @@ class Unroll:
     """(B, T, 5) ego states after each action (CFM: predicted; KM methods: the kinematic model's)."""
     ref_states: torch.Tensor | None
     """(B, T, 5) the reference poses the frames are centred on (dfm-km-pl), else None."""
+
+
+def kinematic_unroll(policy: PolicyNet, batch, T: int, frame_at) -> tuple[Unroll, torch.Tensor]:
+    """T steps of a policy moved by the kinematic model through a world that renders each frame at its
+    KM state: at step t the policy acts on its window, `kinematics.step` moves it, and frame_at(t, s)
+    ((B, 3, 117, 24), in the context's dtype) enters its window and the unroll.  -> (the Unroll with
+    ref_states None, the (B, T, 5) KM states); the caller says what the frames are centred on."""
+    from ppuu import kinematics
+    from ppuu.batch import with_ego
+
+    ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
+    pwin = PolicyWindow(policy, with_ego(ctx_i, ego))
+    win_s, s = ctx_s[:, -policy.config.n_cond:], ctx_s[:, -1]
+    acts_n, acts, images, states = [], [], [], []
+    for t in range(T):
+        a_n = policy.from_inputs(pwin.inputs, win_s)
+        a = policy.clamp_and_denormalise(a_n)
+        s = kinematics.step(s, a)
+        frame = frame_at(t, s)
+        win_s = torch.cat([win_s[:, 1:], s[:, None]], dim=1)
+        acts_n.append(a_n)
+        acts.append(a)
+        states.append(s)
+        images.append(frame)
+        if t + 1 < T:
+            pwin.push(torch.cat([frame, ego], dim=1))
+    a_n, st = torch.stack(acts_n, 1), torch.stack(states, 1)
+    clip = policy.config.action_clip
+    return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), torch.stack(images, 1), st, None), st

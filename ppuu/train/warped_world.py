@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from ppuu import kinematics
-from ppuu.batch import Batch, with_ego
+from ppuu.batch import Batch
 from ppuu.raster_spec import CH_VEHICLES, DEFAULT_SPEC, RasterSpec
 
 
@@ -153,25 +153,7 @@ def warped_unroll(policy, batch: Batch, world: ReferenceFrames, T: int):
     frame enters its window and the PPUU cost.  Returns a `ppuu.train.policy.Unroll` whose images are
     centred on its states (so `method_cost("cfm-km-pl", ...)` reads the cost at the raster centre) and
     whose ref_states are None.  Gradients reach the policy through the warp and through its window."""
-    from ppuu.train.unroll import PolicyWindow, Unroll
+    from ppuu.train.unroll import kinematic_unroll
 
-    ctx_i, ctx_s, ego = batch.context_images, batch.context_states, batch.ego_images
-    clip = policy.config.action_clip
-    pwin = PolicyWindow(policy, with_ego(ctx_i, ego))
-    win_s, s = ctx_s[:, -policy.config.n_cond:], ctx_s[:, -1]
-    acts_n, acts, images, states = [], [], [], []
-    for t in range(T):
-        a_n = policy.from_inputs(pwin.inputs, win_s)
-        a = policy.clamp_and_denormalise(a_n)
-        s = kinematics.step(s, a)
-        frame = world.at(t, s).to(ctx_i.dtype)
-        win_s = torch.cat([win_s[:, 1:], s[:, None]], dim=1)
-        acts_n.append(a_n)
-        acts.append(a)
-        states.append(s)
-        images.append(frame)
-        if t + 1 < T:
-            pwin.push(torch.cat([frame, ego], dim=1))
-    a_n = torch.stack(acts_n, 1)
-    return Unroll(a_n, a_n.clamp(-clip, clip), torch.stack(acts, 1), torch.stack(images, 1),
-                  torch.stack(states, 1), None)
+    dtype = batch.context_images.dtype
+    return kinematic_unroll(policy, batch, T, lambda t, s: world.at(t, s).to(dtype))[0]

@@ -1,11 +1,11 @@
 """One episode from Python: `cosim.run_episode(controller, slot=..., traffic=...)` -> its record.
 
-The command line's path in one call: every input checked as `i80-cosim run` checks it (`cosim.specs`,
+The command line's path in one call: every input checked as `i80-cosim run` checks it (`cosim.runtime.specs`,
 an `InputError` with the same one line before anything runs), the episode key built as
 `cosim/cli/run_cosim.py`'s `prepare` builds it (the world's data identity, the protocol's step cap), and
-the episode run in this process as a batch runs it (`cosim.evaluate.run_task`), so the record is the one
-`i80-cosim run` would write for that key.  Nothing is written: `cosim.results.save_result(path, record)`
-appends it to a JSONL file.
+the episode run in this process as a batch runs it (`cosim.eval.evaluate.run_task`), so the record is the one
+`i80-cosim run` would write for that key.  Nothing is written: `cosim.runtime.results.save_result(path,
+record)` appends it to a JSONL file.
 
     import cosim
     r = cosim.run_episode("idm", traffic="sumo", seed=1)
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 from cosim.errors import InputError
 
 if TYPE_CHECKING:
-    from cosim.results import EpisodeResult
+    from cosim.runtime.results import EpisodeResult
 
 DEFAULT_SLOT = "0500-0515"
 """The bundled slot (`i80-cosim run --slot`'s default)."""
@@ -35,7 +35,7 @@ def run_episode(controller, *, slot: str = DEFAULT_SLOT, traffic: str = "replay"
                 vehicle_id: int | None = None, seed: int = 0, options: str = "", predictor: str = "",
                 protocol: str = "strict", max_steps: int | None = None, sumo: str = "",
                 data: str | Path | None = None, start_frame: int | None = None) -> EpisodeResult:
-    """Run one episode and return its record (`cosim.results.EpisodeResult`).
+    """Run one episode and return its record (`cosim.runtime.results.EpisodeResult`).
 
     controller: a catalog name ('idm'), a spec as `--controller` takes it ('cfm-km-pl@ckpt.safetensors',
         'mypkg.brake:Brake,decel=3', an entry point's name), or a controller instance (`reset`, `act`;
@@ -46,18 +46,18 @@ def run_episode(controller, *, slot: str = DEFAULT_SLOT, traffic: str = "replay"
     vehicle_id: the ego (None: the slot's first episode vehicle, `World.pick_vehicles(slot, 1)`).
     seed: SUMO's seed, the traffic assignment's and a stochastic controller's.
     options, predictor: as `--options` and `--predictor` (a spec's controller only).
-    protocol: 'strict', 'ppuu' or 'v' (`cosim.protocols`); max_steps: the step cap (None: the protocol's).
-    sumo: SUMO overrides as `--sumo`; data: a directory of trajectories-<slot>.txt (None: bundled).
-    start_frame: the ego's first frame (None: its first logged frame).
+    protocol: 'strict', 'ppuu' or 'v' (`cosim.runtime.protocols`); max_steps: the step cap (None: the
+    protocol's). sumo: SUMO overrides as `--sumo`; data: a directory of trajectories-<slot>.txt (None:
+    bundled). start_frame: the ego's first frame (None: its first logged frame).
 
     InputError (one line) for unusable input, before the episode starts; an episode that fails is a
     record with outcome 'error' and its `error`, as in a batch."""
-    from cosim import specs
-    from cosim.episode import Episode, EpisodeConfig
-    from cosim.evaluate import Task, run_task
-    from cosim.keys import episode_key
-    from cosim.results import EpisodeResult
-    from cosim.world import get_world
+    from cosim.eval.evaluate import Task, run_task
+    from cosim.runtime import specs
+    from cosim.runtime.episode import Episode, EpisodeConfig
+    from cosim.runtime.keys import episode_key
+    from cosim.runtime.results import EpisodeResult
+    from cosim.runtime.world import get_world
 
     protocol = specs.validate_protocols(protocol)[0]
     cap = specs.check_max_steps(max_steps, [protocol])[protocol]

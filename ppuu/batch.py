@@ -1,7 +1,7 @@
 """The contract between the learning data and the models: normaliser statistics and training batches.
 
-`ppuu.dataset` produces `Batch`es from the episodes that `cosim.dataset_build` writes; the forward models
-and policies (ppuu.models, ppuu.train) consume them.  Everything here is SI and world-frame as in
+`ppuu.dataset` produces `Batch`es from the episodes that `cosim.learn.dataset_build` writes; the forward
+models and policies (ppuu.models, ppuu.train) consume them.  Everything here is SI and world-frame as in
 DESIGN.md §4: states s = (x, y, u_x, u_y, v) of the rear centre [m, unit, m/s], actions (a0 [m/s^2],
 a1 [rad/s]).  Batches hold raw (un-normalised) states and actions; the models normalise with the
 `Normaliser` they were built with, so a checkpoint carries its own statistics.

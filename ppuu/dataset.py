@@ -1,6 +1,6 @@
 """The learning data: per-vehicle episodes on disk and the loader that samples training `Batch`es from them.
 
-`cosim.dataset_build` writes a dataset directory; this module reads it with NumPy memory maps and torch
+`cosim.learn.dataset_build` writes a dataset directory; this module reads it with NumPy memory maps and torch
 only (no cosim, no SUMO), so training runs anywhere the directory is.  Layout (all `.npy` without
 pickles, plus one JSON manifest):
 
@@ -161,7 +161,7 @@ def render_scenes(static_map: StaticMap, vehicles: SlotVehicles, frames: np.ndar
 def frame_costs(frames_u8: torch.Tensor, lengths: torch.Tensor, widths: torch.Tensor,
                 speeds: torch.Tensor) -> torch.Tensor:
     """PPUU (proximity, lane, off-road) costs (n, 3) float32 of uint8 frames (n, 3, rows, cols) of egos of
-    sizes (n,) [m] at speeds (n,) [m/s] (as cosim.world.World.step_costs: frames / 255)."""
+    sizes (n,) [m] at speeds (n,) [m/s] (as cosim.runtime.world.World.step_costs: frames / 255)."""
     c = ppuu_cost(frames_u8.to(torch.float32).div_(255.0), lengths.to(torch.float32),
                   widths.to(torch.float32), speeds.to(torch.float32))
     return torch.stack([c["proximity"], c["lane"], c["offroad"]], dim=-1)
@@ -208,7 +208,7 @@ class ContextExamples:
 
 
 class EpisodeDataset:
-    """A dataset directory written by `cosim.dataset_build` (arrays memory-mapped, read-only)."""
+    """A dataset directory written by `cosim.learn.dataset_build` (arrays memory-mapped, read-only)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -286,7 +286,8 @@ class EpisodeDataset:
             if self._drift is None:
                 if not (self.root / "drift.npy").is_file():
                     raise FileNotFoundError(f"{self.root / 'drift.npy'}: missing (built before the builder "
-                                            "stored it: run cosim.dataset_build.add_drift on the dataset)")
+                                            "stored it: run cosim.learn.dataset_build.add_drift on the "
+                                            "dataset)")
                 self._drift = self._load("drift")
             return self._drift
 
@@ -354,7 +355,7 @@ class EpisodeDataset:
         """B random (episode, start) pairs of a split, drawn from `generator`.
 
         max_drift [m]: only windows whose states all lie within this distance of the log's positions
-        (drift.npy; see `cosim.dataset_build.state_drift`).  None: every window (PPUU).
+        (drift.npy; see `cosim.learn.dataset_build.state_drift`).  None: every window (PPUU).
         weighting: "episode" (PPUU): a uniform episode among those with an allowed window, then a uniform
         start among its allowed ones; "window": a uniform window of all the allowed ones (an episode
         with probability proportional to its allowed windows), so the long jam episodes, where most

@@ -64,7 +64,7 @@ def _recordings_by_hash(extra_dirs=()) -> dict[str, Path]:
     """data_hash -> trajectories file, over the recordings in the cache (their sidecars' sha256) and the
     trajectories files of `extra_dirs` (hashed)."""
     from cosim.record import cache_dir, file_sha256
-    from cosim.results import HASH_DIGITS
+    from cosim.runtime.results import HASH_DIGITS
 
     found = {}
     for side in sorted(cache_dir().glob("trajectories-*.json")):
@@ -82,8 +82,8 @@ def _recordings_by_hash(extra_dirs=()) -> dict[str, Path]:
 
 
 def _checkpoints_by_hash() -> dict[str, Path]:
-    """Episode-key checkpoint hash (`cosim.specs.file_hash`) -> shipped checkpoint file."""
-    from cosim.specs import file_hash
+    """Episode-key checkpoint hash (`cosim.runtime.specs.file_hash`) -> shipped checkpoint file."""
+    from cosim.runtime.specs import file_hash
 
     out = {}
     for path in sorted((ROOT / "ppuu" / "assets").glob("*/*.safetensors")):
@@ -106,9 +106,9 @@ def _data_dir(slot: str, txt: Path, tmp: Path) -> Path:
 
 def _traffic_current(traffic: str, seen: dict[str, bool]) -> bool:
     """Whether a record's traffic mix still names checkpoints we ship (a 'NAME@REF#HASH' of weights
-    since retrained is refused by `cosim.specs.validate_traffic`)."""
+    since retrained is refused by `cosim.runtime.specs.validate_traffic`)."""
     if traffic not in seen:
-        from cosim.specs import validate_traffic
+        from cosim.runtime.specs import validate_traffic
 
         try:
             validate_traffic(traffic)
@@ -168,9 +168,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import tempfile
 
-    from cosim.episode import EpisodeConfig
-    from cosim.evaluate import Task, main_exit, run_batch  # noqa: F401 (main_exit: __main__)
-    from cosim.results import EpisodeKey, read_results
+    from cosim.eval.evaluate import Task, main_exit, run_batch  # noqa: F401 (main_exit: __main__)
+    from cosim.runtime.episode import EpisodeConfig
+    from cosim.runtime.results import EpisodeKey, read_results
 
     # The campaign ledger (docs/data/campaign/) holds training legs, not episode records.
     files = [Path(f) for f in args.files] or sorted(p for p in (ROOT / "docs" / "data").glob("**/*.jsonl")
@@ -256,6 +256,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from cosim.evaluate import main_exit
+    from cosim.eval.evaluate import main_exit
 
     sys.exit(main_exit(main))

@@ -49,6 +49,6 @@ def slot_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def world(slot_dir):
-    from cosim.world import get_world
+    from cosim.runtime.world import get_world
 
     return get_world(slot_dir)

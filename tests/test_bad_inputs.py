@@ -11,7 +11,7 @@ Each case builds its bad input in tmp_path and names the check it goes through:
 
 Results files are not bad input: a torn, garbage or non-UTF-8 line is skipped (the last one silently),
 so resume keeps working (`test_a_results_file_with_a_bad_last_line_still_resumes`; more in
-tests/cosim/test_results.py).
+tests/cosim/runtime/test_results.py).
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 
 from cosim.errors import InputError
-from cosim.network import DEFAULT_NET
 from cosim.ngsim import NGSIM_COLUMNS, NGSIM_DTYPE, write_ngsim
+from cosim.sim.network import DEFAULT_NET
 
 REPO = Path(__file__).resolve().parents[1]
 SLOT = "0500-0515"
@@ -163,7 +163,7 @@ def test_bad_input_is_one_clear_line(name, tmp_path, monkeypatch, capsys):
         assert md.main(["record", "--slot", SLOT, "--minutes", "0.1", "--out", str(out), "--quiet"]) == 2
         line = _one_line(capsys.readouterr().err)
     elif check == "world":
-        from cosim.world import World
+        from cosim.runtime.world import World
 
         with pytest.raises(InputError) as info:
             World(tmp_path).log(SLOT)
@@ -187,7 +187,7 @@ def test_implausible_rows_are_skipped_with_a_warning_by_the_world(tmp_path):
     path = write_ngsim(tmp_path / SLOT_FILE, rows)
     text = _edit(path.read_text(), 75, "Local_Y", "1e30")
     path.write_text(text)
-    from cosim.world import World
+    from cosim.runtime.world import World
 
     world = World(tmp_path)
     with pytest.warns(UserWarning, match=r"skipped 1 bad rows.*out_of_area.*:75: field Local_Y"):
@@ -197,7 +197,7 @@ def test_implausible_rows_are_skipped_with_a_warning_by_the_world(tmp_path):
 
 @pytest.mark.parametrize("content", ["missing", "truncated", "not_a_net"])
 def test_a_bad_net_file_names_build_net(tmp_path, content):
-    from cosim.world import World
+    from cosim.runtime.world import World
 
     net = tmp_path / "i80.net.xml"
     if content == "truncated":
@@ -234,7 +234,7 @@ def test_the_script_itself_exits_2_with_one_line(tmp_path):
 
 
 def test_a_results_file_with_a_bad_last_line_still_resumes(tmp_path):
-    from cosim.results import EpisodeKey, EpisodeResult, append_result, completed_ids
+    from cosim.runtime.results import EpisodeKey, EpisodeResult, append_result, completed_ids
 
     out = tmp_path / "r.jsonl"
     key = EpisodeKey(SLOT, 31, "idm", "replay", 0, 5, data_hash="0" * 16, net_hash="1" * 16)
@@ -290,14 +290,15 @@ def test_out_must_be_a_regular_file_or_absent(name, tmp_path, monkeypatch, capsy
     out = make(tmp_path)
     from cosim.cli import run_cosim as module
 
-    monkeypatch.setattr("cosim.evaluate.run_batch", lambda *a, **k: pytest.fail("ran before checking --out"))
+    monkeypatch.setattr("cosim.eval.evaluate.run_batch",
+                        lambda *a, **k: pytest.fail("ran before checking --out"))
     assert module.main(["--controller", "idm", "--out", str(out), "--quiet"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith(f"error: --out {out}: ") and expected in line, line
 
 
 def test_out_may_be_a_symlink_to_a_regular_file_or_in_a_new_directory(tmp_path):
-    from cosim.specs import check_out
+    from cosim.runtime.specs import check_out
 
     _write(tmp_path, "", "r.jsonl")
     check_out(str(_link(tmp_path, str(tmp_path / "r.jsonl"))))
@@ -309,7 +310,7 @@ def test_out_on_a_full_disk_is_refused_before_anything_runs(tmp_path):
     # Issue 16 item 1: on a full disk the episode ran, then the write failed with a traceback (exit 1).
     # A 64 KiB tmpfs, filled; needs the right to mount (root in a container), else skipped.
     from cosim.errors import InputError
-    from cosim.specs import check_out
+    from cosim.runtime.specs import check_out
 
     mnt = tmp_path / "full"
     mnt.mkdir()

@@ -92,10 +92,10 @@ RUN_COSIM_CASES = [
 def test_run_cosim_bad_input_is_one_line_and_exit_2(case, slot_dir, tmp_path, capsys, monkeypatch):
     _, argv, expected = case
     module = _script("run_cosim")
-    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
-    import cosim.scenarios
+    monkeypatch.setattr("cosim.eval.evaluate.run_batch", _never)
+    import cosim.eval.scenarios
 
-    monkeypatch.setattr(cosim.scenarios, "run_stress", _never)
+    monkeypatch.setattr(cosim.eval.scenarios, "run_stress", _never)
     out = tmp_path / "r.jsonl"
     argv = [a.replace("@TMP", str(tmp_path)) for a in argv]
     if "@DATA" in argv:
@@ -196,7 +196,7 @@ def test_bad_checkpoints_are_refused_before_the_first_episode(case, tmp_path, ca
     _, kind, what, argv, expected = case
     ckpt = _bad_checkpoint(kind, what, tmp_path)
     module = _script("run_cosim")
-    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
+    monkeypatch.setattr("cosim.eval.evaluate.run_batch", _never)
     out = tmp_path / "r.jsonl"
     argv = [a.replace("@CKPT", str(ckpt)) for a in argv]
     rc = module.main(argv + ["--out", str(out), "--quiet"])
@@ -234,7 +234,7 @@ EVALUATE_CASES = [
 def test_evaluate_bad_input_is_one_line_and_exit_2(case, slot_dir, tmp_path, capsys, monkeypatch):
     _, argv, expected = case
     module = _script("evaluate")
-    monkeypatch.setattr("cosim.evaluate.run_batch", _never)
+    monkeypatch.setattr("cosim.eval.evaluate.run_batch", _never)
     out = tmp_path / "r.jsonl"
     if "@DATA" in argv:
         argv = [a for a in argv if a != "@DATA"]

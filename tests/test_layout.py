@@ -92,8 +92,8 @@ def _cycle(edges: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_graph_sees_late_imports():
     edges, _ = _graph()
-    # A function-level import (cosim.specs imports the catalog inside its validators) is an edge.
-    assert "ppuu.control.catalog" in edges["cosim.specs"]
+    # A function-level import (cosim.runtime.specs imports the catalog inside its validators) is an edge.
+    assert "ppuu.control.catalog" in edges["cosim.runtime.specs"]
     assert {"ppuu.control.predictors", "ppuu.mpc"} <= edges["ppuu.control.dfm_km_mpc"]
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
 
@@ -135,3 +135,23 @@ def test_one_controller_list():
                 if {"cfm-pl", "cfm-km-pl", "dfm-km-pl"} <= words:
                     listed.append(f"{path.relative_to(ROOT)}:{node.lineno}")
     assert listed == []
+
+
+COSIM_LAYERS = ("errors", "version", "ngsim", "sim", "record", "runtime", "eval", "api", "learn", "bench",
+                "cli")
+"""cosim's parts in the order data flows (README, Layout): each imports only parts before it (or itself).
+The NGSIM format first; the simulation (SUMO, network, traffic); recordings of SUMO traffic as NGSIM
+files; running an episode; evaluating many; the one-call API; learning from the co-simulation; timings;
+the commands."""
+
+
+def test_cosim_parts_import_only_the_parts_before_them():
+    edges, _ = _graph()
+    rank = {part: i for i, part in enumerate(COSIM_LAYERS)}
+    parts = {p.stem if p.is_file() else p.name for p in ROOT.joinpath("cosim").iterdir()
+             if (p.suffix == ".py" and p.stem != "__init__") or p.joinpath("__init__.py").is_file()}
+    assert parts == set(COSIM_LAYERS), "a new part of cosim needs its place in COSIM_LAYERS"
+    upward = sorted(f"{m} -> {t}" for m, ts in edges.items() for t in ts
+                    if m.count(".") and t.count(".") and m.split(".")[0] == t.split(".")[0] == "cosim"
+                    and rank[t.split(".")[1]] > rank[m.split(".")[1]])
+    assert upward == []

@@ -122,7 +122,7 @@ def test_pip_install_of_the_wheel_runs_an_episode_from_elsewhere(wheel, tmp_path
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     env = {**os.environ, "I80_COSIM_CACHE": str(tmp_path / "cache"), "PYTHONPATH": ""}
-    where = subprocess.run([str(py), "-c", "import cosim, cosim.network as n; print(cosim.__file__); "
+    where = subprocess.run([str(py), "-c", "import cosim, cosim.sim.network as n; print(cosim.__file__); "
                             "print(n.DEFAULT_NET.is_file())"], cwd=cwd, env=env, capture_output=True,
                            text=True, timeout=120, check=True).stdout.split()
     assert str(venv) in where[0] and where[1] == "True", where

@@ -15,12 +15,12 @@ import pytest
 
 from cosim.api import run_episode
 from cosim.cli import evaluate, run_cosim, table1
-from cosim.episode import EpisodeConfig
 from cosim.errors import InputError
-from cosim.evaluate import Task, run_batch, run_task
-from cosim.results import EpisodeKey, read_results
-from cosim.specs import validate_controller
-from cosim.test_egos import FORMAT, VERSION
+from cosim.eval.evaluate import Task, run_batch, run_task
+from cosim.learn.egos import FORMAT, VERSION
+from cosim.runtime.episode import EpisodeConfig
+from cosim.runtime.results import EpisodeKey, read_results
+from cosim.runtime.specs import validate_controller
 from ppuu.control import catalog
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,8 +108,9 @@ def test_a_pool_worker_resolves_the_plugin_from_the_key_string(tmp_path, monkeyp
     task = Task(EpisodeKey(SLOT, 1, spec.name, "replay", 0, 10, options=spec.options))
     assert pickle.loads(pickle.dumps(task)).key.controller == spec.name
     assert spec.name == f"light_ctrl:Hold#{catalog.code_hash('light_ctrl:Hold')}"
-    probe = ("import sys; from cosim.controller_factory import build_controller; from cosim.results import "
-             "EpisodeKey; c = build_controller(EpisodeKey('s', 1, sys.argv[1], options=sys.argv[2]), None); "
+    probe = ("import sys; from cosim.runtime.controller_factory import build_controller; "
+             "from cosim.runtime.results import EpisodeKey; "
+             "c = build_controller(EpisodeKey('s', 1, sys.argv[1], options=sys.argv[2]), None); "
              "print(type(c).__module__, c.hold.a0, 'torch' in sys.modules)")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     out = subprocess.run([sys.executable, "-c", probe, spec.name, spec.options], capture_output=True,
@@ -155,7 +156,7 @@ def test_a_bad_plugin_is_one_line_naming_the_spec(spec, expected, tmp_path, monk
     _write(tmp_path, "plug_bad", "class NoAct:\n    def reset(self, ids=()):\n        pass\n\n"
                                  "def broken():\n    return object()\n")
     _write(tmp_path, "plug_raises", "X = 1 / 0\n")
-    monkeypatch.setattr("cosim.evaluate.run_batch", lambda *a, **k: pytest.fail("ran a bad spec"))
+    monkeypatch.setattr("cosim.eval.evaluate.run_batch", lambda *a, **k: pytest.fail("ran a bad spec"))
     rc = run_cosim.main(["--controller", spec, "--max-steps", "3", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and err.startswith(f"error: --controller {spec!r}: "), err
@@ -202,7 +203,7 @@ def test_an_entry_point_names_a_plugin(tmp_path, monkeypatch):
     # One key for the entry point and the path; a catalog name wins over an entry point.
     assert validate_controller("cruise,speed=12").name == _canonical()
     assert validate_controller("idm").name == "idm"
-    from cosim.specs import split_method
+    from cosim.runtime.specs import split_method
 
     assert split_method("cruise:oracle") == ("cruise", "oracle")
     assert split_method(f"{PLUGIN}:oracle:a=1") == (PLUGIN, "oracle:a=1")

@@ -76,13 +76,13 @@ def configure_logging(level: int = logging.INFO) -> None:
 
 def guarded(main: Callable[..., int], argv=None) -> int:
     """`main(argv)`'s exit status, an interrupt or a batch's unwritable record as one line (the rules of
-    `cosim.evaluate.main_exit`, which this applies without importing cosim.evaluate first: a command that
-    ran a batch has imported it).  Configures the library's logging first (`configure_logging`)."""
+    `cosim.eval.evaluate.main_exit`, which this applies without importing cosim.eval.evaluate first: a command
+    that ran a batch has imported it).  Configures the library's logging first (`configure_logging`)."""
     configure_logging()
     try:
         return main(argv)
     except BaseException as exc:
-        evaluate = sys.modules.get("cosim.evaluate")
+        evaluate = sys.modules.get("cosim.eval.evaluate")
         if evaluate is not None:
             return evaluate.main_exit(functools.partial(_reraise, exc))
         if isinstance(exc, KeyboardInterrupt):

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Performance figures of the co-simulation, measured side by side in one run (see cosim/bench.py).
+"""Performance figures of the co-simulation, measured side by side in one run (see
+cosim/bench/cosim_suite.py).
 
   python scripts/bench.py --json bench.json      # the full set (a few minutes)
   python scripts/bench.py --quick                # a smoke run of a few seconds' worth of each
@@ -7,7 +8,7 @@
   python scripts/bench.py --suite agents --json a.json # ~150 IDM-, CFM-KM-PL- (cpu and paper presets) and
                                                        # DFM-KM-MPC-driven cars; the policies' profiles
   python scripts/bench.py --suite highway        # agent-steps/s against highway-env highway-v0
-                                                 # (cosim.bench_highway; pip install -e ".[highway]")
+                                                 # (cosim.bench.highway; pip install -e ".[highway]")
   python scripts/bench.py --suite all --json all.json  # every suite, the split and the MPC ratio, and
                                                        # issue 19's targets (top-level "targets")
 """
@@ -77,7 +78,7 @@ def _print_highway(res: dict) -> None:
 
 def _highway(world_of, slot: str, quick: bool) -> dict:
     """The highway suite's figures, or {"skipped": line} without highway-env (the line printed)."""
-    from cosim.bench_highway import bench_highway_comparison, skip_line
+    from cosim.bench.highway import bench_highway_comparison, skip_line
 
     line = skip_line()
     if line is not None:
@@ -102,12 +103,12 @@ def _write(args, res: dict, echo: bool = True) -> None:
 
 
 def run_suite_all(args, world_of) -> dict:
-    """Every suite in one process, then issue 19's targets (`cosim.bench_targets`) read from them.  With
+    """Every suite in one process, then issue 19's targets (`cosim.bench.targets`) read from them.  With
     --json the file is rewritten after each suite (the targets of the suites so far): a run stopped in
     a long suite keeps what it measured."""
-    from cosim.bench import bench_learned_traffic, run_all
-    from cosim.bench_extras import bench_mpc_ratio, bench_split
-    from cosim.bench_targets import assemble_targets, summary_lines
+    from cosim.bench.cosim_suite import bench_learned_traffic, run_all
+    from cosim.bench.extras import bench_mpc_ratio, bench_split
+    from cosim.bench.targets import assemble_targets, summary_lines
     from ppuu.bench.forward import bench_forward_models
 
     res: dict = {"slot": args.slot, "quick": args.quick, "load_average_start": list(os.getloadavg())}
@@ -163,7 +164,7 @@ def main(argv=None) -> int:
         return 0
 
     def world_of():  # imported and built only by the suites that need it
-        from cosim.world import get_world
+        from cosim.runtime.world import get_world
 
         return get_world(args.data)
 
@@ -174,13 +175,13 @@ def main(argv=None) -> int:
         _write(args, run_suite_all(args, world_of), echo=False)
         return 0
     if args.suite == "agents":
-        from cosim.bench import bench_learned_traffic
+        from cosim.bench.cosim_suite import bench_learned_traffic
 
         res = bench_learned_traffic(world_of(), args.slot, quick=args.quick)
         _write(args, res)
         _print_agents(res)
         return 0
-    from cosim.bench import run_all
+    from cosim.bench.cosim_suite import run_all
 
     res = run_all(world_of(), args.slot, quick=args.quick)
     _write(args, res)

@@ -115,7 +115,7 @@ def run_leg(run: PlannedRun, root: Path, minutes: float, data: str, ledger: Path
 
 
 def ledger_row(run: PlannedRun, leg: Path, settings: dict) -> dict:
-    from cosim.results import code_version
+    from cosim.version import code_version
 
     meta = json.loads((leg / "model.json").read_text())
     prov = meta.get("provenance", {})

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Collect one DAgger round (cosim.dagger): a planner labels the states a policy drives into.
+"""Collect one DAgger round (cosim.learn.dagger): a planner labels the states a policy drives into.
 
   i80-cosim dagger --out runs/dagger --round 0 --episodes 30                  # the teacher drives (beta 1)
   i80-cosim train-policy --method cfm-km-pl --fm cfm-km-cpu --preset cpu --dagger runs/dagger \\
@@ -19,7 +19,7 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     """The command's flags, their defaults `DaggerConfig`'s."""
-    from cosim.dagger import DaggerConfig  # torch-free: --help stays fast
+    from cosim.learn.dagger import DaggerConfig  # torch-free: --help stays fast
 
     d = DaggerConfig()  # the defaults, declared once there
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -43,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
-    from cosim.dagger import DaggerConfig, collect_round
     from cosim.errors import EXIT_BAD_INPUT, InputError
+    from cosim.learn.dagger import DaggerConfig, collect_round
 
     try:
         import torch

@@ -12,7 +12,7 @@ expert only run in replay traffic (they need the log).  Traffic modes are comma-
 to include mixes, which contain commas themselves, separate the modes with ';'
 (--traffic 'replay;replay:0.5,idm:0.5').  Egos: --egos spread (default) takes --episodes vehicles per
 slot spread evenly over the slot's log; --egos test takes them from the learning dataset's test split
-(cosim/data/test-egos.json, `cosim.test_egos`: --episodes per slot, spread evenly over the list, on the
+(cosim/data/test-egos.json, `cosim.learn.egos`: --episodes per slot, spread evenly over the list, on the
 15-minute recordings the dataset was built from; --slots defaults to the list's).  Records are appended
 to --out as they finish; a rerun resumes (and retries error records).  The table groups by controller,
 predictor and traffic, success and collision with 95 % Wilson intervals (Markdown, CSV or LaTeX by
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, help="directory of trajectories-<slot>.txt (default: bundled)")
     p.add_argument("--episodes", type=int, default=10, help="episodes (egos) per slot")
     p.add_argument("--egos", default="spread", choices=["spread", "test"],
-                   help="spread: over the slot's log; test: the dataset's test split (cosim.test_egos)")
+                   help="spread: over the slot's log; test: the dataset's test split (cosim.learn.egos)")
     p.add_argument("--egos-file", default=None, help="test-ego list (default: cosim/data/test-egos.json)")
     p.add_argument("--methods", default="expert,keep-lane,idm,dfm-km-mpc:constant-velocity")
     p.add_argument("--traffic", default="replay,sumo", help="comma-separated traffic modes")
@@ -48,8 +48,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=None,
                    help="step cap (default: the protocol's: 1500 for strict, none for ppuu and v)")
     p.add_argument("--protocol", default="strict",
-                   help="evaluation protocol(s), comma-separated: strict, ppuu, v (cosim.protocols); the "
-                        "table shows them side by side")
+                   help="evaluation protocol(s), comma-separated: strict, ppuu, v "
+                        "(cosim.runtime.protocols); the table shows them side by side")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--backend", default=None, choices=["sequential", "process", "ray"])
     p.add_argument("--ray-address", default=None)
@@ -62,9 +62,9 @@ def main(argv=None) -> int:
     p.add_argument("--report", action="store_true",
                    help="only the table of every record in --out (nothing is validated or run)")
     args = p.parse_args(argv)
-    from cosim.evaluate import latest_results, run_batch
-    from cosim.reporting import summary_lines, table
-    from cosim.table_writers import format_of, render, write_config, write_table
+    from cosim.eval.evaluate import latest_results, run_batch
+    from cosim.eval.reporting import summary_lines, table
+    from cosim.eval.table_writers import format_of, render, write_config, write_table
 
     results, tasks = [], []
     if not args.report:
@@ -90,13 +90,13 @@ def main(argv=None) -> int:
 
 
 def prepare(args) -> list:
-    """Validate every input, then the tasks of the grid (`cosim.evaluate.Task`s; InputError before
+    """Validate every input, then the tasks of the grid (`cosim.eval.evaluate.Task`s; InputError before
     anything runs)."""
-    from cosim import specs
-    from cosim.episode import EpisodeConfig
-    from cosim.evaluate import Task
-    from cosim.keys import episode_key
-    from cosim.world import get_world
+    from cosim.eval.evaluate import Task
+    from cosim.runtime import specs
+    from cosim.runtime.episode import EpisodeConfig
+    from cosim.runtime.keys import episode_key
+    from cosim.runtime.world import get_world
 
     specs.check_count("--episodes", args.episodes)
     specs.check_count("--workers", args.workers)
@@ -134,11 +134,11 @@ def prepare(args) -> list:
 
 def ego_grid(args):
     """(slots, data directory, egos(world, slot) -> [(vehicle id, start frame), ...]) of --egos."""
-    from cosim import specs
-    from cosim.world import get_world
+    from cosim.runtime import specs
+    from cosim.runtime.world import get_world
 
     if args.egos == "test":
-        from cosim.test_egos import test_egos_grid
+        from cosim.learn.egos import test_egos_grid
 
         data, chosen = test_egos_grid(args.episodes, args.slots, args.egos_file, args.data)
         return list(chosen), data, lambda world, slot: chosen[slot]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from cosim.errors import EXIT_BAD_INPUT, InputError, one_line_warnings
 
-# The parser imports nothing heavy (torch, SUMO: cosim.network, cosim.record), so that --help and a bad
+# The parser imports nothing heavy (torch, SUMO: cosim.sim.network, cosim.record), so that --help and a bad
 # flag answer at once; each subcommand imports what it runs.
 
 EXIT_BAD_FILE = EXIT_BAD_INPUT
@@ -70,7 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--quiet", action="store_true", help="no progress bar")
 
     t = sub.add_parser("test-egos", help="the co-simulation egos of a dataset's test split, as a small JSON "
-                       "list (cosim.test_egos; evaluate.py --egos test)")
+                       "list (cosim.learn.egos; evaluate.py --egos test)")
     t.add_argument("--dataset", default=None, help="dataset directory (make_dataset.py episodes); without it "
                    "the episodes and split are recomputed from the recordings as `episodes` makes them, "
                    "with the options below")
@@ -102,8 +102,8 @@ def _positive_minutes(text: str) -> float:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from cosim.network import DEFAULT_NET, RoadMap
     from cosim.record import SLOTS, TrackingNoise, check_output_dir, record, slot_file_names, write_recording
+    from cosim.sim.network import DEFAULT_NET, RoadMap
 
     if args.slot != "all" and args.slot not in SLOTS:
         raise InputError(f"--slot {args.slot!r}: unknown; available: {', '.join(SLOTS)}, all")
@@ -160,7 +160,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_build_net(args: argparse.Namespace) -> int:
-    from cosim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, build_network
+    from cosim.sim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, build_network
 
     sources = args.sources or str(I80_DIR)
     out_dir = Path(args.out_dir or sources)
@@ -179,7 +179,7 @@ def cmd_build_net(args: argparse.Namespace) -> int:
 
 
 def cmd_episodes(args: argparse.Namespace) -> int:
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     # Bad input (a missing or malformed slot file, an unknown slot, an existing dataset) is an InputError:
     # `main` prints its one line and exits 2.
@@ -200,7 +200,7 @@ def cmd_episodes(args: argparse.Namespace) -> int:
 def cmd_test_egos(args: argparse.Namespace) -> int:
     import shlex
 
-    from cosim.test_egos import DEFAULT_PATH, SplitConfig, write_test_egos
+    from cosim.learn.egos import DEFAULT_PATH, SplitConfig, write_test_egos
 
     out = Path(args.out) if args.out else DEFAULT_PATH
     command = "python scripts/make_dataset.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])

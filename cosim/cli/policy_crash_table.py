@@ -9,7 +9,7 @@
 evaluate.py's own table groups episodes by controller name, so the three seeds of a method would be
 pooled; here the records are split by their checkpoint hash (`ppuu.checkpoint_ref`, the key's), one
 failure rate per seed, then the mean and (sample) standard deviation over the seeds per method and
-traffic (cosim.tables, shared with scripts/table1.py).  Failure = any outcome but success (collision,
+traffic (cosim.eval.tables, shared with scripts/table1.py).  Failure = any outcome but success (collision,
 off-road, timeout / end of log), the paper's "episode failure rate".
 """
 
@@ -31,9 +31,9 @@ def main(argv=None) -> int:
                    help="--table's format (default: by its suffix)")
     args = p.parse_args(argv)
 
-    from cosim.results import read_results
-    from cosim.table_writers import format_of, render, write_config, write_table
-    from cosim.tables import group, summarise, table
+    from cosim.eval.table_writers import format_of, render, write_config, write_table
+    from cosim.eval.tables import group, summarise, table
+    from cosim.runtime.results import read_results
     from ppuu.checkpoint_ref import ASSET_DIRS, resolve, shipped, shipped_seed
 
     pdir = Path(args.policies) if args.policies else ASSET_DIRS["policy"]

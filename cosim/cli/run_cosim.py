@@ -54,7 +54,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "for ppuu and v: the log's end)")
     p.add_argument("--protocol", default="strict",
                    help="evaluation protocol: strict (ours: whole study area, any overlap), ppuu (the PPUU "
-                        "evaluator's) or v (the paper author's newer one); cosim.protocols, in every key")
+                        "evaluator's) or v (the paper author's newer one); cosim.runtime.protocols, in every "
+                        "key")
     p.add_argument("--sublane", type=float, default=None, metavar="RES",
                    help="SUMO sublane model with this lateral resolution [m] (slower; SUMO drivers then "
                         "see a straddling ego)")
@@ -69,7 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gui", action="store_true", help="watch in sumo-gui (traci; sequential)")
     p.add_argument("--video", default=None, help="write the first episode as a GIF or MP4: its raster "
                    "beside the road, every car coloured by what drives it (ego, learned policy, planner, "
-                   "replay, SUMO; cosim.video)")
+                   "replay, SUMO; cosim.eval.video)")
     p.add_argument("--video-every", type=int, default=1, metavar="N",
                    help="--video: draw every N-th step (smaller files; plays in real time)")
     p.add_argument("--scenario", default=None, choices=["stress"], help="run a scripted scenario instead")
@@ -85,11 +86,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 def prepare(args) -> tuple:
     """Validate every input and build the tasks: (world, tasks, controller spec).  InputError for
     anything unusable, before any episode runs."""
-    from cosim import specs
-    from cosim.episode import EpisodeConfig
-    from cosim.evaluate import Task
-    from cosim.keys import episode_key
-    from cosim.world import get_world
+    from cosim.eval.evaluate import Task
+    from cosim.runtime import specs
+    from cosim.runtime.episode import EpisodeConfig
+    from cosim.runtime.keys import episode_key
+    from cosim.runtime.world import get_world
 
     specs.check_gui(args.gui)
     specs.check_backend(args.backend)
@@ -100,7 +101,7 @@ def prepare(args) -> tuple:
     specs.check_count("--seed", args.seed, 0)
     specs.check_count("--video-every", args.video_every)
     if args.video:
-        from cosim.video import check_video_path
+        from cosim.eval.video import check_video_path
 
         check_video_path(args.video)  # .mp4 without the video extra: refused here, before any episode
     spec = specs.validate_controller(args.controller, args.options, args.predictor)
@@ -133,17 +134,17 @@ def main(argv=None) -> int:
     import torch
     from tqdm import tqdm
 
-    from cosim.episode import Episode
-    from cosim.evaluate import BatchInterrupted, run_batch
-    from cosim.reporting import summary_lines
-    from cosim.results import results_lock, save_result
+    from cosim.eval.evaluate import BatchInterrupted, run_batch
+    from cosim.eval.reporting import summary_lines
+    from cosim.runtime.episode import Episode
+    from cosim.runtime.results import results_lock, save_result
 
     # SUMO (and any other worker) shares the cores: one intra-op thread avoids OpenMP spin-waits that
     # turn a 10 ms planning step into hundreds (reference/cpu-cost-model.md).
     torch.set_num_threads(1)
     try:
         if args.scenario == "stress":
-            from cosim.scenarios import main_stress
+            from cosim.eval.scenarios import main_stress
 
             return main_stress(args)
         world, tasks, spec = prepare(args)
@@ -171,8 +172,8 @@ def main(argv=None) -> int:
     if args.video or args.gui:
         from contextlib import nullcontext
 
-        from cosim.controller_factory import build_controller
-        from cosim.evaluate import step_postfix
+        from cosim.eval.evaluate import step_postfix
+        from cosim.runtime.controller_factory import build_controller
 
         results = []
         if args.out:
@@ -191,7 +192,7 @@ def main(argv=None) -> int:
                     line(r)
                     results.append(r)
                     if cfg.record_frames:
-                        from cosim.video import write_episode_video
+                        from cosim.eval.video import write_episode_video
 
                         write_episode_video(ep.trace, world, args.video, result=r, every=args.video_every,
                                             progress=not args.quiet)

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """A short stable-baselines3 PPO run on cosim/I80-v0 that learns something measurable in minutes
-(docs/rl.md): the image+vector observation, `cosim.rl.I80FeaturesExtractor` (the cpu policies' frame
+(docs/rl.md): the image+vector observation, `cosim.learn.rl.I80FeaturesExtractor` (the cpu policies' frame
 encoder, its weights from a shipped policy, kept fixed), normalised actions, replayed traffic, 10 s
 episodes, a reward of speed (1 per step at 30 m/s) minus PPUU's costs and 5 for a crash.  A fixed set of
 evaluation egos (not trained on) is driven deterministically before and after training.
@@ -123,9 +123,9 @@ def main(argv=None) -> int:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
 
-    import cosim.env  # noqa: F401  (registers cosim/I80-v0)
-    from cosim import rl
-    from cosim.world import get_world
+    import cosim.runtime.env  # noqa: F401  (registers cosim/I80-v0)
+    from cosim.learn import rl
+    from cosim.runtime.world import get_world
 
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -145,8 +145,8 @@ def main(argv=None) -> int:
                     policy_kwargs={**rl.policy_kwargs(pretrained=pretrained, freeze=args.freeze),
                                    "log_std_init": args.log_std_init})
     n_params = sum(p.numel() for p in model.policy.parameters())
-    print(f"PPO {policy} with cosim.rl.I80FeaturesExtractor: {n_params} parameters; {len(train)} training "
-          f"egos, {len(egos)} held out", flush=True)
+    print(f"PPO {policy} with cosim.learn.rl.I80FeaturesExtractor: {n_params} parameters; "
+          f"{len(train)} training egos, {len(egos)} held out", flush=True)
 
     t0 = time.perf_counter()
     before = _evaluate(model, eval_env, egos, args.seed)

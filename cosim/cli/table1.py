@@ -98,7 +98,8 @@ class Run:
     """max_steps is below FULL_STEPS (--max-steps or the column's --scale cap): a timeout there is an
     episode cut short, not a failure."""
     protocol: str = "strict"
-    """Evaluation protocol (`cosim.protocols`); a reference protocol's uncapped run has max_steps None."""
+    """Evaluation protocol (`cosim.runtime.protocols`); a reference protocol's uncapped run has max_steps
+    None."""
 
 
 def method_of(method: str) -> tuple[str, str, str]:
@@ -128,7 +129,7 @@ class Scale:
 def parse_scale(items, methods: list[str], traffic: list[str]) -> dict[str, Scale]:
     """--scale NAME=EPISODES[:MAX_STEPS][:sSEED+SEED...], NAME a traffic column (TRAFFIC), an ego method in
     every traffic (METHOD/*) or one cell (METHOD/TRAFFIC) -> {'METHOD|*/TRAFFIC|*': Scale}."""
-    from cosim import specs
+    from cosim.runtime import specs
 
     out = {}
     for item in items:
@@ -196,11 +197,11 @@ def grid(methods: list[str], traffic: list[str], seeds: list[int], egos: dict[st
 
 def build_tasks(runs: list[Run], data: str | None):
     """(tasks, cell of a key id -> (label, traffic, seed, capped)) of the runs (specs validated once)."""
-    from cosim import specs
-    from cosim.episode import EpisodeConfig
-    from cosim.evaluate import Task
-    from cosim.keys import episode_key
-    from cosim.world import get_world
+    from cosim.eval.evaluate import Task
+    from cosim.runtime import specs
+    from cosim.runtime.episode import EpisodeConfig
+    from cosim.runtime.keys import episode_key
+    from cosim.runtime.world import get_world
     from ppuu.checkpoint_ref import ASSET_DIRS, paths, shipped
 
     world = get_world(data)
@@ -239,8 +240,8 @@ def fits(r, max_steps: int | None) -> bool:
     """Whether a record is an episode run with at most `max_steps` steps: it ended (not a timeout) within
     them, or timed out exactly there.  The cap is in the episode key (`EpisodeKey.max_steps`), so a
     record found by its key's id has it; this guards the records from before it was
-    (`cosim.results.with_caps` reads them as of a cap they fit) and a reference protocol's uncapped run,
-    which must not have timed out."""
+    (`cosim.runtime.results.with_caps` reads them as of a cap they fit) and a reference protocol's uncapped
+    run, which must not have timed out."""
     if max_steps is None:  # a reference protocol's uncapped run: the log's end is its only limit
         return r.outcome != "timeout"
     return r.steps <= max_steps and (r.outcome != "timeout" or r.steps == max_steps)
@@ -259,7 +260,7 @@ def usable(latest: dict, tasks) -> dict:
 def report(records, cells: dict, methods: list[str], traffic: list[str], protocols=("strict",)):
     """The cell summaries of the grid's records, in table order (methods as given, each in the given
     protocols side by side, then traffic)."""
-    from cosim.tables import group, summarise
+    from cosim.eval.tables import group, summarise
 
     groups = group(records, lambda r: cells[r.key_id()][:3] if r.key_id() in cells else None)
     caps = {(c[0], c[1]): c[3] for c in cells.values()}
@@ -289,7 +290,7 @@ def grid_config(cells: dict, summaries, episodes: int, records: int) -> dict:
 
 def plot(cells, path: str | Path, title: str = "") -> None:
     """Grouped bars of the failure rate per ego method (groups) and traffic (bars): bar = mean over
-    seeds, error bar = the 95 % Wilson interval of the pooled rate (`cosim.intervals`; also at 0 %),
+    seeds, error bar = the 95 % Wilson interval of the pooled rate (`cosim.eval.intervals`; also at 0 %),
     a 0 % cell a marker on the axis, step-capped cells hatched, the paper's values as black markers
     (replay: mean ± std; learned traffic: its 1-10 % range).  No title unless given: the caveats are the
     caption's (docs/interactive.md)."""
@@ -312,7 +313,7 @@ def _draw(plt, cells, methods, traffic, by, width, colors, path, title) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from cosim.tables import PAPER_INTERACTIVE, PAPER_REPLAY
+    from cosim.eval.tables import PAPER_INTERACTIVE, PAPER_REPLAY
 
     fig, ax = plt.subplots(figsize=(max(8.0, 1.7 * len(methods) + 2), 5.6))
     paper_lo, paper_hi = (float(v) for v in PAPER_INTERACTIVE.split("-"))
@@ -373,7 +374,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=1500, help="controlled steps per episode (strict; the "
                    "reference protocols run to the log's end unless this or --scale caps below 1500)")
     p.add_argument("--protocol", default="strict", help="evaluation protocol(s), comma-separated: strict, "
-                   "ppuu, v (cosim.protocols); each method's rows side by side, labelled 'method [protocol]'")
+                   "ppuu, v (cosim.runtime.protocols); each method's rows side by side, labelled "
+                   "'method [protocol]'")
     p.add_argument("--scale", action="append", default=[], metavar="NAME=EPISODES[:MAX_STEPS][:sSEEDS]",
                    help="fewer egos per seed and a step cap for a traffic column (TRAFFIC), a method "
                         "(METHOD/*) or a cell (METHOD/TRAFFIC); repeatable")
@@ -400,8 +402,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def prepare(args):
     """Validate the input; -> (tasks, cells, methods, traffic).  InputError before anything runs."""
-    from cosim import specs
-    from cosim.test_egos import test_egos_grid
+    from cosim.learn.egos import test_egos_grid
+    from cosim.runtime import specs
 
     specs.check_count("--episodes", args.episodes)
     specs.check_count("--workers", args.workers)
@@ -444,9 +446,9 @@ def main(argv=None) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    from cosim.evaluate import latest_results, run_batch
-    from cosim.table_writers import format_of, render, write_config, write_table
-    from cosim.tables import table
+    from cosim.eval.evaluate import latest_results, run_batch
+    from cosim.eval.table_writers import format_of, render, write_config, write_table
+    from cosim.eval.tables import table
 
     errors = 0
     # With the tasks' keys: records from before the step cap was in the key are found under them.

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     import dataclasses
 
     from cosim.errors import EXIT_BAD_INPUT, InputError
-    from cosim.results import code_version
+    from cosim.version import code_version
     from ppuu.checkpoints import CheckpointError
     from ppuu.models import model_config, train_config
     from ppuu.train.common import FlagError, TensorBoardLogs, training_device

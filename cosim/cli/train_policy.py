@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "interval; 0: only at the end)")
     p.add_argument("--closed-loop-steps", type=int, default=300, help="step cap of those episodes")
     p.add_argument("--closed-loop-protocol", default="strict", help="evaluation protocol of those episodes "
-                   "(strict, ppuu, v; cosim.protocols)")
+                   "(strict, ppuu, v; cosim.runtime.protocols)")
     p.add_argument("--closed-loop-shadow", action="store_true", help="also measure the policy's action "
                    "error along the expert's own drive of the same egos (shadow_accel_bias, ...)")
     p.add_argument("--world", default="model",
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     import torch
 
     from cosim.errors import EXIT_BAD_INPUT, InputError
-    from cosim.results import code_version
+    from cosim.version import code_version
     from ppuu import checkpoints
     from ppuu.checkpoints import CheckpointError
     from ppuu.control.policy import load_check_batch, policy_path, resolve_fm
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
         check = load_check_batch(args.check_batch) if args.check_batch else None
         validator = None
         if args.closed_loop:
-            from cosim.closed_loop import ClosedLoopConfig, ClosedLoopValidator
+            from cosim.learn.closed_loop import ClosedLoopConfig, ClosedLoopValidator
 
             if args.closed_loop < 0:
                 raise InputError(f"--closed-loop: must be >= 0, got {args.closed_loop}")

@@ -63,7 +63,7 @@ Conventions
   interpolation (a bad row dropped in a track costs that row, not the smoothing window around it);
   any other gap (an id reused for a later vehicle, a track lost longer) starts a new segment, and
   `separate_vehicles` makes each segment a vehicle of its own, id v + k * `SEGMENT_ID_STRIDE` for
-  segment k >= 1 of NGSIM id v.  `cosim.world.World` replays every segment that way.
+  segment k >= 1 of NGSIM id v.  `cosim.runtime.world.World` replays every segment that way.
 - Global_Time and Total_Frames are not used by the episode but are checked (`WARNING_REASONS`):
   Global_Time must follow one clock of `FRAME_MS` = 100 ms per frame, Total_Frames must be the
   vehicle's row count.  A mismatch is an `NgsimWarning` (file:line of the first offence, the count)

@@ -4,11 +4,11 @@ The real NGSIM I-80 files cannot be downloaded here, so SUMO produces stand-ins 
 the same 10 Hz sampling, the same study area and a congestion pattern like the real slots':
 
 - demand: Poisson arrivals per mainline lane plus the Powell Street on-ramp (`SlotSpec`), a vehicle mix
-  of cars, trucks and motorcycles with NGSIM-like sizes (`VehicleMix`), written as a SUMO route file by
-  `demand_xml` (deterministic for a seed);
+  of cars, trucks and motorcycles with NGSIM-like sizes (`cosim.sim.drivers.VehicleMix`), written as a SUMO
+  route file by `demand_xml` (deterministic for a seed);
 - congestion comes from a downstream bottleneck, a lower speed limit on the `down` buffer edge
   (sumo-notes §3), scheduled per slot, so queues spill back through the merge as on the real road;
-- the session uses the pinned options of DESIGN.md §6 (`cosim.sumo.SumoSession`) with LC2013 and a 3 s
+- the session uses the pinned options of DESIGN.md §6 (`cosim.sim.sumo.SumoSession`) with LC2013 and a 3 s
   lane-change duration, so every lane change is continuous; each vehicle's lateral speed is kept
   proportional to its forward speed (`VehicleMix.lat_speed_factor`), so that cars crawling in a jam
   do not slide sideways;
@@ -26,8 +26,9 @@ the first time (deterministic: the file name carries a hash of everything that d
 
 Modules, one job each, everything public imported here (``from cosim.record import record``):
 
-- `cosim.record.demand`: `VehicleMix`, `SlotSpec`, `SLOTS`, `slot_spec`, `demand_xml`, `bottleneck_speed`;
-- `cosim.record.lateral`: `LateralSpeedLimiter` (also used by `cosim.traffic.sumo_driven`);
+- `cosim.record.demand`: `SlotSpec`, `SLOTS`, `slot_spec`, `demand_xml`, `bottleneck_speed`;
+- the drivers' settings, `VehicleMix` and `LateralSpeedLimiter`, live in `cosim.sim.drivers` (the SUMO-driven
+  traffic provider uses them too);
 - `cosim.record.recorder`: `record`, `Recording`, `TrackingNoise` and the NGSIM conversions;
 - `cosim.record.files`: `write_recording`, `verified_sha256`, `sidecar_of`, `check_output_dir`, ...;
 - `cosim.record.cache`: `cache_dir`, `default_slot_path`.
@@ -37,7 +38,7 @@ calls ``cosim.record.cache.record``.
 """
 
 from cosim.record.cache import CACHE_ENV, DEFAULT_MINUTES, cache_dir, default_slot_path
-from cosim.record.demand import SLOTS, SlotSpec, VehicleMix, bottleneck_speed, demand_xml, slot_spec
+from cosim.record.demand import SLOTS, SlotSpec, bottleneck_speed, demand_xml, slot_spec
 from cosim.record.files import (
     SidecarMismatch,
     check_output_dir,
@@ -47,7 +48,6 @@ from cosim.record.files import (
     verified_sha256,
     write_recording,
 )
-from cosim.record.lateral import LateralSpeedLimiter
 from cosim.record.recorder import (
     DEFAULT_SEED,
     FT,
@@ -68,12 +68,10 @@ __all__ = [
     "HALTING_SPEED",
     "NO_HEADWAY_S",
     "SLOTS",
-    "LateralSpeedLimiter",
     "Recording",
     "SidecarMismatch",
     "SlotSpec",
     "TrackingNoise",
-    "VehicleMix",
     "bottleneck_speed",
     "cache_dir",
     "check_output_dir",

@@ -15,10 +15,10 @@ import warnings
 from pathlib import Path
 
 from cosim.errors import InputError
-from cosim.network import DEFAULT_NET
 from cosim.record.demand import SlotSpec, slot_spec
 from cosim.record.files import SidecarMismatch, sidecar_of, verified_sha256, write_recording
 from cosim.record.recorder import DEFAULT_SEED, record
+from cosim.sim.network import DEFAULT_NET
 from ppuu.checkpoints import sha256_file
 
 logger = logging.getLogger("cosim.record")
@@ -46,13 +46,17 @@ def cache_dir() -> Path:
 _KEYED_PACKAGES = ("record", "ngsim")
 """The packages of `cosim` whose code is in `_recording_key`: this one (demand, recorder, files) and
 `cosim.ngsim` (the writer's formatting decides the bytes too)."""
+_KEYED_MODULES = ("sim/drivers.py",)
+"""Further modules of `cosim` in the key: the drivers' settings (`VehicleMix`, `LateralSpeedLimiter`)."""
 
 
 def _keyed_sources() -> list[Path]:
-    """The source files of `_KEYED_PACKAGES`, in a fixed order: package by package, then by file name."""
+    """The source files of `_KEYED_PACKAGES` (package by package, then by file name), then
+    `_KEYED_MODULES`, in a fixed order."""
     root = Path(__file__).resolve().parent.parent
-    return [p for pkg in _KEYED_PACKAGES for p in sorted((root / pkg).glob("*.py"))
-            if not p.name.startswith(".")]  # not an editor's lock or temp file
+    packages = [p for pkg in _KEYED_PACKAGES for p in sorted((root / pkg).glob("*.py"))
+                if not p.name.startswith(".")]  # not an editor's lock or temp file
+    return packages + [root / m for m in _KEYED_MODULES]
 
 
 def _recording_key(spec: SlotSpec, minutes: float, seed: int, net_file: Path) -> str:

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.network import DEFAULT_NET, RAMP_LANE, RoadMap
 from cosim.ngsim import NGSIM_DTYPE
 from cosim.record.demand import SlotSpec, bottleneck_speed, demand_xml, slot_spec
-from cosim.record.lateral import LateralSpeedLimiter
-from cosim.results import code_version
-from cosim.sumo import STEP_LENGTH, SumoConfig, SumoSession
+from cosim.sim.drivers import LateralSpeedLimiter
+from cosim.sim.network import DEFAULT_NET, RAMP_LANE, RoadMap
+from cosim.sim.sumo import STEP_LENGTH, SumoConfig, SumoSession
+from cosim.version import code_version
 from ppuu.checkpoints import sha256_file
 from ppuu.units import FOOT as FT
 

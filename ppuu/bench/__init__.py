@@ -4,5 +4,5 @@
 use too), `mpc` the DFM-KM MPC optimiser (`bench_mpc` on the synthetic scene `_bench_scene`), `policy` the
 policy controllers (`bench_policy`, `profile_policy`), `forward` the forward models
 (`bench_forward_models`), `dataset` the learning-data loader (`bench_loader`).  The co-simulation's
-figures, which run SUMO, are cosim.bench's (`scripts/bench.py`).
+figures, which run SUMO, are cosim.bench.cosim_suite's (`scripts/bench.py`).
 """

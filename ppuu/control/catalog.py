@@ -4,9 +4,9 @@ It names the implementations ('module:factory', imported when an entry's factory
 that the names and kinds cost no torch import) and none of them imports it, so adding a controller is
 its own module plus one `Entry` line below (docs/design-notes.md, "Adding a controller").  Everything
 that lists or builds controllers by name reads this: the co-simulation's spec validator and factory
-(cosim.specs, cosim.controller_factory), the traffic names (cosim.traffic.base), the video's colours
-(cosim.video), the table scripts, `scripts/train_policy.py --method` and the policy trainer
-(ppuu.train.policy: the forward-model variant each policy learns through).
+(cosim.runtime.specs, cosim.runtime.controller_factory), the traffic names (cosim.sim.traffic.base), the
+video's colours (cosim.eval.video), the table scripts, `scripts/train_policy.py --method` and the policy
+trainer (ppuu.train.policy: the forward-model variant each policy learns through).
 
 Kinds: 'baseline' (a rule, no model), 'policy' (a learned policy: `fm_variant` names the forward model
 it learns through), 'planner' (MPC), 'expert' (the log's own actions), 'plugin' (a user's controller).

@@ -1,4 +1,4 @@
-"""Cloning batches from DAgger rounds (`cosim.dagger`): the teacher's labels on the states the rounds
+"""Cloning batches from DAgger rounds (`cosim.learn.dagger`): the teacher's labels on the states the rounds
 drove through, for `train_policy` with imitation steps only (`train-policy --dagger DIR`).
 
 A round's directory holds one `episode-NNN.npz` per driven episode: frames (n_cond - 1 + S, 4, 117, 24)

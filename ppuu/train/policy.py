@@ -524,7 +524,7 @@ def train_policy(method: str, policy_cfg: PolicyConfig, train_cfg: PolicyTrainCo
     fm: the frozen forward model of the method's variant (its normaliser becomes the policy's).
     stop_after: end this invocation after that many steps, at a checkpoint (a resume continues).
     callback(step, policy, final) -> extra metrics, called at each validation, final=True at the last
-    (e.g. `cosim.closed_loop.ClosedLoopValidator`: a closed-loop success rate measured in the
+    (e.g. `cosim.learn.closed_loop.ClosedLoopValidator`: a closed-loop success rate measured in the
     co-simulation; ppuu never imports it).  Its metrics go to val.csv's extra column and the checkpoint's
     provenance; it must not change the policy.
     init: a policy checkpoint (the same architecture) a fresh run starts from instead of random weights

@@ -74,6 +74,7 @@ from ppuu.raster import render_static, render_vehicles
 from ppuu.raster_spec import CH_VEHICLES, DEFAULT_SPEC, RasterSpec
 from ppuu.train.policy import PolicyTrainConfig, ppuu_step_costs
 from ppuu.train.warped_world import ReferenceFrames, dfm_km_reference, logged_reference
+from ppuu.units import ACTION_MEAN, ACTION_STD
 
 COSINE_BAR = 0.5
 """Issue 18: a world passes when its mean cosine with the truth exceeds this."""
@@ -82,9 +83,6 @@ MIN_TRUTH_NORM = 1e-9
 """Samples whose truth gradient norm is at most this (no car under the mask at any step) are left out."""
 
 _SCALE = PolicyTrainConfig()
-ACTION_MEAN = _SCALE.action_mean
-"""The policies' action scale (ppuu.train.policy.PolicyTrainConfig): a = mean + std a_n."""
-ACTION_STD = _SCALE.action_std
 GAMMA = _SCALE.gamma
 """Per-step discount of the PPUU cost (as method_cost)."""
 
@@ -167,6 +165,7 @@ class Probe:
 
 def normalise(actions: torch.Tensor) -> torch.Tensor:
     """Raw actions (..., 2) [m/s^2, rad/s] -> the policies' normalised actions."""
+    # The policies' action scale (ppuu.units): a = mean + std a_n.
     m = torch.tensor(ACTION_MEAN, dtype=actions.dtype)
     s = torch.tensor(ACTION_STD, dtype=actions.dtype)
     return (actions - m) / s

@@ -19,7 +19,7 @@ import pytest
 from cosim import ngsim
 from cosim.errors import InputError, one_line_warnings
 from cosim.ngsim import NGSIM_COLUMNS, NGSIM_DTYPE, NgsimWarning, read_ngsim, to_tracks, write_ngsim
-from cosim.world import SMOOTHING_WINDOW, World
+from cosim.runtime.world import SMOOTHING_WINDOW, World
 
 REPO = Path(__file__).resolve().parents[2]
 SLOT = "0500-0515"

@@ -10,9 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from cosim.collision import box_corners, overlaps
 from cosim.errors import InputError
-from cosim.network import DEFAULT_NET, HOV_NET, RoadMap
 from cosim.ngsim import FOOT, read_ngsim, to_tracks
 from cosim.record import (
     CACHE_ENV,
@@ -28,6 +26,8 @@ from cosim.record import (
     verified_sha256,
     write_recording,
 )
+from cosim.runtime.collision import box_corners, overlaps
+from cosim.sim.network import DEFAULT_NET, HOV_NET, RoadMap
 
 MINUTES = 1.0
 QUICK = dataclasses.replace(SLOTS["0400-0415"], warmup_s=30.0)

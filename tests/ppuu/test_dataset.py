@@ -22,7 +22,7 @@ SLOT = "0500-0515"
 @pytest.fixture(scope="module")
 def ds(slot_dir, tmp_path_factory) -> EpisodeDataset:
     # The builder lives in cosim; the loader under test does not import it.
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     out = tmp_path_factory.mktemp("episodes") / "ds"
     build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=60, progress=False,
@@ -189,7 +189,7 @@ def test_on_the_fly_frames_equal_the_stored_ones(ds):
 def test_a_boxes_only_build_renders_nothing_and_its_batches_equal_the_full_builds(ds, tmp_path):
     # Issue 19 item 2: the boxes-only build rendered every frame anyway, for costs.npy (17 of its 19
     # minutes); it now stores neither, and the loader reads the costs off the frames it renders.
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     cfg = ds.manifest["config"]
     build(BuildConfig(slots=(SLOT,), out=tmp_path / "boxes", data_dir=Path(cfg["data_dir"]),

@@ -21,7 +21,7 @@ SLOT = "0500-0515"
 
 @pytest.fixture(scope="module")
 def ds(slot_dir, tmp_path_factory):
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     out = tmp_path_factory.mktemp("logged") / "ds"
     build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=40, progress=False,

@@ -389,8 +389,8 @@ def test_render_single_matches_render_in_a_jam():
 @pytest.fixture(scope="module")
 def i80():
     """The real I-80 road (the bundled net), rasterised as the co-simulation does."""
-    from cosim.network import RoadMap
-    from cosim.render import static_map_of
+    from cosim.sim.network import RoadMap
+    from cosim.sim.render import static_map_of
 
     roadmap = RoadMap.default()
     return roadmap, Rasteriser(static_map_of(roadmap))

@@ -39,7 +39,7 @@ def fms(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ds(slot_dir, tmp_path_factory):
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
     from ppuu.dataset import open_dataset
 
     out = tmp_path_factory.mktemp("warped") / "ds"

@@ -33,7 +33,7 @@ P = DEFAULT_SPEC.pixel
 
 @pytest.fixture(scope="module")
 def ds(slot_dir, tmp_path_factory):
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     out = tmp_path_factory.mktemp("world-gradient") / "ds"
     build(BuildConfig(slots=(SLOT,), out=out, data_dir=Path(slot_dir), max_vehicles=40, progress=False,

@@ -26,8 +26,8 @@ def test_bench_quick_writes_json(slot_dir, tmp_path):
     assert res["replay_floor"]["mean_vehicles"] > 20
     assert res["ratio_cosim_replay_to_floor"] > 0  # a figure, not a timing assertion
     assert res["dfm_km_mpc"]["batch_1"]["optimise_ms"] > 0
-    # `--suite all`'s target reads this suite's real output (cosim.bench_targets).
-    from cosim.bench_targets import assemble_targets
+    # `--suite all`'s target reads this suite's real output (cosim.bench.targets).
+    from cosim.bench.targets import assemble_targets
 
     target = assemble_targets({"cosim": res})["replay_over_floor"]
     assert target["value"] == res["ratio_cosim_replay_to_floor"]
@@ -67,8 +67,8 @@ def test_bench_agents_suite_quick(slot_dir, tmp_path):
     assert prof["paper_bf16_small"]["autocast_bf16"] and prof["paper_channels_last_1thread"]["channels_last"]
     assert max(prof["paper_channels_last_max_action_diff"]) < 1e-4  # rounding only
     assert max(prof["paper_bf16_max_action_diff"]) < 0.5  # measured, reported: bf16 is opt-in
-    # `--suite all`'s targets read this suite's real output (cosim.bench_targets).
-    from cosim.bench_targets import assemble_targets
+    # `--suite all`'s targets read this suite's real output (cosim.bench.targets).
+    from cosim.bench.targets import assemble_targets
 
     t = assemble_targets({"agents": res})
     assert t["policy_over_idm_step"]["value"] == res["cfm_km_pl"]["ms_per_step"] / res["idm"]["ms_per_step"]

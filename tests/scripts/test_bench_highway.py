@@ -1,4 +1,4 @@
-"""bench.py --suite highway / --suite all (cosim.bench_highway, cosim.bench_targets): the skip line without
+"""bench.py --suite highway / --suite all (cosim.bench.highway, cosim.bench.targets): the skip line without
 highway-env, the targets read from the suites' results, the suite-all JSON, and a tiny real comparison
 where highway-env is installed."""
 
@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from cosim.bench_targets import NOT_IN_BENCH, TARGETS, assemble_targets, summary_lines
+from cosim.bench.targets import NOT_IN_BENCH, TARGETS, assemble_targets, summary_lines
 from cosim.cli import bench as cli_bench
 
 HAVE_HIGHWAY_ENV = importlib.util.find_spec("highway_env") is not None
@@ -39,7 +39,7 @@ def test_highway_suite_without_highway_env_prints_one_skip_line_and_exits_0(monk
     def must_not_run(*args, **kwargs):
         raise AssertionError("the comparison ran without highway-env")
 
-    monkeypatch.setattr("cosim.bench_highway.bench_highway_comparison", must_not_run)
+    monkeypatch.setattr("cosim.bench.highway.bench_highway_comparison", must_not_run)
     out = tmp_path / "hw.json"
     assert cli_bench.main(["--suite", "highway", "--json", str(out), "--data", str(tmp_path / "none")]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
@@ -80,15 +80,16 @@ def _fake_suites(monkeypatch, fm=lambda quick, threads: {"fm": 1}) -> None:
     the keys the targets read from them are checked against real output in test_bench.py)."""
     _no_highway_env(monkeypatch)
     fake = _fake_results({})
-    monkeypatch.setattr("cosim.bench.run_all", lambda world, slot, quick: fake["cosim"])
-    monkeypatch.setattr("cosim.bench.bench_learned_traffic", lambda world, slot, quick: fake["agents"])
+    monkeypatch.setattr("cosim.bench.cosim_suite.run_all", lambda world, slot, quick: fake["cosim"])
+    monkeypatch.setattr("cosim.bench.cosim_suite.bench_learned_traffic",
+                        lambda world, slot, quick: fake["agents"])
     mpc = {**fake["mpc"], "ratio_learned": 0.07}
-    monkeypatch.setattr("cosim.bench_extras.bench_mpc_ratio", lambda world, slot, steps: mpc)
-    monkeypatch.setattr("cosim.bench_extras.bench_split", lambda: fake["split"])
+    monkeypatch.setattr("cosim.bench.extras.bench_mpc_ratio", lambda world, slot, steps: mpc)
+    monkeypatch.setattr("cosim.bench.extras.bench_split", lambda: fake["split"])
     monkeypatch.setattr("ppuu.bench.forward.bench_forward_models", fm)
     monkeypatch.setattr(cli_bench, "_print_cosim", lambda res: None)
     monkeypatch.setattr(cli_bench, "_print_agents", lambda res: None)
-    monkeypatch.setattr("cosim.world.get_world", lambda data: object())
+    monkeypatch.setattr("cosim.runtime.world.get_world", lambda data: object())
 
 
 def test_suite_all_writes_one_json_with_every_suite_and_the_targets(monkeypatch, capsys, tmp_path):
@@ -120,8 +121,8 @@ def test_suite_all_stopped_in_a_suite_keeps_the_figures_before_it(monkeypatch, t
 
 def test_cosim_counterpart_counts_the_vehicles_sumo_simulates(world):
     """The co-simulation side: SUMO-driven traffic, every vehicle in the network counted each step."""
-    from cosim.bench import _busy_vehicle
-    from cosim.bench_highway import bench_cosim_sumo_vehicles
+    from cosim.bench.cosim_suite import _busy_vehicle
+    from cosim.bench.highway import bench_cosim_sumo_vehicles
 
     vid = _busy_vehicle(world, "0500-0515")
     r = bench_cosim_sumo_vehicles(world, "0500-0515", vid, 10)
@@ -133,7 +134,7 @@ def test_cosim_counterpart_counts_the_vehicles_sumo_simulates(world):
 
 @pytest.mark.skipif(not HAVE_HIGHWAY_ENV, reason='highway-env not installed (pip install -e ".[highway]")')
 def test_highway_env_tiny_real_run():
-    from cosim.bench_highway import HighwayEnvConfig, bench_highway_env
+    from cosim.bench.highway import HighwayEnvConfig, bench_highway_env
 
     r = bench_highway_env(HighwayEnvConfig(steps=5))
     assert r["version"].startswith("1.12")
@@ -145,8 +146,8 @@ def test_highway_env_tiny_real_run():
 
 @pytest.mark.slow
 def test_mpc_ratio_of_the_two_planners_on_recorded_observations(world):
-    """cosim.bench_extras.bench_mpc_ratio: one warm-up and one timed step each (~10-20 s: CFM-KM MPC)."""
-    from cosim.bench_extras import bench_mpc_ratio
+    """cosim.bench.extras.bench_mpc_ratio: one warm-up and one timed step each (~10-20 s: CFM-KM MPC)."""
+    from cosim.bench.extras import bench_mpc_ratio
 
     r = bench_mpc_ratio(world, "0500-0515", steps=1)
     ctl = r["detail"]["controllers"]
@@ -157,10 +158,10 @@ def test_mpc_ratio_of_the_two_planners_on_recorded_observations(world):
 
 @pytest.mark.slow
 def test_split_recomputation_is_timed_apart_from_reading_the_logs():
-    """cosim.bench_extras.bench_split on the committed list's three 15-minute recordings (recorded into
+    """cosim.bench.extras.bench_split on the committed list's three 15-minute recordings (recorded into
     the cache first where absent: minutes on a fresh machine)."""
-    from cosim.bench_extras import bench_split
-    from cosim.test_egos import DEFAULT_PATH, EgoList
+    from cosim.bench.extras import bench_split
+    from cosim.learn.egos import DEFAULT_PATH, EgoList
 
     r = bench_split()
     assert r["slots"] == list(EgoList.load(DEFAULT_PATH).slots)  # the committed list's 3 slots

@@ -13,7 +13,7 @@ from cosim.cli import campaign
 
 @pytest.fixture(scope="module")
 def tiny_ds(slot_dir, tmp_path_factory) -> Path:
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     out = tmp_path_factory.mktemp("campaign") / "ds"
     build(BuildConfig(slots=("0500-0515",), out=out, data_dir=Path(slot_dir), max_vehicles=12, progress=False,

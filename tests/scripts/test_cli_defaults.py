@@ -8,7 +8,7 @@ import dataclasses
 
 def test_make_dataset_defaults_are_the_build_configs():
     from cosim.cli.make_dataset import parse_args
-    from cosim.dataset_build import BuildConfig
+    from cosim.learn.dataset_build import BuildConfig
 
     cfg = BuildConfig(slots=("0500-0515",), out="x")
     ep = parse_args(["episodes", "--out", "x"])
@@ -20,7 +20,7 @@ def test_make_dataset_defaults_are_the_build_configs():
 
 def test_train_policy_closed_loop_defaults_are_the_validators():
     from cosim.cli.train_policy import build_parser
-    from cosim.closed_loop import ClosedLoopConfig
+    from cosim.learn.closed_loop import ClosedLoopConfig
 
     args = build_parser().parse_args(["--method", "cfm-km-pl", "--fm", "cfm-km-cpu", "--synthetic",
                                       "--out", "x"])
@@ -31,7 +31,7 @@ def test_train_policy_closed_loop_defaults_are_the_validators():
 
 def test_dagger_flags_are_the_round_configs_fields():
     from cosim.cli.dagger import build_parser
-    from cosim.dagger import DaggerConfig
+    from cosim.learn.dagger import DaggerConfig
 
     args = vars(build_parser().parse_args(["--out", "x"]))
     want = dataclasses.asdict(DaggerConfig())

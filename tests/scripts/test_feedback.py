@@ -22,7 +22,8 @@ def _one_line(text: str) -> str:
 def test_gui_without_a_display_is_one_line_exit_2(monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr("cosim.world.get_world", lambda *a, **k: pytest.fail("loaded data before refusing"))
+    monkeypatch.setattr("cosim.runtime.world.get_world",
+                        lambda *a, **k: pytest.fail("loaded data before refusing"))
     assert run_cosim.main(["--gui", "--controller", "expert", "--episodes", "1"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("error: --gui needs a display") and "use --video" in line
@@ -30,7 +31,8 @@ def test_gui_without_a_display_is_one_line_exit_2(monkeypatch, capsys):
 
 def test_backend_ray_without_ray_is_one_line_exit_2(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
-    monkeypatch.setattr("cosim.world.get_world", lambda *a, **k: pytest.fail("loaded data before refusing"))
+    monkeypatch.setattr("cosim.runtime.world.get_world",
+                        lambda *a, **k: pytest.fail("loaded data before refusing"))
     assert run_cosim.main(["--backend", "ray", "--controller", "expert", "--episodes", "1"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("error: --backend ray needs Ray")
@@ -102,7 +104,7 @@ def test_episode_lines_go_above_the_bar_and_the_bar_shows_steps(slot_dir, monkey
     bar is given the running episode's step."""
     import tqdm
 
-    import cosim.evaluate as evaluate
+    import cosim.eval.evaluate as evaluate
 
     written, steps = [], []
     real_write = tqdm.tqdm.write

@@ -1,4 +1,4 @@
-"""scripts/policy_crash_table.py: seeds from the checkpoint hash, mean ± std over them (cosim.tables)."""
+"""scripts/policy_crash_table.py: seeds from the checkpoint hash, mean ± std over them (cosim.eval.tables)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import csv
 import json
 from pathlib import Path
 
-from cosim.results import EpisodeKey, EpisodeResult, append_result
-from cosim.specs import file_hash
+from cosim.runtime.results import EpisodeKey, EpisodeResult, append_result
+from cosim.runtime.specs import file_hash
 from ppuu.models.policy import ASSETS
 
 ROOT = Path(__file__).resolve().parents[2]

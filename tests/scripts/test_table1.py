@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 
 from cosim.cli import table1  # scripts/table1.py runs it
-from cosim.results import EpisodeKey, EpisodeResult
-from cosim.specs import file_hash
-from cosim.test_egos import FORMAT, VERSION
+from cosim.learn.egos import FORMAT, VERSION
+from cosim.runtime.results import EpisodeKey, EpisodeResult
+from cosim.runtime.specs import file_hash
 from ppuu.models.policy import ASSETS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -134,7 +134,8 @@ def _record(method, traffic, seed, vid, outcome, tc=0, tor=0, controller=None):
 
 
 def test_table_and_plot_from_synthetic_records(tmp_path):
-    from cosim.tables import markdown_table
+    from cosim.eval.table_writers import render
+    from cosim.eval.tables import table
 
     # cfm-km-pl in cfm-km-pl traffic: seed 1 fails 2 of 4 (one collision, one off-road), seed 2 1 of 4
     # (a timeout); traffic crashes 4 and 0 in total.  idm in capped dfm-km-mpc traffic: 1 timeout (not a
@@ -164,7 +165,7 @@ def test_table_and_plot_from_synthetic_records(tmp_path):
         0.7071, abs=1e-3)
     assert (b.seeds, b.episodes, b.capped, b.failure.mean, b.timeout.mean) == ((1,), (2,), 20, 50.0, 50.0)
     assert b.traffic_off_road.mean == 3.0
-    text = markdown_table(summaries, traffic_columns=True)
+    text = render(table(summaries, traffic_columns=True), "md")
     assert "| cfm-km-pl | cfm-km-pl | 2 | 4 | full | 37.5 ± 17.7 | [12.5, 75.0] | 3 / 8 | [13.7, 69.4] | " \
            "12.5 ± 17.7 | 12.5 ± 17.7 | 12.5 ± 17.7 | 0.50 ± 0.71 | 0.00 ± 0.00 | 1-10 (range) |" in text
     assert "| idm | dfm-km-mpc | 1 | 2 | ≤ 20 | 50.0 ± 0.0 | [0.0, 100.0] | 1 / 2 | [9.5, 90.5] |" in text

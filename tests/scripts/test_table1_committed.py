@@ -1,6 +1,6 @@
 """table1 --report over the committed records finds every record it found when they were written.
 
-The keys of a grid are made from its specs (`cosim.keys.episode_key`: controller name, the hash of the
+The keys of a grid are made from its specs (`cosim.runtime.keys.episode_key`: controller name, the hash of the
 weights each ego and traffic policy loads, the predictor, the cap, the protocol) and the world's data
 identity.  Each committed table (docs/data/table1/*.md) was written with its arguments in NAME.config.json,
 which also says how many of the grid's episodes it counted; rebuilding it from the committed records must
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.results import read_results
+from cosim.runtime.results import read_results
 
 ROOT = Path(__file__).resolve().parents[2]
 TABLES = ROOT / "docs" / "data" / "table1"
@@ -40,8 +40,8 @@ def _argv(arguments: dict, out: Path, table: Path) -> list[str]:
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.name.removesuffix(".config.json") for c in CONFIGS])
 def test_the_report_over_the_committed_records_counts_every_episode_of_its_grid(config, tmp_path, monkeypatch,
                                                                                 load_script, capsys):
-    import cosim.test_egos
-    import cosim.world
+    import cosim.learn.egos
+    import cosim.runtime.world
 
     committed = json.loads(config.read_text())
     arguments = committed["arguments"]
@@ -50,8 +50,8 @@ def test_the_report_over_the_committed_records_counts_every_episode_of_its_grid(
     for r in read_results(records):
         ident = {"data_hash": r.data_hash, "net_hash": r.net_hash}
         assert identity.setdefault(r.slot, ident) == ident, f"{records}: two data identities for {r.slot}"
-    monkeypatch.setattr(cosim.test_egos.EgoList, "data_dir", lambda self, slots: tmp_path)
-    monkeypatch.setattr(cosim.world.World, "identity", lambda self, slot: identity[slot])
+    monkeypatch.setattr(cosim.learn.egos.EgoList, "data_dir", lambda self, slots: tmp_path)
+    monkeypatch.setattr(cosim.runtime.world.World, "identity", lambda self, slot: identity[slot])
 
     out = tmp_path / "records.jsonl"
     shutil.copyfile(records, out)  # the report reads them; the committed file is never opened for append

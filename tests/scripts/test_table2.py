@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.mark.slow  # builds a dataset, loads five models, runs CFM-KM MPC: ~1-2 min
 def test_table2_times_every_row_and_the_opt_in_settings(slot_dir, tmp_path, load_script):
-    from cosim.dataset_build import BuildConfig, build
+    from cosim.learn.dataset_build import BuildConfig, build
 
     data = tmp_path / "ds"
     build(BuildConfig(slots=("0500-0515",), out=data, data_dir=Path(slot_dir), max_vehicles=60,

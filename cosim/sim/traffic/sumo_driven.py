@@ -1,0 +1,91 @@
+"""SUMO-driven traffic: vehicles enter as the log has them, then SUMO's own models drive them.
+
+A vehicle is inserted at its first logged frame, position and speed (one `moveToXY` with keepRoute 1, which
+puts it on its lane of the route), and from the next step on SUMO's car-following and lane-change models
+(Krauss and LC2013 by default; `SumoConfig.car_follow_model` and the sublane model are session
+options) drive it to the end of the network, where it arrives and leaves.  It sees the ego and reacts to it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cosim.sim.drivers import LateralSpeedLimiter, VehicleMix
+from cosim.sim.sumo import SumoSession, VehicleStates
+from cosim.sim.traffic.base import VCLASS_TYPES, install_routes_and_types, route_for
+from cosim.sim.traffic.log import LogIndex
+from cosim.sim.traffic.replay import sumo_id
+
+DEFAULT_SPEED_MODE = 31
+DEFAULT_LANE_CHANGE_MODE = 1621
+
+
+class SumoProvider:
+    """Owns the logged vehicles in `vehicle_ids`; inserts them from the log, then SUMO drives."""
+
+    name = "sumo"
+
+    def __init__(self, session: SumoSession, log: LogIndex, vehicle_ids) -> None:
+        self.session = session
+        self.log = log
+        self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
+        self._rows = log.view(self.vehicle_ids)
+        self._entered: set[int] = set()
+        self._pending_release: list[tuple[str, float]] = []
+        self.driving: list[str] = []
+        # LC2013 slides slow cars sideways at up to 1.2 m/s (a crab walk the recorder measured); the same
+        # speed-dependent cap on lateral speed as in the recordings keeps lane changes car-like.
+        self._lateral = LateralSpeedLimiter(VehicleMix())
+        install_routes_and_types(session)
+
+    def place(self, frame: int) -> None:
+        veh = self.session.sim.vehicle
+        alive = self._alive if self._pending_release else set()
+        for sid, speed in self._pending_release:  # inserted last step: hand over to SUMO's models
+            if sid in alive:
+                # A speed set before insertion is lost; set it now that the vehicle is on the road.
+                veh.setPreviousSpeed(sid, speed)
+                veh.setSpeedMode(sid, DEFAULT_SPEED_MODE)
+                veh.setLaneChangeMode(sid, DEFAULT_LANE_CHANGE_MODE)
+                veh.setSpeed(sid, -1)
+        self._pending_release = []
+        rows = self._rows.at(frame)
+        new = rows.first | ~np.isin(rows.vehicle_id, list(self._entered))
+        for i in np.flatnonzero(new):
+            vid = int(rows.vehicle_id[i])
+            if vid in self._entered:
+                continue
+            self._entered.add(vid)
+            track = self.log.track(vid)
+            sid = sumo_id(vid)
+            x, y = rows.front[i]
+            veh.add(sid, route_for(x, int(track.lane[0])), typeID=VCLASS_TYPES.get(int(track.v_class), "car"),
+                    depart="now", departSpeed="0")
+            veh.setLength(sid, float(rows.length[i]))
+            veh.setWidth(sid, float(rows.width[i]))
+            veh.setSpeedMode(sid, 0)
+            veh.setLaneChangeMode(sid, 0)
+            veh.moveToXY(sid, "", -1, float(x), float(y), angle=float(rows.angle[i]), keepRoute=1)
+            self._pending_release.append((sid, float(rows.speed[i])))
+
+    @property
+    def entered(self) -> int:
+        """Vehicles this provider has driven so far."""
+        return len(self._entered)
+
+    @property
+    def _alive(self) -> set[str]:
+        return set(self.session.sim.vehicle.getIDList())
+
+    def observe(self) -> VehicleStates:
+        alive = self._alive
+        before = self.driving
+        self.driving = [sumo_id(v) for v in sorted(self._entered) if sumo_id(v) in alive]
+        states = self.session.read_state(self.driving)
+        gone = set(before) - set(self.driving)
+        self._lateral.update(self.session.sim.vehicle, list(states.ids), states.speed, gone)
+        return states
+
+    def close(self) -> None:
+        self._entered = set()
+        self.driving = []

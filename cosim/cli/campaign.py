@@ -187,7 +187,8 @@ def record_check(run: PlannedRun, path: Path, leg: dict) -> None:
     from ppuu.control.policy import CHECK_BATCH, load_check_batch, resolve_fm
     from ppuu.models import load_forward_model
     from ppuu.models.policy import load_policy, save_policy
-    from ppuu.train.policy import PolicyTrainConfig, check_metrics
+    from ppuu.train.policy import check_metrics
+    from ppuu.train.policy_config import PolicyTrainConfig
 
     torch.set_num_threads(1)
     policy = load_policy(path)

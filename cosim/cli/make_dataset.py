@@ -160,7 +160,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_build_net(args: argparse.Namespace) -> int:
-    from cosim.sim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError, build_network
+    from cosim.sim.net_build import build_network
+    from cosim.sim.network import DEFAULT_NET, HOV_NET, I80_DIR, NetworkError
 
     sources = args.sources or str(I80_DIR)
     out_dir = Path(args.out_dir or sources)

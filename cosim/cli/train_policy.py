@@ -108,14 +108,8 @@ def main(argv=None) -> int:
     from ppuu.models.policy import policy_config
     from ppuu.train.common import FlagError, TensorBoardLogs, training_device
     from ppuu.train.forward import SyntheticSource, open_dataset_source
-    from ppuu.train.policy import (
-        LOGGED_WORLDS,
-        check_metrics,
-        check_world,
-        train_config,
-        train_policy,
-        world_fm_variant,
-    )
+    from ppuu.train.policy import check_metrics, train_policy
+    from ppuu.train.policy_config import LOGGED_WORLDS, check_world, train_config, world_fm_variant
 
     try:
         device = training_device(args.device, args.threads, args.minutes)

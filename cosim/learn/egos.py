@@ -183,11 +183,12 @@ class SplitConfig:
 
 def recomputed_split(world, config: SplitConfig) -> tuple[np.ndarray, np.ndarray]:
     """(episodes (E, 3) int64: slot index, vehicle id, first valid frame; split codes (E,) int8) exactly as
-    `cosim.learn.dataset_build.build` makes them (the same `slot_episodes` and `split_codes`, without
-    rendering anything)."""
+    `cosim.learn.dataset_build.build` makes them (the same `cosim.learn.log_episodes.slot_episodes` and
+    `split_codes`, without rendering anything)."""
     from collections import defaultdict
 
-    from cosim.learn.dataset_build import slot_episodes, split_codes
+    from cosim.learn.dataset_build import split_codes
+    from cosim.learn.log_episodes import slot_episodes
 
     counts: dict = defaultdict(int)
     eps = []
@@ -212,7 +213,7 @@ def write_test_egos(dataset: str | Path | None, out: str | Path = DEFAULT_PATH,
     from cosim.record import default_slot_path
     from cosim.runtime.world import World
     from ppuu.checkpoints import sha256_file
-    from ppuu.dataset import SPLITS
+    from ppuu.dataset_store import SPLITS
 
     if dataset is not None:
         root = Path(dataset)
@@ -310,7 +311,7 @@ def split_egos(split: str, per_slot: int, egos_file: str | Path | None = None,
     order (the first recorded minutes are an emptier road than the rest).  data: the directory of the
     list's trajectories files (None: the recordings, `EgoList.data_dir`), checked."""
     from cosim.runtime.world import get_world
-    from ppuu.dataset import SPLITS
+    from ppuu.dataset_store import SPLITS
 
     if split not in SPLITS:
         raise InputError(f"split {split!r}: one of {', '.join(SPLITS)}")

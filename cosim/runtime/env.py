@@ -4,11 +4,11 @@ controller-driven traffic, on the co-simulation's one loop (`cosim.runtime.episo
     env = gym.make("cosim/I80-v0", config={"observation": {"type": "image+vector"},
                                            "normalise_actions": True, "reward": {"speed": 1.0}})
 
-Configuration (highway-env's style: one `config` dict, `DEFAULT_CONFIG` and the dataclasses below say what
-every key means and its unit).  The keyword arguments slot, traffic, max_steps and normalise_actions are
-shorthands of the config's keys of those names (giving one both ways is an error); an unknown key or a bad
-value is a `cosim.errors.InputError` (a ValueError) of one line naming it: "config['reward']: unknown
-key 'sped'; known: ...".
+Configuration (`cosim.runtime.env_config`; highway-env's style: one `config` dict, `DEFAULT_CONFIG` and
+the dataclasses there say what every key means and its unit).  The keyword arguments slot, traffic,
+max_steps and normalise_actions are shorthands of the config's keys of those names (giving one both ways is
+an error); an unknown key or a bad value is a `cosim.errors.InputError` (a ValueError) of one line naming
+it: "config['reward']: unknown key 'sped'; known: ...".
 
 Observation (`ObservationConfig.type`):
   "rasters" (default, a Dict): rasters (20, 4, 117, 24) uint8, the last 20 ego rasters (lanes, vehicles,
@@ -20,10 +20,10 @@ Observation (`ObservationConfig.type`):
             crops the padding away).
   "vector"  (a Box (7 + 6 * neighbours,) float32, every entry scaled to about [-1, 1], clipped to
             +-VECTOR_BOUND): the structured fields a controller gets (`ppuu.observation.Observation`),
-            `vector_features` names them: the ego's speed, acceleration, yaw rate, lane offset, heading
-            relative to its lane, place across the road and along it; then the `neighbours` nearest
-            vehicles within 60 m, each (present, dx, dy, dvx, dvy, length) in the ego's frame (x ahead, y
-            left), nearest first, zero rows where there are fewer.
+            `cosim.runtime.env_observations.vector_features` names them: the ego's speed, acceleration,
+            yaw rate, lane offset, heading relative to its lane, place across the road and along it; then
+            the `neighbours` nearest vehicles within 60 m, each (present, dx, dy, dvx, dvy, length) in the
+            ego's frame (x ahead, y left), nearest first, zero rows where there are fewer.
   "image+vector": a Dict of both ("image", "vector"): SB3's `MultiInputPolicy`.
 Action: Box (a0, a1): acceleration [m/s^2] in [-9, 4.5] and turning strength [rad/s] in [-1, 1]
 (ppuu.kinematics.ACTION_LOW / ACTION_HIGH); with normalise_actions=True a Box [-1, 1]^2 mapped affinely
@@ -46,10 +46,10 @@ ego; without options the env's seeded generator draws one of the slot's episode 
 config's `vehicles`).  Both values must be integers (31 or 31.0, not 31.7); any other option key is a
 ValueError naming the known ones.
 
-render_mode="rgb_array": a top-down view of the road around the ego (`render_topdown`: 224 x 512 px, 5
-px/m, x to the right, the ego orange, the other cars grey, lane markings dark grey), or with config
-"render": "raster" the ego's raster (351 x 72 px, PPUU's colours).  `gymnasium.wrappers.RecordVideo`
-records either (it needs moviepy).
+render_mode="rgb_array": a top-down view of the road around the ego
+(`cosim.runtime.env_topdown.render_topdown`: 224 x 512 px, 5 px/m, x to the right, the ego orange, the
+other cars grey, lane markings dark grey), or with config "render": "raster" the ego's raster (351 x 72
+px, PPUU's colours).  `gymnasium.wrappers.RecordVideo` records either (it needs moviepy).
 
 After an error inside a step (a non-finite action, a failed simulation) or a failed `reset` (bad options,
 a vehicle logged too briefly, a start frame without context) no episode is running: every further `step`
@@ -60,35 +60,25 @@ libsumo, the others over TraCI: `cosim.sim.sumo`); `AsyncVectorEnv` works with e
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, field, fields
-from functools import lru_cache
+from dataclasses import asdict
 
 import gymnasium as gym
 import numpy as np
 
 from cosim.errors import InputError
+from cosim.runtime.env_config import SPEED_REF, EnvConfig, ObservationConfig, env_config
+from cosim.runtime.env_observations import VECTOR_BOUND, image_observation, vector_observation
+from cosim.runtime.env_topdown import render_topdown
 from cosim.runtime.episode import Episode, EpisodeConfig
 from cosim.runtime.keys import episode_key
 from cosim.runtime.specs import ControllerSpec
-from ppuu.kinematics import ACTION_HIGH, ACTION_LOW, DT
-from ppuu.observation import CENTRE, CONTEXT, REAR, shift
+from ppuu.kinematics import ACTION_HIGH, ACTION_LOW
+from ppuu.observation import CONTEXT
 from ppuu.raster_spec import DEFAULT_SPEC
 
 STATE_LOW = np.array([-1000.0, -200.0, -1.0, -1.0, -60.0], dtype=np.float32)
 """Bounds of a state row (x, y [m], u_x, u_y, v [m/s]): well beyond the network and any speed."""
 STATE_HIGH = np.array([2000.0, 200.0, 1.0, 1.0, 100.0], dtype=np.float32)
-LANE_WEIGHT = 0.2
-OFFROAD_WEIGHT = 1.0
-SPEED_REF = 30.0
-"""[m/s] (108 km/h): a speed reward of weight w pays w per step at this speed."""
-RASTER_COLUMNS = DEFAULT_SPEC.cols
-"""Columns of a raster (24); an image observation pads them to its width."""
-VECTOR_BOUND = 10.0
-"""Every entry of the vector observation is clipped to +-this (scaled entries are about +-1)."""
-LANE_HALF_WIDTH = 1.85
-"""[m]: half a 3.7 m lane, the scale of the lane offset in the vector observation."""
-OBSERVATION_TYPES = ("rasters", "image", "vector", "image+vector")
-RENDER_VIEWS = ("topdown", "raster")
 
 
 def _one_thread_after_fork() -> None:
@@ -102,330 +92,6 @@ def _one_thread_after_fork() -> None:
 
 
 os.register_at_fork(after_in_child=_one_thread_after_fork)
-
-
-# -- configuration ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ObservationConfig:
-    """What the agent observes (the module docstring shows each type's space)."""
-
-    type: str = "rasters"
-    """'rasters' (a Dict of the 20 rasters and states), 'image', 'vector' or 'image+vector'."""
-    frames: int = 4
-    """Rasters stacked in an image observation (its channels: 4 * frames, fewer than its width and
-    than 117, or SB3 takes the image for channels-last)."""
-    stride: int = 1
-    """Frames [of 0.1 s] between the stacked rasters (1: consecutive); 1 + stride * (frames - 1) <= 20."""
-    width: int = 36
-    """Columns of an image observation: the raster's 24 and zero columns on both sides (36: SB3's
-    minimum for `CnnPolicy`; 24: no padding)."""
-    neighbours: int = 6
-    """Nearest vehicles in the vector observation (6 entries each)."""
-
-    def check(self) -> None:
-        where = "config['observation']"
-        _choice(self.type, OBSERVATION_TYPES, f"{where}['type']")
-        for name in ("frames", "stride", "width"):
-            _positive_int(getattr(self, name), f"{where}[{name!r}]")
-        _nonnegative_int(self.neighbours, f"{where}['neighbours']")
-        if 1 + self.stride * (self.frames - 1) > CONTEXT:
-            raise InputError(f"{where}: frames {self.frames} every {self.stride} span more than the "
-                             f"{CONTEXT} rasters kept (1 + stride * (frames - 1) <= {CONTEXT})")
-        if self.width < RASTER_COLUMNS or (self.width - RASTER_COLUMNS) % 2:
-            raise InputError(f"{where}['width']: {RASTER_COLUMNS} or more, padded equally on both sides "
-                             f"(an even excess), got {self.width}")
-        if 4 * self.frames >= min(self.width, DEFAULT_SPEC.rows):
-            raise InputError(f"{where}: {4 * self.frames} channels (4 * frames) must be fewer than the "
-                             f"width {self.width}, or SB3 takes the image for channels-last")
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    """Weights of the reward terms (module docstring): costs are per step, crash and success once."""
-
-    proximity: float = 1.0
-    """Weight of PPUU's proximity cost (in [0, 1] per step)."""
-    lane: float = LANE_WEIGHT
-    """Weight of PPUU's lane cost (in [0, 1] per step)."""
-    offroad: float = OFFROAD_WEIGHT
-    """Weight of PPUU's off-road cost (in [0, 1] per step)."""
-    speed: float = 0.0
-    """Reward per step at SPEED_REF (30 m/s), linear in the speed [per step per SPEED_REF]."""
-    crash: float = 0.0
-    """Penalty at a collision or leaving the road (the step that ends the episode)."""
-    success: float = 0.0
-    """Bonus at reaching the success line."""
-
-    def check(self) -> None:
-        for f in fields(self):
-            _finite(getattr(self, f.name), f"config['reward'][{f.name!r}]")
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Everything `gym.make("cosim/I80-v0", config={...})` accepts (`DEFAULT_CONFIG` as a dict)."""
-
-    slot: str = "0500-0515"
-    """NGSIM slot whose log drives the traffic and gives the egos."""
-    traffic: str = "replay"
-    """Traffic mix (`run_cosim.py --traffic`'s grammar)."""
-    max_steps: int | None = 1500
-    """Controlled steps [of 0.1 s] before a timeout (truncated); None: the log's end only."""
-    success_x: float | None = None
-    """The ego succeeds when its front passes this x [m] (inf: survive the timeout); None: the strict
-    protocol's line (`cosim.runtime.episode.SUCCESS_X`, 466.9 m)."""
-    vehicles: tuple[int, ...] | None = None
-    """Ids of the egos a reset without options draws from (None: every episode vehicle of the slot)."""
-    normalise_actions: bool = False
-    """Action space [-1, 1]^2, mapped affinely onto the physical bounds."""
-    observation: ObservationConfig = field(default_factory=ObservationConfig)
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    render: str = "topdown"
-    """What render() draws with render_mode='rgb_array': 'topdown' or 'raster'."""
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-DEFAULT_CONFIG: dict = EnvConfig().to_dict()
-"""The configuration's keys and defaults (nested dicts for 'observation' and 'reward')."""
-
-
-def _choice(value, options, where: str) -> None:
-    if not isinstance(value, str) or value not in options:
-        raise InputError(f"{where}: one of {', '.join(options)}, got {value!r}")
-
-
-def _positive_int(value, where: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise InputError(f"{where}: a positive integer, got {value!r}")
-
-
-def _nonnegative_int(value, where: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise InputError(f"{where}: an integer >= 0, got {value!r}")
-
-
-def _finite(value, where: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) \
-            or not np.isfinite(value):
-        raise InputError(f"{where}: a finite number, got {value!r}")
-
-
-def _section(cls, given, where: str):
-    """cls(**given) for a nested section, refusing unknown keys with one line naming them."""
-    if isinstance(given, cls):
-        return given
-    if not isinstance(given, dict):
-        raise InputError(f"{where}: a dict, got {type(given).__name__}")
-    known = [f.name for f in fields(cls)]
-    unknown = sorted(set(given) - set(known), key=str)
-    if unknown:
-        raise InputError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; known: "
-                         f"{', '.join(known)}")
-    return cls(**given)
-
-
-def env_config(config: dict | None = None, **shorthands) -> EnvConfig:
-    """The checked `EnvConfig` of a config dict (missing keys take their defaults; nested 'observation'
-    and 'reward' dicts may give some of their keys) and the constructor's shorthand keywords (None: not
-    given).  InputError, one line naming the key, on an unknown key or a bad value."""
-    if config is not None and not isinstance(config, dict):
-        raise InputError(f"config: a dict, got {type(config).__name__}")
-    config = dict(config or {})
-    for name, value in shorthands.items():
-        if value is None:
-            continue
-        if name in config and config[name] != value:
-            raise InputError(f"config: {name} given twice (keyword {value!r}, config {config[name]!r})")
-        config[name] = value
-    known = [f.name for f in fields(EnvConfig)]
-    unknown = sorted(set(config) - set(known), key=str)
-    if unknown:
-        raise InputError(f"config: unknown key(s) {', '.join(map(repr, unknown))}; known: {', '.join(known)}")
-    if "observation" in config:
-        config["observation"] = _section(ObservationConfig, config["observation"], "config['observation']")
-    if "reward" in config:
-        config["reward"] = _section(RewardConfig, config["reward"], "config['reward']")
-    if config.get("vehicles") is not None:
-        vehicles = config["vehicles"]
-        if isinstance(vehicles, str | bytes) or not hasattr(vehicles, "__iter__"):
-            raise InputError(f"config['vehicles']: a list of vehicle ids, got {vehicles!r}")
-        vehicles = tuple(vehicles)
-        for v in vehicles:
-            _nonnegative_int(v, "config['vehicles']")
-        if not vehicles:
-            raise InputError("config['vehicles']: an empty list (None: every episode vehicle)")
-        config["vehicles"] = tuple(int(v) for v in vehicles)
-    cfg = EnvConfig(**config)
-    if not isinstance(cfg.slot, str):
-        raise InputError(f"config['slot']: a slot name such as '0500-0515', got {cfg.slot!r}")
-    if not isinstance(cfg.traffic, str):
-        raise InputError(f"config['traffic']: a traffic mix such as 'replay', got {cfg.traffic!r}")
-    if cfg.max_steps is not None:
-        _positive_int(cfg.max_steps, "config['max_steps']")
-    if cfg.success_x is not None and (isinstance(cfg.success_x, bool)
-                                      or not isinstance(cfg.success_x, int | float | np.integer | np.floating)
-                                      or np.isnan(cfg.success_x)):
-        raise InputError(f"config['success_x']: a number [m] (inf: none) or None, got {cfg.success_x!r}")
-    if not isinstance(cfg.normalise_actions, bool | np.bool_):
-        raise InputError(f"config['normalise_actions']: True or False, got {cfg.normalise_actions!r}")
-    _choice(cfg.render, RENDER_VIEWS, "config['render']")
-    cfg.observation.check()
-    cfg.reward.check()
-    return cfg
-
-
-# -- observations ----------------------------------------------------------------------------------
-
-
-def vector_features(neighbours: int) -> tuple[str, ...]:
-    """Names of the vector observation's entries (with `neighbours` nearest vehicles), in order, each
-    with its scale: entry = quantity / scale."""
-    ego = ("speed/30m/s", "accel/9m/s2", "yaw_rate/1rad/s", "lane_offset/1.85m", "lane_heading_error/0.5rad",
-           "road_y/half_width", "road_x/length")
-    per = ("present", "dx/50m", "dy/10m", "dvx/10m/s", "dvy/10m/s", "length/10m")
-    return ego + tuple(f"n{k}.{p}" for k in range(neighbours) for p in per)
-
-
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Signed angle [rad] from unit vector a to unit vector b (+ counter-clockwise, i.e. left)."""
-    return float(np.arctan2(a[0] * b[1] - a[1] * b[0], a[0] * b[0] + a[1] * b[1]))
-
-
-def vector_observation(obs, bounds, neighbours: int) -> np.ndarray:
-    """The vector observation (7 + 6 * neighbours,) float32 of agent 0 of a `ppuu.observation.Observation`
-    on a road of `bounds` (x0, y0, x1, y1) [m] (`vector_features` names the entries)."""
-    states = obs.states[0]
-    x, y, ux, uy, v = (float(s) for s in states[-1])
-    u = np.array([ux, uy])
-    prev = states[-2] if len(states) > 1 else states[-1]
-    accel = (v - float(prev[4])) / DT
-    yaw_rate = _angle(np.asarray(prev[2:4], float), u) / DT
-    heading_error = _angle(np.asarray(obs.lane_heading[0], float), u)
-    x0, y0, x1, y1 = bounds
-    ego = [v / SPEED_REF, accel / 9.0, yaw_rate, float(obs.lane_offset[0]) / LANE_HALF_WIDTH,
-           heading_error / 0.5, (y - 0.5 * (y0 + y1)) / (0.5 * (y1 - y0)), (x - x0) / (x1 - x0)]
-    out = np.zeros(7 + 6 * neighbours)
-    out[:7] = ego
-    nb = obs.neighbours
-    valid = np.asarray(nb.valid[0], bool)
-    if neighbours and valid.any():
-        centre = shift(np.array([x, y]), u, float(obs.length[0]), REAR, CENTRE)
-        left = np.array([-uy, ux])
-        d = np.asarray(nb.centre[0], float)[valid] - centre
-        dx, dy = d @ u, d @ left
-        vel = np.asarray(nb.heading[0], float)[valid] * np.asarray(nb.speed[0], float)[valid, None] - v * u
-        order = np.argsort(dx * dx + dy * dy, kind="stable")[:neighbours]
-        rows = np.stack([np.ones(len(order)), dx[order] / 50.0, dy[order] / 10.0, (vel[order] @ u) / 10.0,
-                         (vel[order] @ left) / 10.0, np.asarray(nb.length[0], float)[valid][order] / 10.0], 1)
-        out[7 : 7 + rows.size] = rows.ravel()
-    return np.clip(out, -VECTOR_BOUND, VECTOR_BOUND).astype(np.float32)
-
-
-def image_observation(rasters: np.ndarray, frames: int, stride: int, width: int) -> np.ndarray:
-    """(4 * frames, 117, width) uint8: of the rasters (CONTEXT, 4, 117, 24) (oldest first) the last
-    `frames`, `stride` apart, oldest first, stacked along the channels and padded with zero columns."""
-    last = len(rasters) - 1
-    picked = rasters[[last - stride * (frames - 1 - j) for j in range(frames)]]
-    img = picked.reshape(frames * picked.shape[1], *picked.shape[2:])
-    pad = (width - img.shape[-1]) // 2
-    if pad:
-        img = np.pad(img, ((0, 0), (0, 0), (pad, pad)))
-    return np.ascontiguousarray(img)
-
-
-# -- the top-down view -----------------------------------------------------------------------------
-
-TOPDOWN_PX_PER_M = 5
-"""Scale of the top-down view [px/m]."""
-TOPDOWN_SIZE = (224, 512)
-"""(rows, columns) of the top-down view [px]: 44.8 m across the road (all of it), 102.4 m along; both
-multiples of 16, as video encoders like."""
-TOPDOWN_COLOURS = {"offroad": (196, 212, 190), "road": (235, 235, 235), "marking": (89, 89, 89),
-                   "other": (140, 140, 156), "ego": (255, 127, 14)}
-"""RGB of the top-down view (the cars' are the video's: `cosim.eval.video.CONTROLLER_COLOURS`)."""
-
-
-@lru_cache(maxsize=4)
-def _road_image(roadmap) -> tuple[np.ndarray, float, float]:
-    """(image (rows, cols, 3) uint8 of the whole network at TOPDOWN_PX_PER_M, x of column 0's left edge,
-    y of row 0's top edge [m]): drivable area, off-road and lane markings (dashed ones 3 m on, 9 m off).
-    Drawn once per road map (about a second)."""
-    ppm = TOPDOWN_PX_PER_M
-    x0, y0, x1, y1 = (float(b) for b in roadmap.bounds)
-    rows = TOPDOWN_SIZE[0]
-    top = 0.5 * (y0 + y1) + rows / (2 * ppm)
-    left = x0 - TOPDOWN_SIZE[1] / ppm
-    cols = int(np.ceil((x1 - left) * ppm)) + TOPDOWN_SIZE[1]
-    xs = left + (np.arange(cols) + 0.5) / ppm
-    ys = top - (np.arange(rows) + 0.5) / ppm
-    gx, gy = np.meshgrid(xs, ys)
-    inside = np.asarray(roadmap.contains(np.stack([gx.ravel(), gy.ravel()], 1))).reshape(rows, cols)
-    img = np.empty((rows, cols, 3), dtype=np.uint8)
-    img[:] = TOPDOWN_COLOURS["offroad"]
-    img[inside] = TOPDOWN_COLOURS["road"]
-    for m in roadmap.markings:
-        pts = np.asarray(m.points, float)
-        seg = np.diff(pts, axis=0)
-        lengths = np.hypot(seg[:, 0], seg[:, 1])
-        s_start = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
-        for p, d, n, s0 in zip(pts[:-1], seg, lengths, s_start, strict=True):
-            t = np.arange(0.0, n, 0.5 / ppm)
-            if m.kind == "dashed":
-                t = t[np.mod(s0 + t, 12.0) < 3.0]
-            q = p + t[:, None] / max(n, 1e-9) * d
-            c = np.floor((q[:, 0] - left) * ppm).astype(int)
-            r = np.floor((top - q[:, 1]) * ppm).astype(int)
-            ok = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
-            img[r[ok], c[ok]] = TOPDOWN_COLOURS["marking"]
-    return img, left, top
-
-
-def _fill_box(img: np.ndarray, left: float, top: float, centre, heading, length: float, width: float,
-              colour) -> None:
-    """Paint the pixels of `img` (whose pixel (0, 0) has its top-left corner at x = left, y = top [m])
-    whose centres lie in the box."""
-    ppm = TOPDOWN_PX_PER_M
-    reach = 0.5 * float(np.hypot(length, width))
-    c0 = max(int(np.floor((centre[0] - reach - left) * ppm)), 0)
-    c1 = min(int(np.ceil((centre[0] + reach - left) * ppm)), img.shape[1])
-    r0 = max(int(np.floor((top - centre[1] - reach) * ppm)), 0)
-    r1 = min(int(np.ceil((top - centre[1] + reach) * ppm)), img.shape[0])
-    if c0 >= c1 or r0 >= r1:
-        return
-    px = left + (np.arange(c0, c1) + 0.5) / ppm - centre[0]
-    py = top - (np.arange(r0, r1) + 0.5) / ppm - centre[1]
-    gx, gy = np.meshgrid(px, py)
-    along = gx * heading[0] + gy * heading[1]
-    across = -gx * heading[1] + gy * heading[0]
-    inside = (np.abs(along) <= 0.5 * length) & (np.abs(across) <= 0.5 * width)
-    img[r0:r1, c0:c1][inside] = colour
-
-
-def render_topdown(roadmap, obs) -> np.ndarray:
-    """(224, 512, 3) uint8 RGB top-down view of agent 0 of a `ppuu.observation.Observation` and its
-    neighbours (the vehicles within 60 m of the ego: all the view holds but for its far corners when the
-    ego drives near an edge of the road): the whole width of the road, the ego in the middle of +-51.2 m
-    along x, x to the right, y up, TOPDOWN_PX_PER_M pixels a metre."""
-    road, left, top = _road_image(roadmap)
-    ppm = TOPDOWN_PX_PER_M
-    state = obs.states[0, -1]
-    heading = np.asarray(state[2:4], float)
-    length, width = float(obs.length[0]), float(obs.width[0])
-    centre = shift(np.asarray(state[:2], float), heading, length, REAR, CENTRE)
-    view_left = float(centre[0]) - 0.5 * TOPDOWN_SIZE[1] / ppm
-    c0 = int(np.clip(round((view_left - left) * ppm), 0, road.shape[1] - TOPDOWN_SIZE[1]))
-    img = road[:, c0 : c0 + TOPDOWN_SIZE[1]].copy()
-    view_left = left + c0 / ppm
-    nb = obs.neighbours
-    for k in np.flatnonzero(np.asarray(nb.valid[0], bool)).tolist():
-        _fill_box(img, view_left, top, nb.centre[0, k], nb.heading[0, k], float(nb.length[0, k]),
-                  float(nb.width[0, k]), TOPDOWN_COLOURS["other"])
-    _fill_box(img, view_left, top, centre, heading, length, width, TOPDOWN_COLOURS["ego"])
-    return img
 
 
 # -- the env ---------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""The I-80 road network: building it with netconvert, and `RoadMap`, its geometry in the world frame.
+"""The I-80 road network: where its files are, and `RoadMap`, its geometry in the world frame (the nets are
+built by `cosim.sim.net_build`; the geometry records are `cosim.sim.road_geometry`'s).
 
 World frame = SUMO network coordinates (DESIGN.md §4): x along the highway [m], 0 at the study-area
 entry; y to the left [m], 0 at the left edge of NGSIM lane 1 (HOV).  NGSIM lanes are numbered from the
@@ -21,18 +22,13 @@ this net every lane is straight except the ramp, whose one bend turns by 0.3°.
 from __future__ import annotations
 
 import functools
-import html
 import math
-import os
-import re
-import subprocess
-import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from cosim.errors import InputError
+from cosim.sim.road_geometry import LaneInfo, Marking, _halfway, _join_polylines, _offset_polyline, _readonly
 from ppuu.raster_spec import LANE_WIDTH
 
 I80_DIR = Path(__file__).resolve().parents[1] / "sumo_nets" / "i80"
@@ -47,18 +43,11 @@ STUDY_AREA_X = (0.0, 503.0)
 RAMP_LANE = 7
 """NGSIM Lane_ID of the on-ramp and of the auxiliary lane it becomes."""
 
-NETCONVERT_OPTIONS = ("--offset.disable-normalization", "true", "--no-turnarounds", "true")
-"""Pinned netconvert options.  Without disabling normalisation netconvert shifts the whole net so that
-its bounding box starts at 0 and y = 0 would no longer be the left edge of lane 1 (sumo-notes §2)."""
-
 HOV_LINE_KIND = "dashed"
 """Marking between NGSIM lanes 1 and 2.  The 2005 I-80 HOV lane was separated by a painted line, not a
 barrier; without a survey of the paint we draw it like the other lane lines (dashed)."""
 
 _ENTRY_NODE, _EXIT_NODE = "n_entry", "n_exit"
-_HEADER_RE = re.compile(r"<!--\s*generated (?:on|by)\b.*?-->\s*", re.DOTALL)
-_STAMP_RE = re.compile(r"generated on \S+ by ")
-_OUTPUT_FILE_RE = re.compile(r'(<output-file value=")[^"]*(")')
 _CHUNK = 4096  # points per vectorised block in locate/contains: bounds the (n, segments) temporaries
 
 
@@ -75,187 +64,12 @@ BUILD_NET_HINT = ("rebuild the bundled nets with `python scripts/make_dataset.py
                   "(installed: `i80-cosim make-dataset build-net`)")
 
 
-# -- building -------------------------------------------------------------------------------------
-
-
-def netconvert_command(sources_dir: str | Path, out_file: str | Path, hov: bool = False) -> list[str]:
-    """The netconvert command line that builds `out_file` from the plain-XML sources in `sources_dir`.
-
-    Input files are named relative to `sources_dir` (the command runs there), so the configuration
-    netconvert echoes into the output does not depend on where the repository lives.
-    """
-    import sumolib
-
-    sources_dir = Path(sources_dir)
-    edges = "i80_hov.edg.xml" if hov else "i80.edg.xml"
-    for name in ("i80.nod.xml", edges, "i80.con.xml"):
-        if not (sources_dir / name).is_file():
-            raise NetFileError(f"{sources_dir / name}: network source file missing")
-    binary = sumolib.checkBinary("netconvert")
-    if not os.path.isabs(binary) or not os.path.exists(binary):
-        raise NetworkError("netconvert not found: install SUMO with `pip install eclipse-sumo`")
-    return [
-        binary,
-        "--node-files", "i80.nod.xml",
-        "--edge-files", edges,
-        "--connection-files", "i80.con.xml",
-        "--output-file", str(out_file),
-        *NETCONVERT_OPTIONS,
-    ]
-
-
-def build_network(sources_dir: str | Path, out_file: str | Path, hov: bool = False) -> Path:
-    """Run netconvert on the I-80 sources; write `out_file` atomically and return its path.
-
-    hov=False builds i80.net.xml's content from i80.edg.xml, hov=True the HOV variant from
-    i80_hov.edg.xml.  Raises NetworkError with netconvert's messages if it fails.
-
-    Reproducible: the header comment is made canonical (`canonical_net_xml`: no timestamp, no
-    temporary path), so two builds of the same sources with the same SUMO give the same bytes; and an
-    existing `out_file` whose content below the header equals the new build is left untouched, so
-    rebuilding the committed nets (whose headers predate this and still carry a date) changes no byte,
-    and no sha256 that recordings and results hold as their net identity.
-    """
-    sources_dir = Path(sources_dir).resolve()
-    out_file = Path(out_file).resolve()
-    out_file.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out_file.name + ".", suffix=".tmp", dir=out_file.parent)
-    os.close(fd)
-    try:
-        cmd = netconvert_command(sources_dir, tmp, hov=hov)
-        env = dict(os.environ)
-        try:  # pointing SUMO_HOME at the installed data silences netconvert's warnings about it
-            import sumo
-
-            env.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-        except ImportError:  # pragma: no cover - eclipse-sumo provides both
-            pass
-        proc = subprocess.run(cmd, cwd=sources_dir, env=env, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise NetworkError(
-                f"netconvert failed on {sources_dir} (exit {proc.returncode}):\n{proc.stderr.strip()}"
-            )
-        built = canonical_net_xml(Path(tmp).read_bytes().decode("utf-8"), out_file.name)
-        if out_file.is_file() and _same_net(out_file, built):
-            return out_file  # unchanged: keep its bytes (and so its sha256, the recordings' net_hash)
-        Path(tmp).write_bytes(built.encode("utf-8"))
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the net is an ordinary shared file
-        os.replace(tmp, out_file)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out_file
-
-
-def strip_generated_header(net_xml: str) -> str:
-    """The net file's text without netconvert's leading comment (date, version, configuration)."""
-    return _HEADER_RE.sub("", net_xml, count=1)
-
-
-def canonical_net_xml(net_xml: str, out_name: str) -> str:
-    """netconvert's output made independent of when and where it ran.
-
-    In the leading comment, "generated on <timestamp> by" becomes "generated by", and the echoed
-    `<output-file value="...">` (the absolute path of build_network's temporary file) becomes
-    `out_name`.  The SUMO version and the options stay: they are part of what was built.  Everything
-    after the comment is left byte for byte.
-    """
-    m = _HEADER_RE.search(net_xml)
-    if m is None:
-        return net_xml
-    header = _STAMP_RE.sub("generated by ", m.group(0), count=1)
-    header = _OUTPUT_FILE_RE.sub(lambda o: o.group(1) + html.escape(out_name) + o.group(2), header)
-    return net_xml[: m.start()] + header + net_xml[m.end():]
-
-
-def _same_net(path: Path, net_xml: str) -> bool:
-    """Whether the net file at `path` holds `net_xml` up to the leading comment."""
-    try:
-        old = path.read_bytes().decode("utf-8")
-    except (OSError, UnicodeDecodeError):
-        return False
-    return strip_generated_header(old) == strip_generated_header(net_xml)
-
-
-# -- geometry records -----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class LaneInfo:
-    """One SUMO lane in the world frame."""
-
-    sumo_id: str
-    """SUMO lane id, e.g. "main1_5" (internal junction lanes start with ':')."""
-    edge_id: str
-    """SUMO edge id."""
-    index: int
-    """SUMO lane index on its edge (0 = rightmost)."""
-    ngsim_lane: int
-    """NGSIM Lane_ID: 1 (leftmost, HOV) .. 6 on the mainline, 7 for the ramp and the auxiliary lane."""
-    centre: np.ndarray
-    """(N, 2) centre line [m], in the direction of travel."""
-    width: float
-    """Lane width [m]."""
-    length: float
-    """Lane length as SUMO reports it [m]."""
-    internal: bool
-    """True for junction-internal lanes."""
-    allow_hov_only: bool
-    """True if passenger cars may not use the lane but HOVs may (the HOV lane of i80_hov.net.xml)."""
-
-    @property
-    def x_extent(self) -> tuple[float, float]:
-        """(min, max) x of the centre line [m]."""
-        return float(self.centre[:, 0].min()), float(self.centre[:, 0].max())
-
-
-@dataclass(frozen=True, eq=False)
-class Marking:
-    """One painted line."""
-
-    points: np.ndarray
-    """(N, 2) polyline [m], in the direction of travel."""
-    kind: str
-    """"solid" (road edges, gore edges) or "dashed" (between lanes)."""
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
+# -- lanes ------------------------------------------------------------------------------------------
 
 
 def _ngsim_lane_from_y(y: float, width: float = LANE_WIDTH) -> int:
     """NGSIM lane of a lateral position on this road: k = ceil(-y / w), anything right of lane 6 -> 7."""
     return int(min(RAMP_LANE, max(1, math.ceil(-y / width - 1e-9))))
-
-
-def _halfway(points: np.ndarray) -> np.ndarray:
-    """The point halfway along a polyline (N, 2) -> (2,)."""
-    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    total = seg_len.sum()
-    if total <= 0.0:
-        return points[0]
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    j = min(int(np.searchsorted(cum, 0.5 * total, side="right")) - 1, len(seg_len) - 1)
-    t = (0.5 * total - cum[j]) / seg_len[j] if seg_len[j] > 0 else 0.0
-    return points[j] + t * (points[j + 1] - points[j])
-
-
-def _offset_polyline(points: np.ndarray, d: float) -> np.ndarray:
-    """The polyline shifted d metres to its left (miter joins).  points (N, 2) -> (N, 2)."""
-    seg = np.diff(points, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1, keepdims=True)
-    unit = seg / seg_len
-    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)  # left of the direction of travel
-    out = np.empty_like(points)
-    out[0] = points[0] + d * normal[0]
-    out[-1] = points[-1] + d * normal[-1]
-    for i in range(1, len(points) - 1):
-        bis = normal[i - 1] + normal[i]
-        bis /= np.linalg.norm(bis)
-        out[i] = points[i] + bis * (d / float(bis @ normal[i]))
-    return out
 
 
 # -- the road map ---------------------------------------------------------------------------------
@@ -578,40 +392,3 @@ def _one_line(exc: BaseException) -> str:
 def _load_cached(path: str, mtime_ns: int, size: int) -> RoadMap:
     del mtime_ns, size  # part of the cache key only: a rebuilt file is read again
     return RoadMap._from_file(Path(path))
-
-
-def _join_polylines(
-    pieces: list[tuple[np.ndarray, str]], tol: float = 0.05
-) -> list[tuple[np.ndarray, str]]:
-    """Chain pieces of the same kind whose end meets another's start (within tol [m]) going the same
-    way, then drop interior vertices that lie on a straight line."""
-    pieces = list(pieces)
-    merged = True
-    while merged:
-        merged = False
-        for i, (a, ka) in enumerate(pieces):
-            for j, (b, kb) in enumerate(pieces):
-                if i == j or ka != kb or np.linalg.norm(a[-1] - b[0]) > tol:
-                    continue
-                da, db = a[-1] - a[-2], b[1] - b[0]
-                cos = float(da @ db) / (np.linalg.norm(da) * np.linalg.norm(db))
-                if cos < math.cos(math.radians(5.0)):
-                    continue
-                joined = np.concatenate([a[:-1], [(a[-1] + b[0]) / 2], b[1:]])
-                pieces = [p for k, p in enumerate(pieces) if k not in (i, j)] + [(joined, ka)]
-                merged = True
-                break
-            if merged:
-                break
-    out = []
-    for pts, kind in pieces:
-        keep = [0]
-        for k in range(1, len(pts) - 1):
-            u, v = pts[k] - pts[keep[-1]], pts[k + 1] - pts[k]
-            if abs(u[0] * v[1] - u[1] * v[0]) > 1e-6 * np.linalg.norm(u) * np.linalg.norm(v) + 1e-9:
-                keep.append(k)
-        keep.append(len(pts) - 1)
-        out.append((pts[keep], kind))
-    # A stable order (by start x, then y) keeps rendering and tests independent of dict order.
-    out.sort(key=lambda pk: (round(float(pk[0][0, 0]), 6), -round(float(pk[0][0, 1]), 6), pk[1]))
-    return out

@@ -91,7 +91,7 @@ class EgoRenderer:
 def raster_to_rgb(raster: np.ndarray, scale: int = 3) -> np.ndarray:
     """(4, 117, 24) uint8 raster -> (117*scale, 24*scale, 3) uint8 RGB image (row 0 ahead, at the top):
     channel c in colour c of lanes red, vehicles green, off-road blue, the ego white
-    (`cosim.eval.video.CHANNELS` names them)."""
+    (`cosim.eval.video_frames.CHANNELS` names them)."""
     r = raster.astype(np.float32) / 255.0
     rgb = np.stack([r[0], r[1], r[2]], axis=-1)
     rgb = np.maximum(rgb, r[3][..., None])  # the ego in white

@@ -47,7 +47,7 @@ def bench_render_vs_step(root: str | Path, rounds: int = 5, seed: int = 0) -> di
     its preset's batch shape: seconds per batch of `EpisodeDataset.batch(images="rendered")` (what a
     boxes-only dataset costs the loader thread) against seconds per optimisation step of that consumer
     on the same batch (forward model: `ppuu.train.forward.losses` of the cpu CFM-KM; behaviour cloning:
-    `ppuu.train.policy.imitation_loss` of the cpu policy at batch 32).  Interleaved, median of `rounds`;
+    `ppuu.train.mpur.imitation_loss` of the cpu policy at batch 32).  Interleaved, median of `rounds`;
     set the torch thread count before calling.  A ratio render / step below 1 means a prefetching loader
     hides the renders entirely behind the step (it runs on its own thread)."""
     import statistics
@@ -58,8 +58,9 @@ def bench_render_vs_step(root: str | Path, rounds: int = 5, seed: int = 0) -> di
     from ppuu.models.forward import ForwardModel
     from ppuu.models.policy import PolicyNet, policy_config
     from ppuu.train.forward import losses
-    from ppuu.train.policy import imitation_loss, policy_normaliser
-    from ppuu.train.policy import train_config as policy_train_config
+    from ppuu.train.mpur import imitation_loss
+    from ppuu.train.policy import policy_normaliser
+    from ppuu.train.policy_config import train_config as policy_train_config
 
     ds = EpisodeDataset(root)
     torch.manual_seed(seed)

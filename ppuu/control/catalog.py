@@ -5,8 +5,8 @@ that the names and kinds cost no torch import) and none of them imports it, so a
 its own module plus one `Entry` line below (docs/design-notes.md, "Adding a controller").  Everything
 that lists or builds controllers by name reads this: the co-simulation's spec validator and factory
 (cosim.runtime.specs, cosim.runtime.controller_factory), the traffic names (cosim.sim.traffic.base), the
-video's colours (cosim.eval.video), the table scripts, `scripts/train_policy.py --method` and the policy
-trainer (ppuu.train.policy: the forward-model variant each policy learns through).
+video's colours (cosim.eval.video_captions), the table scripts, `scripts/train_policy.py --method` and the
+policy trainer (ppuu.train.policy_config: the forward-model variant each policy learns through).
 
 Kinds: 'baseline' (a rule, no model), 'policy' (a learned policy: `fm_variant` names the forward model
 it learns through), 'planner' (MPC), 'expert' (the log's own actions), 'plugin' (a user's controller).

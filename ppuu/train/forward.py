@@ -105,7 +105,8 @@ class DatasetSource:
 
     def __init__(self, root: str | os.PathLike, target_frames: str, seed: int = 0, val_seed: int = 0,
                  max_drift: float | None = None, weighting: str = "episode"):
-        from ppuu.dataset import WEIGHTINGS, open_dataset
+        from ppuu.dataset import open_dataset
+        from ppuu.dataset_store import WEIGHTINGS
 
         if weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")

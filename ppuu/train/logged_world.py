@@ -5,7 +5,7 @@ ego, so the log's next T frames *are* a perfect decoupled world model: at every 
 other cars of that frame are rendered around the policy's own (detached) kinematic pose, with the same
 batched renderer the co-simulation's observations use.  The policy therefore sees in training the frames
 it sees in closed loop, including its own drift toward the road edge, which the reference-centred frames
-of `ppuu.train.policy`'s dfm-km-pl never show it.
+of `ppuu.train.mpur`'s dfm-km-pl never show it.
 
 The cost is C^km (`ppuu.costs.km_cost`) with the frames' centre equal to the detached KM pose: its
 masks move with the non-detached KM states, so the gradient reaches the policy through the kinematic
@@ -28,7 +28,9 @@ import numpy as np
 import torch
 
 from ppuu.batch import Batch
-from ppuu.dataset import EpisodeDataset, SampleIndex, ego_centres, render_boxes
+from ppuu.dataset import EpisodeDataset
+from ppuu.dataset_render import ego_centres, render_boxes
+from ppuu.dataset_store import SampleIndex
 from ppuu.train.common import step_seed
 
 

@@ -40,7 +40,8 @@ def quality_table(dataset_root: str | os.PathLike, models: dict[str, ForwardMode
 
     Names: 'copy-last-frame', 'constant-velocity', 'truth' and the keys of `models`.
     """
-    from ppuu.dataset import SampleIndex, open_dataset
+    from ppuu.dataset import open_dataset
+    from ppuu.dataset_store import SampleIndex
 
     ds = open_dataset(dataset_root)
     index = ds.fixed_index("val", samples, seed, 20, horizon)

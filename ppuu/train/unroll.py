@@ -1,4 +1,4 @@
-"""What a policy unroll carries, shared by the trainer (ppuu.train.policy) and the worlds it unrolls
+"""What a policy unroll carries, shared by the trainer (ppuu.train.mpur) and the worlds it unrolls
 through (ppuu.train.warped_world): the policy's sliding window of inputs and the unroll's record."""
 
 from __future__ import annotations

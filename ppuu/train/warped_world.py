@@ -34,7 +34,7 @@ Use in an unroll (`warped_unroll`; the contract the policy trainer calls, per st
     s = kinematics.step(s, a)                          # the ego's KM state after action t, (B, 5)
     frame = world.at(t, s)                             # (B, 3, 117, 24) centred on s, grad w.r.t. s
 
-and the method's own PPUU cost on the frames (`ppuu.train.policy.method_cost("cfm-km-pl", ...)`: the
+and the method's own PPUU cost on the frames (`ppuu.train.mpur.method_cost("cfm-km-pl", ...)`: the
 mask sits at the raster centre, the speed detached).  Do not also place C^km's masks by s on these
 frames: the frame already moves with s, and a mask moved by s as well would count the motion twice.
 """
@@ -121,7 +121,7 @@ class ReferenceFrames:
 
 def reference_poses(context_states: torch.Tensor, T: int) -> torch.Tensor:
     """(B, T, 5) zero-action reference trajectory from the last of the context states (B, n, 5), as
-    ppuu.train.policy's dfm-km-pl builds it (the poses the DFM-KM's frames are centred on)."""
+    ppuu.train.mpur's dfm-km-pl builds it (the poses the DFM-KM's frames are centred on)."""
     last = context_states[:, -1]
     return kinematics.rollout(last, torch.zeros(last.shape[0], T, 2, dtype=last.dtype, device=last.device))
 
@@ -150,7 +150,7 @@ def logged_reference(scenes, batch: Batch, T: int) -> ReferenceFrames:
 def warped_unroll(policy, batch: Batch, world: ReferenceFrames, T: int):
     """CFM-KM PL (or CFM PL) through a warped world: at step t the policy acts on its window, the
     kinematic model moves it, and frame t of the world is warped to its new (non-detached) KM state; that
-    frame enters its window and the PPUU cost.  Returns a `ppuu.train.policy.Unroll` whose images are
+    frame enters its window and the PPUU cost.  Returns a `ppuu.train.unroll.Unroll` whose images are
     centred on its states (so `method_cost("cfm-km-pl", ...)` reads the cost at the raster centre) and
     whose ref_states are None.  Gradients reach the policy through the warp and through its window."""
     from ppuu.train.unroll import kinematic_unroll

@@ -13,7 +13,8 @@ import torch
 
 from ppuu import kinematics
 from ppuu.batch import Batch
-from ppuu.dataset import SPLITS, EpisodeDataset, open_dataset
+from ppuu.dataset import EpisodeDataset, open_dataset
+from ppuu.dataset_store import SPLITS
 from ppuu.kinematics import reference_trajectory
 
 SLOT = "0500-0515"

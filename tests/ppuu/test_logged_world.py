@@ -14,7 +14,9 @@ import torch
 from ppuu.dataset import open_dataset
 from ppuu.models.policy import PolicyNet, policy_config
 from ppuu.train.logged_world import LoggedWorldSource, frame_uniform_index
-from ppuu.train.policy import logged_unroll, method_cost, policy_normaliser, train_config
+from ppuu.train.mpur import logged_unroll, method_cost
+from ppuu.train.policy import policy_normaliser
+from ppuu.train.policy_config import train_config
 
 SLOT = "0500-0515"
 

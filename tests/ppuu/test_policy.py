@@ -9,14 +9,15 @@ import pytest
 import torch
 
 from ppuu import checkpoints
+from ppuu.batch import with_ego
 from ppuu.control.base import takes_checkpoint
 from ppuu.control.catalog import CATALOG, make_controller
 from ppuu.control.policy import PolicyController, load_check_batch, resolve_fm, save_check_batch
 from ppuu.models import ForwardModel, model_config, save_forward_model
 from ppuu.models.policy import PolicyNet, load_policy, policy_config, save_policy
 from ppuu.observation import Neighbours, Observation
-from ppuu.train.policy import PolicyWindow, with_ego
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
+from ppuu.train.unroll import PolicyWindow
 
 
 def _policy(preset="tiny", seed=0) -> PolicyNet:

@@ -12,7 +12,8 @@ from ppuu.control.catalog import names
 from ppuu.control.policy import CHECK_BATCH, load_check_batch
 from ppuu.models import load_forward_model, shipped_checkpoint
 from ppuu.models.policy import ASSETS, load_policy, shipped_policy
-from ppuu.train.policy import FM_VARIANT, PolicyTrainConfig, check_metrics
+from ppuu.train.policy import check_metrics
+from ppuu.train.policy_config import FM_VARIANT, PolicyTrainConfig
 
 METHODS = names("policy")
 

@@ -13,16 +13,15 @@ import torch
 from ppuu.models import ForwardModel, load_forward_model, model_config, save_forward_model
 from ppuu.models.policy import PolicyNet, load_policy, policy_config
 from ppuu.train.forward import SyntheticSource
-from ppuu.train.policy import (
-    FM_VARIANT,
+from ppuu.train.mpur import (
     clip_penalty,
     dropout_variances,
     estimate_uncertainty_stats,
     policy_unroll,
-    train_config,
-    train_policy,
     uncertainty_cost,
 )
+from ppuu.train.policy import train_policy
+from ppuu.train.policy_config import FM_VARIANT, train_config
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
 

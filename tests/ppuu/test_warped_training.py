@@ -14,13 +14,9 @@ import torch
 from ppuu.models import ForwardModel, load_forward_model, model_config, save_forward_model
 from ppuu.models.policy import PolicyNet, load_policy, policy_config
 from ppuu.train.forward import SyntheticSource
-from ppuu.train.policy import (
-    method_cost,
-    policy_normaliser,
-    policy_unroll,
-    train_config,
-    train_policy,
-)
+from ppuu.train.mpur import method_cost, policy_unroll
+from ppuu.train.policy import policy_normaliser, train_policy
+from ppuu.train.policy_config import train_config
 from ppuu.train.synthetic import NORMALISER, synthetic_batch
 
 SLOT = "0500-0515"

@@ -1,6 +1,7 @@
-"""The action gradient of each world against the truth (ppuu.train.world_gradient), and the warped world
-(ppuu.train.warped_world): the warp's geometry, the truth against finite differences of re-rendered
-frames, the bar of issue 18 (cosine > 0.5 or labelled lane-keeping-only) on the shipped cpu models."""
+"""The action gradient of each world against the truth (ppuu.train.world_gradient, ppuu.train.gradient_truth),
+and the warped world (ppuu.train.warped_world): the warp's geometry, the truth against finite differences
+of re-rendered frames, the bar of issue 18 (cosine > 0.5 or labelled lane-keeping-only) on the shipped cpu
+models."""
 
 from __future__ import annotations
 
@@ -17,8 +18,11 @@ from ppuu.costs import ppuu_cost
 from ppuu.dataset import open_dataset
 from ppuu.models.policy import PolicyNet, policy_config
 from ppuu.raster_spec import DEFAULT_SPEC
+from ppuu.train import gradient_truth as gt
 from ppuu.train import world_gradient as wg
-from ppuu.train.policy import method_cost, policy_normaliser, train_config
+from ppuu.train.mpur import method_cost
+from ppuu.train.policy import policy_normaliser
+from ppuu.train.policy_config import train_config
 from ppuu.train.warped_world import (
     ReferenceFrames,
     logged_reference,
@@ -45,7 +49,7 @@ def ds(slot_dir, tmp_path_factory):
 def probe(ds):
     # The recording's val split holds 3 episodes; its train split gives a handful of samples with a car
     # under PPUU's proximity mask (the models never saw this recording either way).
-    return wg.make_probe(ds, 16, 15, seed=0, split="train")
+    return gt.make_probe(ds, 16, 15, seed=0, split="train")
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +105,7 @@ def test_warped_logged_frames_are_the_frames_rendered_at_the_pose(probe):
     moved = ref.clone()
     moved[..., :2] += 2 * P * ref[..., 2:4] + P * n
     warped = world.all(moved).to(torch.float64)
-    truth = wg.render_logged(probe.scenes, moved).to(torch.float64)
+    truth = gt.render_logged(probe.scenes, moved).to(torch.float64)
     inner = (slice(None), slice(None), slice(None), slice(2, None), slice(None, -1))  # inside the reference
     torch.testing.assert_close(warped[inner], truth[inner], rtol=0, atol=0.6 / 255)
     # The poses of braking at 1 m/s^2 and turning left at 0.05 rad/s: up to ~1 m behind and aside and
@@ -112,7 +116,7 @@ def test_warped_logged_frames_are_the_frames_rendered_at_the_pose(probe):
     s = kinematics.rollout(probe.batch.context_states[:, -1].to(torch.float64), act)
     assert float((s[:, -1, :2] - ref[:, -1, :2]).norm(dim=-1).max()) > 1.0
     warped = world.all(s).to(torch.float64)
-    truth = wg.render_logged(probe.scenes, s).to(torch.float64)
+    truth = gt.render_logged(probe.scenes, s).to(torch.float64)
     ones = ReferenceFrames(torch.ones_like(world.frames), world.ref_states, world.lengths, "ones")
     covered = (ones.all(s)[:, :, 1:2] > 1 - 1e-6).to(torch.float64)  # (B, T, 1, H, W)
     mw, mt = (warped * covered).sum(dim=(-2, -1)), (truth * covered).sum(dim=(-2, -1))  # (B, T, 3)
@@ -137,18 +141,18 @@ def test_warped_logged_frames_are_the_frames_rendered_at_the_pose(probe):
 
 
 def test_the_placed_proximity_at_the_render_pose_is_ppuus(probe):
-    s = wg.km_states(probe, probe.actions_n)
-    frames = wg.render_logged(probe.scenes, s).to(torch.float64)
+    s = gt.km_states(probe, probe.actions_n)
+    frames = gt.render_logged(probe.scenes, s).to(torch.float64)
     sizes = probe.batch.car_sizes.to(torch.float64)
     want = ppuu_cost(frames, sizes[:, 0:1], sizes[:, 1:2], s[..., 4])["proximity"]
-    got = wg.placed_ppuu_proximity(frames, s, s, sizes[:, 0:1], sizes[:, 1:2], s[..., 4])
+    got = gt.placed_ppuu_proximity(frames, s, s, sizes[:, 0:1], sizes[:, 1:2], s[..., 4])
     torch.testing.assert_close(got, want, rtol=0, atol=1e-9)
     assert float(want.max()) > 0.1  # a car under the mask
 
 
-@pytest.mark.parametrize("kind", wg.TRUTH_KINDS)
+@pytest.mark.parametrize("kind", gt.TRUTH_KINDS)
 def test_the_truth_gradient_matches_finite_differences_of_re_rendered_frames(probe, kind):
-    fd = wg.finite_difference_check(probe, kind, samples=6)
+    fd = gt.finite_difference_check(probe, kind, samples=6)
     assert fd["nonzero"] >= 3
     # Over every sample and direction (the truth's own, braking, turning left): the slope of the cost of
     # frames really re-rendered at the perturbed poses is the gradient's.
@@ -222,8 +226,8 @@ def test_a_probe_at_a_policys_actions_and_the_command_line(ds, tmp_path, capsys)
     torch.manual_seed(1)
     policy = PolicyNet(policy_config("tiny"),
                        policy_normaliser(SimpleNamespace(normaliser=ds.normaliser), train_config("tiny")))
-    probe = wg.make_probe(ds, 3, 5, seed=2, policy=policy, split="train")
-    logged = wg.make_probe(ds, 3, 5, seed=2, split="train")
+    probe = gt.make_probe(ds, 3, 5, seed=2, policy=policy, split="train")
+    logged = gt.make_probe(ds, 3, 5, seed=2, split="train")
     assert probe.source == "policy" and probe.actions_n.shape == (3, 5, 2)
     # The same samples, other actions: the policy's executed ones (clamped to +-3 std).
     torch.testing.assert_close(probe.batch.context_states, logged.batch.context_states)

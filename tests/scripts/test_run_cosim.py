@@ -38,7 +38,7 @@ def test_video_of_an_episode_with_learned_traffic(slot_dir, tmp_path):
     import imageio.v2 as imageio
     import numpy as np
 
-    from cosim.eval.video import CONTROLLER_COLOURS
+    from cosim.eval.video_captions import CONTROLLER_COLOURS
 
     gif = tmp_path / "ep.gif"
     base = [sys.executable, str(ROOT / "scripts" / "run_cosim.py"), "--data", str(slot_dir),

@@ -10,15 +10,10 @@ import numpy as np
 import pytest
 
 from cosim.errors import InputError
-from cosim.eval import video
-from cosim.eval.video import (
-    CONTROLLER_COLOURS,
-    OUTCOME_COLOURS,
-    controller_kind,
-    raster_to_view,
-    render_frames,
-    write_episode_video,
-)
+from cosim.eval import video, video_captions, video_frames
+from cosim.eval.video import write_episode_video
+from cosim.eval.video_captions import CONTROLLER_COLOURS, OUTCOME_COLOURS, controller_kind
+from cosim.eval.video_frames import raster_to_view, render_frames
 from cosim.runtime.controller_factory import build_controller
 from cosim.runtime.episode import LOG_CONTEXT, Episode, EpisodeConfig, EpisodeTrace
 from cosim.runtime.results import EpisodeKey
@@ -48,21 +43,21 @@ def test_raster_turned_to_the_view():
     img = raster_to_view(r, scale=1)
     assert img.shape == (24, 117, 3)
     assert tuple(img[0, 116]) == (255, 0, 0) and tuple(img[23, 0]) == (0, 255, 0)
-    assert raster_to_view(r).shape == (24 * video.RASTER_SCALE, 117 * video.RASTER_SCALE, 3)
+    assert raster_to_view(r).shape == (24 * video_frames.RASTER_SCALE, 117 * video_frames.RASTER_SCALE, 3)
     # The raster under the view is at the view's scale.
-    assert video.PX_PER_M * DEFAULT_SPEC.pixel == pytest.approx(video.RASTER_SCALE)
+    assert video_frames.PX_PER_M * DEFAULT_SPEC.pixel == pytest.approx(video_frames.RASTER_SCALE)
 
 
 def test_controller_kinds():
     from ppuu.control.catalog import CATALOG, KINDS
 
-    assert set(video.CATALOG_KINDS) == set(KINDS)  # every kind of the catalog has a colour class
+    assert set(video_captions.CATALOG_KINDS) == set(KINDS)  # every kind of the catalog has a colour class
     assert controller_kind("replay") == "replay" and controller_kind("sumo") == "sumo"
     assert controller_kind(POLICY) == "policy"
     assert controller_kind("cfm-pl@/tmp/x/pol#0123456789ab" + LOG_CONTEXT) == "policy-log"
     assert controller_kind("idm") == "controller" and controller_kind("?") == "other"
     for name, entry in CATALOG.items():  # read from the catalog: dfm-km-mpc-fast is a planner
-        assert controller_kind(name) == video.CATALOG_KINDS[entry.kind], name
+        assert controller_kind(name) == video_captions.CATALOG_KINDS[entry.kind], name
     assert controller_kind("dfm-km-mpc-fast") == "planner"
 
 
@@ -76,23 +71,23 @@ def _result(**kw):
 
 
 def test_title_names_the_episode_without_hashes():
-    headline, details, small = video.episode_heading(_result())
+    headline, details, small = video_captions.episode_heading(_result())
     assert "#" not in headline + details
     for part in ("dfm-km-mpc", "vehicle 31", "cfm-km-pl 60 %", "SUMO 20 %", "replayed 20 %"):
         assert part in headline, (part, headline)
     for part in ("slot 0500-0515", "seed 3", "constant-velocity"):
         assert part in details, (part, details)
     assert "05efc9b68d38" in small  # the hashes in small print only
-    headline, details, _ = video.episode_heading(_result(traffic="scenario"), title="stress test")
+    headline, details, _ = video_captions.episode_heading(_result(traffic="scenario"), title="stress test")
     assert headline == "stress test" and "controller dfm-km-mpc" in details and "scenario" not in details
 
 
 def test_outcome_banners():
-    text, colour = video.outcome_banner(_result())
+    text, colour = video_captions.outcome_banner(_result())
     assert text.startswith("COLLISION (ahead) with vehicle 1234") and colour == OUTCOME_COLOURS["collision"]
-    assert video.outcome_banner(_result(outcome="success"))[0].startswith("SUCCESS: 96 m in 4.3 s")
-    assert video.outcome_banner(_result(outcome="off_road"))[0].startswith("OFF-ROAD")
-    assert video.outcome_banner(_result(outcome="timeout"))[0].startswith("TIMEOUT")
+    assert video_captions.outcome_banner(_result(outcome="success"))[0].startswith("SUCCESS: 96 m in 4.3 s")
+    assert video_captions.outcome_banner(_result(outcome="off_road"))[0].startswith("OFF-ROAD")
+    assert video_captions.outcome_banner(_result(outcome="timeout"))[0].startswith("TIMEOUT")
 
 
 def _count(frame: np.ndarray, colour) -> int:
@@ -118,7 +113,7 @@ def test_episode_gif(world, short_episode, tmp_path):
     out = write_episode_video(trace, world, tmp_path / "ep.gif", result=result, every=3)
     frames = imageio.mimread(out)
     n = len(range(0, len(trace.rasters), 3))
-    assert len(frames) == n and frames[0].shape[:2] == video.FRAME_SIZE
+    assert len(frames) == n and frames[0].shape[:2] == video_frames.FRAME_SIZE
     banner = [_count(f, OUTCOME_COLOURS["timeout"]) for f in frames]
     assert banner[-1] > 1000 and max(banner[:-1]) == 0, banner
     for kind in ("ego", "replay"):
@@ -136,7 +131,8 @@ def test_episode_mp4(world, short_episode, tmp_path):
     out = write_episode_video(trace, world, tmp_path / "ep.mp4", result=result, every=3)
     frames = imageio.mimread(out, memtest=False)
     n = len(range(0, len(trace.rasters), 3))
-    assert len(frames) == n + round(video.HOLD_S * 10 / 3) and frames[0].shape == (*video.FRAME_SIZE, 3)
+    assert len(frames) == n + round(video.HOLD_S * 10 / 3)
+    assert frames[0].shape == (*video_frames.FRAME_SIZE, 3)
 
 
 def test_video_formats_refused_before_anything_runs(monkeypatch, tmp_path, capsys, load_script):
@@ -168,7 +164,7 @@ def test_frames_colour_each_car_by_its_driver(world):
     trace.ego_boxes.append((np.array([x0, y]), np.array([1.0, 0.0]), 5.0, 2.0))
     trace.labels.append((POLICY, "replay", "sumo", POLICY + LOG_CONTEXT))
     (frame,) = render_frames(trace, world)
-    left, top, right, bottom = video._Layout.view
+    left, top, right, bottom = video_frames._Layout.view
     road = frame[top:bottom, left:right]
     found = []
     for kind in ("policy", "replay", "ego", "sumo", "policy-log"):
@@ -176,7 +172,7 @@ def test_frames_colour_each_car_by_its_driver(world):
         assert mask.sum() > 20, kind  # every car drawn in its colour
         found.append(float(np.nonzero(mask)[1].mean()))
     assert found == sorted(found), found  # each colour where its car is
-    legend = frame[video._Layout.legend_top:]
+    legend = frame[video_frames._Layout.legend_top:]
     for kind in ("policy", "replay", "ego", "sumo", "policy-log"):
         assert _count(legend, CONTROLLER_COLOURS[kind]) > 20, kind  # a swatch in the legend
     assert _count(legend, CONTROLLER_COLOURS["planner"]) == 0  # none for a kind not present

@@ -9,7 +9,7 @@ from cosim.errors import InputError
 from cosim.learn.closed_loop import ClosedLoopConfig, ClosedLoopValidator, summarise
 from cosim.learn.egos import EgoList, SplitConfig, recomputed_split, split_egos, write_test_egos
 from cosim.runtime.results import EpisodeKey, EpisodeResult
-from ppuu.dataset import SPLITS
+from ppuu.dataset_store import SPLITS
 from ppuu.models.policy import PolicyNet, policy_config
 from ppuu.train.synthetic import NORMALISER
 

@@ -15,16 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from cosim.learn.dataset_build import (
-    VALID_X,
-    BuildConfig,
-    add_drift,
-    build,
-    clip_states,
-    longest_run,
-    split_codes,
-    track_speeds,
-)
+from cosim.learn.dataset_build import BuildConfig, add_drift, build, split_codes
+from cosim.learn.log_episodes import VALID_X, clip_states, longest_run, track_speeds
 from cosim.sim.ego import log_states
 from ppuu import kinematics
 from ppuu.dataset import open_dataset

@@ -14,7 +14,7 @@ import pytest
 from cosim.errors import InputError
 from cosim.learn.dataset_build import BuildConfig, build
 from cosim.learn.egos import EgoList, SplitConfig, recomputed_split, test_egos_grid, write_test_egos
-from ppuu.dataset import SPLITS
+from ppuu.dataset_store import SPLITS
 
 ROOT = Path(__file__).resolve().parents[3]
 SLOT = "0500-0515"

@@ -15,15 +15,9 @@ import torch
 
 import cosim.runtime.env  # noqa: F401  (registers cosim/I80-v0)
 from cosim.errors import InputError
-from cosim.runtime.env import (
-    DEFAULT_CONFIG,
-    TOPDOWN_COLOURS,
-    TOPDOWN_SIZE,
-    env_config,
-    image_observation,
-    vector_features,
-    vector_observation,
-)
+from cosim.runtime.env_config import DEFAULT_CONFIG, env_config
+from cosim.runtime.env_observations import image_observation, vector_features, vector_observation
+from cosim.runtime.env_topdown import TOPDOWN_COLOURS, TOPDOWN_SIZE
 from ppuu.kinematics import ACTION_HIGH, ACTION_LOW
 from ppuu.observation import Neighbours, Observation
 

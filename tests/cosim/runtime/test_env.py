@@ -8,6 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import cosim.runtime.env  # (registers cosim/I80-v0)
+import cosim.runtime.env_topdown
 
 
 def _env(slot_dir, **kw):
@@ -141,7 +142,7 @@ def test_rgb_render(slot_dir):
     env.reset(seed=2)
     img = env.render()
     assert img.dtype == np.uint8 and img.shape == (224, 512, 3)
-    assert (img == np.array(cosim.runtime.env.TOPDOWN_COLOURS["ego"], np.uint8)).all(axis=-1).any()
+    assert (img == np.array(cosim.runtime.env_topdown.TOPDOWN_COLOURS["ego"], np.uint8)).all(axis=-1).any()
     env.close()
 
 

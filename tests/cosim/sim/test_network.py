@@ -9,6 +9,7 @@ import pytest
 import sumolib
 from matplotlib.path import Path as MplPath
 
+from cosim.sim.net_build import build_network, canonical_net_xml, strip_generated_header
 from cosim.sim.network import (
     DEFAULT_NET,
     HOV_NET,
@@ -16,9 +17,6 @@ from cosim.sim.network import (
     LANE_WIDTH,
     NetworkError,
     RoadMap,
-    build_network,
-    canonical_net_xml,
-    strip_generated_header,
 )
 
 MAINLINE_EDGES = ("up", "main1", "main2", "down")

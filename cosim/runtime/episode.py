@@ -71,11 +71,9 @@ from cosim.runtime.step import (
 )
 from cosim.sim.ego import EGO_ID
 from cosim.sim.sumo import SumoConfig, SumoSession, VehicleStates, parse_sumo_overrides
-from cosim.sim.traffic.base import PROVIDERS, TrafficMix
+from cosim.sim.traffic.base import PROVIDERS, TrafficMix, provider_class
 from cosim.sim.traffic.controlled import AgentGroup, ControlledTraffic
 from cosim.sim.traffic.log import LogIndex
-from cosim.sim.traffic.replay import ReplayProvider
-from cosim.sim.traffic.sumo_driven import SumoProvider
 from ppuu.control.base import requirements_of
 from ppuu.kinematics import DT
 from ppuu.observation import CENTRE, CONTEXT, FRONT, REAR, Observation, shift
@@ -307,10 +305,8 @@ class Episode:
         providers, groups = [], []
         for name in sorted(set(assign.values()), key=lambda n: (n not in PROVIDERS, n)):
             ids = [v for v, p in assign.items() if p == name]
-            if name == "replay":
-                providers.append(ReplayProvider(session, log, ids, keep_route=cfg.keep_route))
-            elif name == "sumo":
-                providers.append(SumoProvider(session, log, ids))
+            if name in PROVIDERS:
+                providers.append(provider_class(name).for_episode(session, log, ids, cfg.keep_route))
             else:
                 groups.append(ControlledTraffic(name, session, log, ids, self._traffic_controller(name),
                                                 keep_route=cfg.keep_route, exit_x=exit_x))

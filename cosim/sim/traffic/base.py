@@ -13,6 +13,7 @@ vehicle is decided per vehicle (`TrafficMix`), so replayed, SUMO-driven and cont
 
 from __future__ import annotations
 
+import importlib
 import math
 import re
 from collections.abc import Sequence
@@ -24,8 +25,17 @@ import numpy as np
 from cosim.errors import InputError
 from cosim.sim.sumo import SumoSession, VehicleStates
 
-PROVIDERS = ("replay", "sumo")
-"""Traffic that no controller drives: the log (replay) and SUMO's own models."""
+PROVIDERS = {"replay": "cosim.sim.traffic.replay:ReplayProvider",
+             "sumo": "cosim.sim.traffic.sumo_driven:SumoProvider"}
+"""Traffic that no controller drives, by name: the log (replay) and SUMO's own models.  The one
+registration of a provider: name -> 'module:Class', imported when an episode uses it (so this module
+imports none of the providers, which import it).  The order is a mix's canonical order (`mix_order`)."""
+
+
+def provider_class(name: str) -> type:
+    """The class registered as provider `name` in `PROVIDERS` (its `for_episode` makes one)."""
+    module, _, attr = PROVIDERS[name].partition(":")
+    return getattr(importlib.import_module(module), attr)
 
 MAIN_ROUTE = ("up", "main1", "aux", "main2", "down")
 RAMP_ROUTE = ("ramp", "aux", "main2", "down")
@@ -44,6 +54,11 @@ class TrafficProvider(Protocol):
     """What the episode needs from a traffic provider."""
 
     name: str
+
+    @classmethod
+    def for_episode(cls, session: SumoSession, log, vehicle_ids, keep_route: int) -> TrafficProvider:
+        """The provider of an episode's `vehicle_ids` (`log`: its `LogIndex`; `keep_route`: the episode's
+        moveToXY mode for vehicles placed at their logged x, y every step)."""
 
     def place(self, frame: int) -> None:
         """Add, move and remove this provider's vehicles for `frame` (before the simulation step)."""
@@ -77,9 +92,11 @@ def route_for(x: float, lane: int) -> str:
 
 
 def mix_order(item: tuple[str, float]) -> tuple[int, str]:
-    """Sort key of a mix's (name, share) items: replay, then sumo, then controllers by name."""
+    """Sort key of a mix's (name, share) items: the providers in `PROVIDERS` order (replay, sumo), then
+    controllers by name."""
     name = item[0]
-    return ({"replay": 0, "sumo": 1}.get(name, 2), name)
+    order = list(PROVIDERS)
+    return (order.index(name) if name in PROVIDERS else len(order), name)
 
 
 @dataclass(frozen=True)
@@ -123,8 +140,8 @@ class TrafficMix:
                                      f"number (digits, an optional point and exponent, e.g. 0.5)")
             base = name.partition("@")[0]
             if not name or (base not in PROVIDERS and base not in CONTROLLERS):
-                raise InputError(f"--traffic {text!r}: unknown traffic {name!r} (expected replay, sumo or a "
-                                 f"controller: {', '.join(sorted(CONTROLLERS))})")
+                raise InputError(f"--traffic {text!r}: unknown traffic {name!r} (expected "
+                                 f"{', '.join(PROVIDERS)} or a controller: {', '.join(sorted(CONTROLLERS))})")
             if name in (n for n, _ in parts):
                 raise InputError(f"--traffic {text!r}: {name!r} is listed twice")
             parts.append((name, share))

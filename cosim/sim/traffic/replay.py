@@ -36,6 +36,10 @@ class ReplayProvider:
         self._sids: tuple[str, ...] = ()
         install_routes_and_types(session)
 
+    @classmethod
+    def for_episode(cls, session: SumoSession, log: LogIndex, vehicle_ids, keep_route: int) -> ReplayProvider:
+        return cls(session, log, vehicle_ids, keep_route=keep_route)
+
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
         rows = self._rows.at(frame)

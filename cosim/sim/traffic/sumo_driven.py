@@ -38,6 +38,12 @@ class SumoProvider:
         self._lateral = LateralSpeedLimiter(VehicleMix())
         install_routes_and_types(session)
 
+    @classmethod
+    def for_episode(cls, session: SumoSession, log: LogIndex, vehicle_ids, keep_route: int) -> SumoProvider:
+        # keep_route is how vehicles placed at their logged x, y every step keep it; SUMO's drivers are
+        # placed once, at insertion (keepRoute 1, so SUMO picks the lane), and then drive themselves.
+        return cls(session, log, vehicle_ids)
+
     def place(self, frame: int) -> None:
         veh = self.session.sim.vehicle
         alive = self._alive if self._pending_release else set()

@@ -217,6 +217,8 @@ def test_with_caps_finds_an_old_record_under_every_cap_it_fits():
 
 def test_committed_records_all_load_with_a_cap_only_where_they_show_it():
     for path in sorted((REPO / "docs" / "data").rglob("*.jsonl")):
+        if path.parent.name == "campaign":
+            continue  # the training ledger (cosim/cli/campaign.py), not episode records
         lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
         try:
             records = read_results(path)

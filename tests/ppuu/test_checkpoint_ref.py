@@ -63,13 +63,15 @@ def test_every_spelling_of_a_shipped_file_is_one_reference():
 
 def test_the_committed_records_hold_this_convention():
     """A table1 record of the seed-1 CFM-KM PL ego in its own traffic: the key's checkpoint and the
-    traffic name's hash are the two cuts of the one hash of the shipped file."""
+    traffic name's hash are the two cuts of the one hash of the shipped file.  (The warped-log CFM-KM PL,
+    another checkpoint of the method, drove as ego in that traffic too: its records name its own hash.)"""
     ref = cr.resolve("policy", "cfm-km-pl-cpu-s1")
+    warped = cr.resolve("policy", "cfm-km-pl-warped-cpu-s1")
     traffic = f"cfm-km-pl@{ref.canonical}"
     with open(ROOT / "docs" / "data" / "table1" / "records.jsonl") as fh:
         rows = [json.loads(line) for line in fh if line.strip()]
     hits = [r for r in rows if r["controller"] == "cfm-km-pl" and r["traffic"] == traffic]
-    assert hits and {r["checkpoint"] for r in hits} == {ref.key_hash}
+    assert hits and {r["checkpoint"] for r in hits} == {ref.key_hash, warped.key_hash}
 
 
 def test_a_path_keeps_its_spelling_and_a_stale_hash_is_refused(tmp_path):

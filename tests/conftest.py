@@ -52,3 +52,28 @@ def world(slot_dir):
     from cosim.runtime.world import get_world
 
     return get_world(slot_dir)
+
+
+@pytest.fixture
+def full_disk(tmp_path, monkeypatch):
+    """A results file on a full disk: appends to `tmp_path/r.jsonl` fail with ENOSPC (any other path is
+    written as usual), and TMPDIR is the empty `tmp_path/spare`, where a lost record is kept.  -> the
+    results path."""
+    import errno
+    import tempfile
+
+    import cosim.runtime.results as results
+
+    out = tmp_path / "r.jsonl"
+    real = results.append_result
+
+    def full(path, result):
+        if Path(path) == out:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(path, result)
+
+    monkeypatch.setattr(results, "append_result", full)
+    (tmp_path / "spare").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "spare"))
+    return out
+

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import asdict
-from pathlib import Path
 
 import pytest
 
@@ -137,26 +136,12 @@ def test_an_old_record_without_a_cap_resumes_where_it_fits(world, slot_dir, tmp_
 
 
 def test_a_record_that_cannot_be_written_stops_the_batch_with_one_line(world, slot_dir, tmp_path,
-                                                                       monkeypatch, capsys):
+                                                                       full_disk, capsys):
     # Issue 16 item 1: on a full disk the episode ran, then the write failed with a traceback and the
     # result was lost.  Now: one line, exit 1, the record kept in TMPDIR.
-    import errno
-    import tempfile
-
-    import cosim.runtime.results as results
     from cosim.eval.evaluate import main_exit
 
-    out = tmp_path / "r.jsonl"
-    real = results.append_result
-
-    def full(path, result):
-        if Path(path) == out:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        real(path, result)
-
-    monkeypatch.setattr(results, "append_result", full)
-    (tmp_path / "spare").mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "spare"))
+    out = full_disk
     tasks = _tasks(world, slot_dir, n=2)
     ran = []
     rc = main_exit(lambda argv: run_batch(tasks, out=out, progress=False, on_result=ran.append) and 0)

@@ -268,23 +268,10 @@ def test_results_lock_is_exclusive_across_open_files(tmp_path):
     assert out.read_bytes() == b""  # the lock writes nothing
 
 
-def test_a_record_that_cannot_be_written_is_kept_and_named(tmp_path, monkeypatch):
-    import errno
-    import tempfile
-
+def test_a_record_that_cannot_be_written_is_kept_and_named(tmp_path, full_disk):
     import cosim.runtime.results as results
 
-    out = tmp_path / "r.jsonl"
-    real = results.append_result
-
-    def full(path, result):
-        if Path(path) == out:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        real(path, result)
-
-    monkeypatch.setattr(results, "append_result", full)
-    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "spare"))
-    (tmp_path / "spare").mkdir()
+    out = full_disk
     r = EpisodeResult.from_key(KEY, **OUTCOME)
     with pytest.raises(results.ResultsWriteError, match="No space left on device") as exc:
         results.save_result(out, r)

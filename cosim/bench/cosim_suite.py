@@ -73,6 +73,8 @@ def bench_replay_floor(world, slot: str, f0: int, frames: int, exclude: int) -> 
     with SumoSession(world.net_file) as session:
         install_routes_and_types(session)
         veh = session.sim.vehicle
+        # The same bound calls as the replay step (`SumoSession.calls`): the floor is the cheapest way.
+        move, set_speed = session.calls.move_to_xy, session.calls.set_previous_speed
         active: set[str] = set()
         for f, sids, fronts, angles, speeds in plan:
             t0 = time.perf_counter()
@@ -86,8 +88,8 @@ def bench_replay_floor(world, slot: str, f0: int, frames: int, exclude: int) -> 
                             depart="now")
                     veh.setSpeedMode(sid, 0)
                     veh.setLaneChangeMode(sid, 0)
-                veh.moveToXY(sid, "", -1, x, y, angle=a, keepRoute=2)
-                veh.setPreviousSpeed(sid, v)
+                move(sid, "", -1, x, y, a, 2)
+                set_speed(sid, v)
             active = now
             session.step()
             if f >= f0:

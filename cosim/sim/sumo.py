@@ -22,7 +22,7 @@ import math
 import os
 import shutil
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -34,6 +34,42 @@ from ppuu.observation import CENTRE, FRONT, REAR, shift
 
 STEP_LENGTH = DT
 """Simulation step [s] (NGSIM's 10 Hz): the kinematic model's Δt, defined once in ppuu.kinematics."""
+
+
+@dataclass(frozen=True)
+class VehicleCalls:
+    """The per-vehicle calls of every step's hot loops, bound once per session.
+
+    Under libsumo these are its compiled functions themselves (`libsumo._libsumo.vehicle_*`): each method
+    of the `libsumo.vehicle` class is a Python wrapper that only forwards its arguments, and at ~150
+    vehicles x 7 calls a step those wrapper frames were ~40 % of reading the states (0.86 -> 0.52 ms at
+    168 vehicles, docs/performance.md).  Under TraCI they are the connection's methods.  Same arguments
+    (all positional) and the same results either way."""
+
+    move_to_xy: Callable
+    """(vehID, edgeID, laneIndex, x, y, angle, keepRoute): `vehicle.moveToXY`."""
+    set_previous_speed: Callable
+    """(vehID, speed): `vehicle.setPreviousSpeed`."""
+    position: Callable
+    """(vehID) -> (x, y): `vehicle.getPosition`."""
+    angle: Callable
+    speed: Callable
+    acceleration: Callable
+    length: Callable
+    width: Callable
+    lane_id: Callable
+
+    @staticmethod
+    def of(sim) -> VehicleCalls:
+        """The calls of a running libsumo module or TraCI connection `sim`."""
+        core = getattr(sim, "_libsumo", None)
+        names = ("moveToXY", "setPreviousSpeed", "getPosition", "getAngle", "getSpeed", "getAcceleration",
+                 "getLength", "getWidth", "getLaneID")
+        if core is not None and all(hasattr(core, "vehicle_" + n) for n in names):
+            calls = [getattr(core, "vehicle_" + n) for n in names]
+        else:  # TraCI, or a libsumo build without the flat functions
+            calls = [getattr(sim.vehicle, n) for n in names]
+        return VehicleCalls(*calls)
 
 
 class SumoError(RuntimeError):
@@ -206,6 +242,7 @@ class SumoSession:
         self.backend = backend
         self.gui = gui
         self.sim = None
+        self._calls: VehicleCalls | None = None
         self._proc: subprocess.Popen | None = None
         self._traci_label: str | None = None
         self.requested_backend = backend
@@ -284,6 +321,7 @@ class SumoSession:
                 self._proc.wait(timeout=10)
                 self._proc = None
             self.sim = None
+            self._calls = None
             if self.fell_back:  # a later start may find libsumo free again
                 self.backend, self.fell_back = self.requested_backend, False
 
@@ -308,29 +346,36 @@ class SumoSession:
         """Simulation time [s]."""
         return float(self._require().simulation.getTime())
 
-    def read_state(self, ids: Sequence[str] | None = None) -> VehicleStates:
-        """Positions, headings, speeds and sizes of the given (default: all) vehicles."""
-        veh = self._require().vehicle
-        ids = tuple(veh.getIDList()) if ids is None else tuple(ids)
+    @property
+    def calls(self) -> VehicleCalls:
+        """The hot per-vehicle calls of this running session (`VehicleCalls`)."""
+        self._require()
+        if self._calls is None:
+            self._calls = VehicleCalls.of(self.sim)
+        return self._calls
+
+    def read_state(self, ids: Sequence[str] | None = None,
+                   sizes: Mapping[str, tuple[float, float]] | None = None) -> VehicleStates:
+        """Positions, headings, speeds and sizes of the given (default: all) vehicles.  `sizes`: the
+        (length, width) [m] the caller set on its vehicles (`setLength`, `setWidth`), which SUMO returns
+        unchanged; a vehicle missing from it is asked."""
+        calls = self.calls
+        ids = tuple(self.sim.vehicle.getIDList()) if ids is None else tuple(ids)
         n = len(ids)
         if n == 0:
             return VehicleStates.empty()
-        front = np.empty((n, 2))
-        angle = np.empty(n)
-        speed = np.empty(n)
-        accel = np.empty(n)
-        length = np.empty(n)
-        width = np.empty(n)
-        lanes = []
-        for i, vid in enumerate(ids):
-            front[i] = veh.getPosition(vid)
-            angle[i] = veh.getAngle(vid)
-            speed[i] = veh.getSpeed(vid)
-            accel[i] = veh.getAcceleration(vid)
-            length[i] = veh.getLength(vid)
-            width[i] = veh.getWidth(vid)
-            lanes.append(veh.getLaneID(vid))
-        return VehicleStates(ids, front, heading_from_angle(angle), speed, accel, length, width, tuple(lanes))
+        # One call per vehicle and quantity in list comprehensions: the cheapest loop over libsumo.
+        front = np.array([calls.position(v) for v in ids], dtype=np.float64).reshape(n, 2)
+        angle = np.array([calls.angle(v) for v in ids], dtype=np.float64)
+        speed = np.array([calls.speed(v) for v in ids], dtype=np.float64)
+        accel = np.array([calls.acceleration(v) for v in ids], dtype=np.float64)
+        if sizes is None:
+            sizes = {}
+        size = np.array([sizes[v] if v in sizes else (calls.length(v), calls.width(v)) for v in ids],
+                        dtype=np.float64).reshape(n, 2)
+        lanes = tuple(calls.lane_id(v) for v in ids)
+        return VehicleStates(ids, front, heading_from_angle(angle), speed, accel, size[:, 0].copy(),
+                             size[:, 1].copy(), lanes)
 
     def collisions(self) -> list[tuple[str, str]]:
         """SUMO's (collider, victim) pairs of the last step (a cross-check of our own test)."""

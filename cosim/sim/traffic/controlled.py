@@ -194,6 +194,7 @@ class AgentGroup:
     def place(self) -> None:
         """Put every agent where its state says (before the simulation step); first time: add it."""
         veh = self.session.sim.vehicle
+        calls = self.session.calls
         keep = self.keep_route
         n = self.n
         if n == 0:
@@ -216,8 +217,8 @@ class AgentGroup:
                 veh.setSpeedMode(sid, 0)
                 veh.setLaneChangeMode(sid, 0)
                 self._added_sumo.add(sid)
-            veh.moveToXY(sid, "", -1, x, y, angle=a, keepRoute=keep)
-            veh.setPreviousSpeed(sid, max(v, 0.0))
+            calls.move_to_xy(sid, "", -1, x, y, a, keep)
+            calls.set_previous_speed(sid, max(v, 0.0))
 
     def centres(self, k: int) -> np.ndarray:
         """(k, 2) geometric centres [m] of rows [0, k), from their kinematic states."""

@@ -48,7 +48,8 @@ class ReplayProvider:
         active = self.active
         for vid in active - present:  # log ended (or a gap): the vehicle leaves
             veh.remove(sumo_id(vid))
-        move, set_speed, keep = veh.moveToXY, veh.setPreviousSpeed, self.keep_route
+        calls = self.session.calls
+        move, set_speed, keep = calls.move_to_xy, calls.set_previous_speed, self.keep_route
         sids = rows.sumo_id.tolist()
         # Per vehicle only what every step needs (this loop is most of the replay step beyond SUMO's own
         # calls); a new vehicle's route, type and size are looked up where it enters.
@@ -64,7 +65,7 @@ class ReplayProvider:
                 veh.setWidth(sid, float(rows.width[i]))
                 veh.setSpeedMode(sid, 0)
                 veh.setLaneChangeMode(sid, 0)
-            move(sid, "", -1, x, y, angle=angle, keepRoute=keep)
+            move(sid, "", -1, x, y, angle, keep)
             set_speed(sid, speed)
         self.active = present
         self._current = rows

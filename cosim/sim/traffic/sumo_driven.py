@@ -8,6 +8,8 @@ options) drive it to the end of the network, where it arrives and leaves.  It se
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
 from cosim.sim.drivers import LateralSpeedLimiter, VehicleMix
@@ -31,6 +33,11 @@ class SumoProvider:
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
         self._rows = log.view(self.vehicle_ids)
         self._entered: set[int] = set()
+        # The entered vehicles as (vehicle id, SUMO id), sorted by vehicle id: the order of `driving`.
+        self._order: list[tuple[int, str]] = []
+        self._entered_flag = np.zeros(int(self.vehicle_ids.max()) + 1 if len(self.vehicle_ids) else 0, bool)
+        # (length, width) [m] each vehicle was given at insertion, which SUMO reports back unchanged.
+        self._sizes: dict[str, tuple[float, float]] = {}
         self._pending_release: list[tuple[str, float]] = []
         self.driving: list[str] = []
         # LC2013 slides slow cars sideways at up to 1.2 m/s (a crab walk the recorder measured); the same
@@ -56,19 +63,23 @@ class SumoProvider:
                 veh.setSpeed(sid, -1)
         self._pending_release = []
         rows = self._rows.at(frame)
-        new = rows.first | ~np.isin(rows.vehicle_id, list(self._entered))
+        new = rows.first | ~self._entered_flag[rows.vehicle_id]
         for i in np.flatnonzero(new):
             vid = int(rows.vehicle_id[i])
             if vid in self._entered:
                 continue
             self._entered.add(vid)
+            self._entered_flag[vid] = True
             track = self.log.track(vid)
             sid = sumo_id(vid)
             x, y = rows.front[i]
             veh.add(sid, route_for(x, int(track.lane[0])), typeID=VCLASS_TYPES.get(int(track.v_class), "car"),
                     depart="now", departSpeed="0")
-            veh.setLength(sid, float(rows.length[i]))
-            veh.setWidth(sid, float(rows.width[i]))
+            size = (float(rows.length[i]), float(rows.width[i]))
+            veh.setLength(sid, size[0])
+            veh.setWidth(sid, size[1])
+            self._sizes[sid] = size
+            bisect.insort(self._order, (vid, sid))
             veh.setSpeedMode(sid, 0)
             veh.setLaneChangeMode(sid, 0)
             veh.moveToXY(sid, "", -1, float(x), float(y), angle=float(rows.angle[i]), keepRoute=1)
@@ -86,12 +97,15 @@ class SumoProvider:
     def observe(self) -> VehicleStates:
         alive = self._alive
         before = self.driving
-        self.driving = [sumo_id(v) for v in sorted(self._entered) if sumo_id(v) in alive]
-        states = self.session.read_state(self.driving)
+        self.driving = [sid for _, sid in self._order if sid in alive]
+        states = self.session.read_state(self.driving, self._sizes)
         gone = set(before) - set(self.driving)
         self._lateral.update(self.session.sim.vehicle, list(states.ids), states.speed, gone)
         return states
 
     def close(self) -> None:
         self._entered = set()
+        self._order = []
+        self._entered_flag[:] = False
+        self._sizes = {}
         self.driving = []

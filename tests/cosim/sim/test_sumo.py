@@ -7,7 +7,7 @@ import pytest
 
 from cosim.errors import InputError
 from cosim.sim.network import DEFAULT_NET
-from cosim.sim.sumo import SumoConfig, SumoError, SumoSession, pinned_options
+from cosim.sim.sumo import SumoConfig, SumoError, SumoSession, VehicleStates, pinned_options
 from cosim.sim.traffic.base import install_routes_and_types
 
 
@@ -48,6 +48,48 @@ def test_deterministic_and_traci_equals_libsumo():
     with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3), backend="traci") as s:
         c = _drive(s, 50)
     assert np.array_equal(a.front, b.front) and np.allclose(a.front, c.front)
+
+
+def _read_with_the_class_methods(session, ids) -> VehicleStates:
+    """`read_state` as it was, through the `libsumo.vehicle` / TraCI methods one vehicle at a time."""
+    veh = session.sim.vehicle
+    from cosim.sim.sumo import heading_from_angle
+
+    return VehicleStates(
+        tuple(ids), np.array([veh.getPosition(v) for v in ids]),
+        heading_from_angle(np.array([veh.getAngle(v) for v in ids])),
+        np.array([veh.getSpeed(v) for v in ids]), np.array([veh.getAcceleration(v) for v in ids]),
+        np.array([veh.getLength(v) for v in ids]), np.array([veh.getWidth(v) for v in ids]),
+        tuple(veh.getLaneID(v) for v in ids))
+
+
+@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+def test_the_bound_calls_read_and_move_as_the_vehicle_methods_do(backend):
+    """`SumoSession.calls` (libsumo's compiled functions where it runs libsumo) reads the same states as
+    the `vehicle` methods, sizes passed in by the caller included, and moves a vehicle as `moveToXY`."""
+    with SumoSession(DEFAULT_NET, config=SumoConfig(seed=3), backend=backend) as s:
+        install_routes_and_types(s)
+        veh = s.sim.vehicle
+        for i, lane in enumerate("012"):
+            veh.add(f"v{i}", "main", typeID="car", depart="now", departLane=lane, departSpeed="15")
+        veh.setLength("v1", 7.25)
+        veh.setWidth("v1", 2.125)
+        for _ in range(30):
+            s.step()
+        if backend == "libsumo":
+            assert type(s.calls.position).__name__ == "builtin_function_or_method"
+        ids = ("v2", "v0", "v1")
+        want = _read_with_the_class_methods(s, ids)
+        for got in (s.read_state(ids), s.read_state(ids, {"v1": (7.25, 2.125)})):
+            assert got.ids == want.ids and got.lane_id == want.lane_id
+            for f in ("front", "heading", "speed", "accel", "length", "width"):
+                assert np.array_equal(getattr(got, f), getattr(want, f)), f
+        x, y = (float(c) for c in want.front[0])
+        s.calls.move_to_xy("v2", "", -1, x + 5.0, y, 90.0, 2)
+        s.calls.set_previous_speed("v2", 12.5)
+        s.step()
+        assert np.allclose(s.read_state(("v2",)).front[0], [x + 5.0, y], atol=1e-6)
+    assert s._calls is None  # bound to the session that ran; a restart binds afresh
 
 
 def test_a_second_session_falls_back_to_traci_with_identical_results():

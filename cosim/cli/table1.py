@@ -12,9 +12,9 @@ cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3; dfm-km-pl:logg
 logged world), dfm-km-mpc (constant-velocity
 predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu), expert (replay only),
 idm; cfm-km-mpc only when asked (about 1 s per step).  Traffic (--traffic): replay, sumo, cfm-km-pl,
-cfm-pl (every other car driven by the shipped policy), dfm-km-mpc (every other car planned by DFM-KM MPC,
-constant-velocity predictor, in one batched optimisation; dfm-km-mpc-fast: the same, each car re-planning
-every 5th step, ~4x faster).
+cfm-pl (every other car driven by the shipped policy; cfm-km-pl:warped: by the warped-log CFM-KM PL),
+dfm-km-mpc (every other car planned by DFM-KM MPC, constant-velocity predictor, in one batched
+optimisation; dfm-km-mpc-fast: the same, each car re-planning every 5th step, ~4x faster).
 
 Seeds (--seeds 1,2,3) pair as follows: run s uses the ego policy of seed s (METHOD-cpu-sS), the traffic
 policy of seed s (cfm-km-pl@cfm-km-pl-cpu-sS) and episode seed s (SUMO's seed, the traffic assignment).
@@ -70,11 +70,15 @@ dfm-km-pl:logged: DFM-KM PL trained against the logged world, ppuu.train.logged_
 CFM-KM PL trained through the log's frames warped to its KM pose, ppuu.train.warped_world; not among the
 defaults yet, as its rows are not in the committed grid)."""
 DEFAULT_METHODS = "cfm-pl,cfm-km-pl,dfm-km-pl,dfm-km-pl:logged,dfm-km-mpc,dfm-km-mpc:dfm-km,expert,idm"
-TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
+TRAFFIC = ("replay", "sumo", "cfm-km-pl", "cfm-km-pl:warped", "cfm-pl", "dfm-km-mpc", "dfm-km-mpc-fast")
 """Traffic columns, in table order (dfm-km-mpc-fast: each car re-plans every 5th step,
-ppuu.control.dfm_km_mpc)."""
+ppuu.control.dfm_km_mpc; cfm-km-pl:warped: every other car driven by the warped-log CFM-KM PL of the
+run's seed)."""
 DEFAULT_TRAFFIC = "replay,sumo,cfm-km-pl,cfm-pl,dfm-km-mpc"
-SEEDED_TRAFFIC = ("sumo", "cfm-km-pl", "cfm-pl")
+TRAFFIC_POLICIES = {"cfm-km-pl": ("cfm-km-pl", "cfm-km-pl"), "cfm-pl": ("cfm-pl", "cfm-pl"),
+                    "cfm-km-pl:warped": ("cfm-km-pl", "cfm-km-pl-warped")}
+"""Policy-driven traffic columns -> (controller, shipped checkpoint stem: ASSETS/STEM-cpu-sS per seed)."""
+SEEDED_TRAFFIC = ("sumo", *TRAFFIC_POLICIES)
 """Traffic whose episodes depend on the seed (SUMO's seed, the traffic policy's seed)."""
 FULL_STEPS = 1500
 """EpisodeConfig's default max_steps (150 s): an episode that long has not been cut short."""
@@ -220,9 +224,13 @@ def build_tasks(runs: list[Run], data: str | None):
         return cache[key]
 
     def traffic_spec(t: str, seed: int) -> str:
-        key = ("traffic", t, seed if t in POLICIES else 0)
+        key = ("traffic", t, seed if t in TRAFFIC_POLICIES else 0)
         if key not in cache:
-            cache[key] = specs.parse_traffic(f"{t}@{shipped('policy', t, seed)}" if t in POLICIES else t)
+            if t in TRAFFIC_POLICIES:
+                name, stem = TRAFFIC_POLICIES[t]
+                cache[key] = specs.parse_traffic(f"{name}@{shipped('policy', stem, seed)}")
+            else:
+                cache[key] = specs.parse_traffic(t)
         return cache[key]
 
     tasks, cells = [], {}

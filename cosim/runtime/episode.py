@@ -161,6 +161,7 @@ class Episode:
         self._speeds: list[float] = []
         self._ms_ctrl = 0.0
         self._ms_loop = 0.0
+        self._traffic_agent_steps = 0  # controller-driven traffic agents acting, summed over the steps
         self._x_takeover: float | None = None
         self._final_x = float("nan")
         self._groups: list[AgentGroup] = []
@@ -278,6 +279,7 @@ class Episode:
                         self._ms_loop += clock.elapsed_ms()
                     return outcome if outcome is not None else "timeout"
                 for g, off in zip(traffic, offsets[1:], strict=True):
+                    self._traffic_agent_steps += g.k
                     self._act_traffic(g, off, everyone, step, frame, clock)
                 obs = None
                 if ego.k:
@@ -473,6 +475,7 @@ class Episode:
             ms_controller=self._ms_ctrl / max(steps, 1), sumo_collisions=judge.sumo_collisions,
             final_x=final_x if np.isfinite(final_x) else 0.0, error=error,
             traffic_collisions=judge.traffic_collisions, traffic_off_road=judge.traffic_off_road,
+            traffic_agent_steps=self._traffic_agent_steps,
             vehicles=",".join(f"{k}={v}" for k, v in sorted(vehicles.items())),
             success_alt=success_alt,
         )

@@ -27,6 +27,7 @@ from pathlib import Path
 
 from cosim.errors import InputError
 from cosim.version import code_version
+from ppuu.units import DT
 
 logger = logging.getLogger(__name__)
 
@@ -162,6 +163,10 @@ class EpisodeResult(EpisodeKey):
     were removed and the episode went on (only the ego's outcome ends it)."""
     traffic_off_road: int = 0
     """Controller-driven traffic vehicles that left the road (removed)."""
+    traffic_agent_steps: int = 0
+    """Controller-driven traffic vehicles acting, summed over the episode's steps (x 0.1 s: the traffic's
+    vehicle time, the denominator of its crash rate per vehicle-minute); 0 in a record written before
+    the field."""
     vehicles: str = ""
     """How many vehicles each traffic provider drove, 'name=count,...' (e.g. 'idm=120,replay=95')."""
     success_alt: bool | None = None
@@ -172,6 +177,11 @@ class EpisodeResult(EpisodeKey):
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {', '.join(OUTCOMES)}, got {self.outcome!r}")
+
+    @property
+    def traffic_vehicle_minutes(self) -> float:
+        """Vehicle time of the controller-driven traffic [min] (0 for records before the field)."""
+        return self.traffic_agent_steps * DT / 60.0
 
     @property
     def success_alt_of(self) -> bool:

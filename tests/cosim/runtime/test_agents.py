@@ -67,6 +67,9 @@ def test_idm_traffic_every_vehicle_is_driven_after_its_context(world):
     assert set(spy.reset_ids) == set(spy.acted)
     # Nothing replayed: no vehicle of the log is placed by a replay or SUMO provider.
     assert ep._providers == []
+    # The record's traffic vehicle time is the agents the controller drove, step by step.
+    assert r.traffic_agent_steps == sum(spy.batch_sizes) > 0
+    assert r.traffic_vehicle_minutes == pytest.approx(sum(spy.batch_sizes) * 0.1 / 60)
 
 
 def test_mixed_traffic_counts_each_provider(world):

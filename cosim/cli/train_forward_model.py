@@ -14,6 +14,7 @@ validation).  Same seed and arguments: the same run, bit for bit (on the same de
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 
@@ -35,6 +36,12 @@ def main(argv=None) -> int:
                    "(the rest of --steps is the latent phase); with --steps, reproduces a --minutes run "
                    "from the steps and latent_start_step its JSON records")
     p.add_argument("--batch-size", type=int, default=None, help="override the preset's batch size")
+    p.add_argument("--deterministic-only", action="store_true", help="no latent phase: every step (and all "
+                   "of --minutes) deterministic, z = 0, as every consumer evaluates the model")
+    p.add_argument("--n-pred", type=int, default=None, help="frames unrolled per training sample (default: "
+                   "the preset's); e.g. 30, the horizon DFM-KM MPC and the policies unroll")
+    p.add_argument("--vehicle-weight", type=float, default=None, help="weight of the vehicle channel in the "
+                   "image loss (default 1: the plain pixel mean)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on CPU (default 1)")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
@@ -82,6 +89,19 @@ def main(argv=None) -> int:
             if args.batch_size < 1:
                 raise InputError(f"--batch-size: must be >= 1, got {args.batch_size}")
             tcfg = dataclasses.replace(tcfg, batch_size=args.batch_size)
+        if args.deterministic_only:
+            if args.deterministic_steps is not None:
+                raise InputError("--deterministic-only and --deterministic-steps: give one of them")
+            tcfg = dataclasses.replace(tcfg, deterministic_steps=tcfg.total_steps, latent_steps=0,
+                                       minutes_latent_fraction=0.0)
+        if args.n_pred is not None:
+            if args.n_pred < 1:
+                raise InputError(f"--n-pred: must be >= 1, got {args.n_pred}")
+            tcfg = dataclasses.replace(tcfg, n_pred=args.n_pred)
+        if args.vehicle_weight is not None:
+            if not (args.vehicle_weight > 0 and math.isfinite(args.vehicle_weight)):
+                raise InputError(f"--vehicle-weight: must be finite and > 0, got {args.vehicle_weight}")
+            tcfg = dataclasses.replace(tcfg, vehicle_weight=args.vehicle_weight)
         frames = target_frames_for(args.model)
         if args.synthetic:
             source = SyntheticSource(args.seed, frames, overfit=args.overfit)

@@ -26,6 +26,7 @@ Presets (`PRESETS`):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 
 VARIANTS = ("cfm", "cfm-km", "dfm-km")
@@ -160,6 +161,11 @@ class TrainConfig:
     minutes_latent_fraction: float = 0.5
     """With a time budget, the share of it given to the latent phase (the switch happens at the earlier
     of deterministic_steps and (1 - this) of the budget)."""
+    vehicle_weight: float = 1.0
+    """Weight of the vehicle channel in the image loss (the others weigh 1; the loss is the weighted mean
+    over channels, so 1 is the reference's plain pixel mean).  The vehicle channel is what the consumers
+    need and a few percent of the pixels: up-weighting it keeps the loss from being spent on the road,
+    which copy-last already predicts."""
 
     def __post_init__(self):
         if self.batch_size < 1 or self.n_pred < 1 or self.val_pred < 1 or self.val_samples < 1:
@@ -168,6 +174,8 @@ class TrainConfig:
             raise ValueError("TrainConfig: steps must be >= 0 and val_every >= 1")
         if not 0.0 <= self.minutes_latent_fraction <= 1.0:
             raise ValueError("TrainConfig.minutes_latent_fraction must lie in [0, 1]")
+        if not (self.vehicle_weight > 0.0 and math.isfinite(self.vehicle_weight)):
+            raise ValueError(f"TrainConfig.vehicle_weight must be finite and > 0, got {self.vehicle_weight}")
 
     @property
     def total_steps(self) -> int:

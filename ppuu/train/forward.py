@@ -166,12 +166,19 @@ def _conditions(model: ForwardModel, batch: Batch, horizon: int) -> dict:
 
 
 def losses(model: ForwardModel, batch: Batch, latent: bool, beta: float,
-           generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-    """Training losses of one batch: 'loss' (to minimise), 'image', 'state' (CFM), 'kl' (latent phase)."""
+           generator: torch.Generator | None = None, vehicle_weight: float = 1.0) -> dict[str, torch.Tensor]:
+    """Training losses of one batch: 'loss' (to minimise), 'image', 'state' (CFM), 'kl' (latent phase).
+    vehicle_weight: `TrainConfig.vehicle_weight` ('image' is then the channel-weighted mean)."""
     T = batch.target_images.shape[1]
     r = model.unroll(batch.context_images, batch.context_states, **_conditions(model, batch, T),
                      targets=batch.target_images if latent else None, generator=generator)
-    out = {"image": torch.mean((r.images - batch.target_images) ** 2)}
+    sq = (r.images - batch.target_images) ** 2  # (B, T, C, H, W)
+    if vehicle_weight == 1.0:
+        out = {"image": torch.mean(sq)}  # the reference's loss, bit for bit
+    else:
+        w = torch.ones(sq.shape[2], dtype=sq.dtype, device=sq.device)
+        w[CH_VEHICLES] = vehicle_weight
+        out = {"image": (sq.mean((0, 1, 3, 4)) * w).sum() / w.sum()}
     loss = out["image"]
     if model.config.predicts_states:
         err = model.normalise_states(r.states) - model.normalise_states(batch.target_states)
@@ -333,7 +340,10 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    run_info = {"model": model_cfg.to_dict(), "train": train_cfg.to_dict(), "seed": seed, "minutes": minutes,
+    train_dict = train_cfg.to_dict()
+    if train_dict["vehicle_weight"] == 1.0:  # the default, as runs from before the field recorded it
+        del train_dict["vehicle_weight"]
+    run_info = {"model": model_cfg.to_dict(), "train": train_dict, "seed": seed, "minutes": minutes,
                 "data": source.description}
     state_path = out / "train_state"
     torch.manual_seed(step_seed(seed, -1))
@@ -401,7 +411,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         torch.manual_seed(s)  # dropout
         gen = torch.Generator(device=device).manual_seed(s)  # latent noise
         batch = next(batches).to(device)
-        parts = losses(model, batch, latent_start is not None, train_cfg.beta, gen)
+        parts = losses(model, batch, latent_start is not None, train_cfg.beta, gen, train_cfg.vehicle_weight)
         opt.zero_grad(set_to_none=True)
         loss = parts["loss"]
         if not torch.isfinite(loss):

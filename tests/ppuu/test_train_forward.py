@@ -95,3 +95,47 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert main(["--model", "cfm", "--data", str(tmp_path), "--overfit", "--out", str(tmp_path / "o")]) == 2
     assert "--overfit" in capsys.readouterr().err
     assert main(["--model", "cfm", "--synthetic", "--minutes", "0", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_vehicle_weight_weighs_the_vehicle_channel_and_one_is_the_plain_mean():
+    from ppuu.models import ForwardModel
+    from ppuu.raster_spec import CH_VEHICLES
+    from ppuu.train.forward import losses
+
+    torch.manual_seed(0)
+    src = SyntheticSource(3)
+    model = ForwardModel(model_config("tiny", "dfm-km"), src.normaliser).eval()  # no dropout noise
+    batch = src.val_batch(2, 20, 3)
+    torch.manual_seed(1)
+    plain = losses(model, batch, False, 0.0)["image"]
+    torch.manual_seed(1)
+    one = losses(model, batch, False, 0.0, vehicle_weight=1.0)["image"]
+    torch.manual_seed(1)
+    four = losses(model, batch, False, 0.0, vehicle_weight=4.0)["image"]
+    with torch.no_grad():
+        r = model.unroll(batch.context_images, batch.context_states, horizon=3)
+        per_channel = ((r.images - batch.target_images) ** 2).mean((0, 1, 3, 4))
+    assert torch.equal(plain, one)
+    w = torch.ones_like(per_channel)
+    w[CH_VEHICLES] = 4.0
+    assert float(four.detach()) == pytest.approx(float((per_channel * w).sum() / w.sum()), rel=1e-6)
+    assert float(four.detach()) != pytest.approx(float(plain.detach()), rel=1e-3)
+
+
+def test_deterministic_only_n_pred_and_vehicle_weight_flags(tmp_path, capsys):
+    torch.set_num_threads(1)
+    main = _script().main
+    out = tmp_path / "run"
+    args = ["--model", "dfm-km", "--preset", "tiny", "--synthetic", "--out", str(out), "--quiet",
+            "--steps", "6", "--deterministic-only", "--n-pred", "2", "--vehicle-weight", "5"]
+    assert main(args) == 0
+    meta = json.loads((out / "model.json").read_text())
+    train = meta["provenance"]["run"]["train"]
+    assert train["n_pred"] == 2 and train["vehicle_weight"] == 5.0 and train["latent_steps"] == 0
+    assert meta["provenance"]["latent_start_step"] is None
+    with open(out / "log.csv", newline="") as f:
+        assert {r["phase"] for r in csv.DictReader(f)} == {"deterministic"}
+    assert main(args[:-2] + ["--vehicle-weight", "0"]) == 2
+    assert "--vehicle-weight" in capsys.readouterr().err
+    assert main(args[:-4] + ["--n-pred", "0"]) == 2
+    assert "--n-pred" in capsys.readouterr().err

@@ -84,12 +84,23 @@ class Batch:
     """(B, 2) float32: length, width [m]."""
     target_costs: torch.Tensor
     """(B, n_pred, 3) float32: the PPUU proximity, lane and off-road costs of the target frames."""
+    prior_images: torch.Tensor | None = None
+    """(B, n_pred, 3, 117, 24) float32 in [0, 1]: the constant-velocity prediction of the target frames,
+    seen from the same poses (`EpisodeDataset.constant_velocity`), for a forward model with prior
+    'constant-velocity'; None otherwise."""
 
     def __len__(self) -> int:
         return self.context_images.shape[0]
 
+    def _map(self, fn) -> Batch:
+        return Batch(**{k: None if v is None else fn(v) for k, v in self.__dict__.items()})
+
     def to(self, device: torch.device | str) -> Batch:
-        return Batch(**{k: v.to(device, non_blocking=True) for k, v in self.__dict__.items()})
+        return self._map(lambda v: v.to(device, non_blocking=True))
+
+    def subset(self, idx) -> Batch:
+        """Samples idx (a slice, or a 1-d index tensor, in its order) of every field."""
+        return self._map(lambda v: v[idx])
 
 
 def with_ego(frames: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:

@@ -84,9 +84,10 @@ class EpisodeDataset(EpisodeStore):
 
     def fixed_batch(self, split: str, n: int, seed: int = 0, n_cond: int = 20, n_pred: int = 20,
                     target_frames: str = "actual", images: str = "auto",
-                    max_drift: float | None = None) -> Batch:
-        """A deterministic batch of n samples (see `fixed_index`)."""
-        return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred, max_drift), target_frames, images)
+                    max_drift: float | None = None, priors: bool = False) -> Batch:
+        """A deterministic batch of n samples (see `fixed_index`; priors: see `batch`)."""
+        return self.batch(self.fixed_index(split, n, seed, n_cond, n_pred, max_drift), target_frames, images,
+                          priors)
 
     # -- batch assembly -----------------------------------------------------------------------------
 
@@ -160,7 +161,8 @@ class EpisodeDataset(EpisodeStore):
         zeros = torch.zeros(len(index), index.n_pred, 2, dtype=torch.float64)
         return kinematics.rollout(last, zeros)
 
-    def batch(self, index: SampleIndex, target_frames: str = "actual", images: str = "auto") -> Batch:
+    def batch(self, index: SampleIndex, target_frames: str = "actual", images: str = "auto",
+              priors: bool = False) -> Batch:
         """The Batch of samples `index`.
 
         target_frames "actual": target images are centred on the logged ego states; "reference": on
@@ -168,7 +170,8 @@ class EpisodeDataset(EpisodeStore):
         target costs are then those of the ego at the reference poses, at the reference speed), the
         target states stay the logged ones.  images "stored": frames from frames.npy; "rendered":
         every frame rendered on the fly from the stored boxes (equal to the stored ones); "auto" (the
-        default): stored where the build kept frames, else rendered.
+        default): stored where the build kept frames, else rendered.  priors: also the constant-velocity
+        prediction of the targets (`prior_images`, `constant_velocity`), for a model with that prior.
         """
         if target_frames not in TARGET_MODES:
             raise ValueError(f"target_frames must be one of {TARGET_MODES}, got {target_frames!r}")
@@ -212,6 +215,7 @@ class EpisodeDataset(EpisodeStore):
             ego_images=ego.to(torch.float32).div_(255.0).unsqueeze(1),
             car_sizes=sizes,
             target_costs=costs.to(torch.float32),
+            prior_images=self.constant_velocity(index, target_frames) if priors else None,
         )
 
     def constant_velocity(self, index: SampleIndex, target_frames: str = "actual") -> torch.Tensor:
@@ -268,7 +272,7 @@ class EpisodeDataset(EpisodeStore):
                target_frames: str = "actual", images: str = "auto", prefetch: int = 3,
                batches: int | None = None, seed_of_step: Callable[[int], int] | None = None,
                start_step: int = 0, max_drift: float | None = None,
-               weighting: str = "episode") -> BatchLoader:
+               weighting: str = "episode", priors: bool = False) -> BatchLoader:
         """An iterator of Batches (`batches` of them, or endless) assembled by a background thread.
 
         Without `seed_of_step` the batches come from one torch.Generator seeded with `seed`, in order.
@@ -276,9 +280,9 @@ class EpisodeDataset(EpisodeStore):
         with seed_of_step(k), i.e. it is `batch(sample_index(split, B, Generator().manual_seed(
         seed_of_step(k)), n_cond, n_pred, max_drift), target_frames, images)`: a function of k alone,
         so a training run resumed at step k gets the batches the uninterrupted run would have.
-        max_drift, weighting: see `sample_index`."""
+        max_drift, weighting: see `sample_index`; priors: see `batch`."""
         return BatchLoader(self, split, batch_size, n_cond, n_pred, seed, target_frames, images, prefetch,
-                           batches, seed_of_step, start_step, max_drift, weighting)
+                           batches, seed_of_step, start_step, max_drift, weighting, priors)
 
 
 class BatchLoader:
@@ -291,7 +295,7 @@ class BatchLoader:
     def __init__(self, dataset: EpisodeDataset, split: str, batch_size: int, n_cond: int, n_pred: int,
                  seed: int, target_frames: str, images: str, prefetch: int, batches: int | None,
                  seed_of_step: Callable[[int], int] | None = None, start_step: int = 0,
-                 max_drift: float | None = None, weighting: str = "episode") -> None:
+                 max_drift: float | None = None, weighting: str = "episode", priors: bool = False) -> None:
         if prefetch < 1:
             raise ValueError(f"prefetch must be >= 1, got {prefetch}")
         if target_frames not in TARGET_MODES:
@@ -305,7 +309,7 @@ class BatchLoader:
         """Episodes of the split it skips as too short."""
         self.dataset = dataset
         self.args = (split, batch_size, n_cond, n_pred)
-        self.target_frames, self.images = target_frames, images
+        self.target_frames, self.images, self.priors = target_frames, images, priors
         self.generator = torch.Generator().manual_seed(seed)
         self.remaining = batches
         self.seed_of_step = seed_of_step
@@ -325,7 +329,7 @@ class BatchLoader:
                     torch.Generator().manual_seed(int(self.seed_of_step(self.step)))
                 index = self.dataset.sample_index(split, bsz, g, nc, npred, self.max_drift, self.weighting)
                 self.step += 1
-                item = self.dataset.batch(index, self.target_frames, self.images)
+                item = self.dataset.batch(index, self.target_frames, self.images, self.priors)
                 done += 1
                 while not self._stop.is_set():
                     try:

@@ -40,6 +40,10 @@ def main(argv=None) -> int:
                    "of --minutes) deterministic, z = 0, as every consumer evaluates the model")
     p.add_argument("--n-pred", type=int, default=None, help="frames unrolled per training sample (default: "
                    "the preset's); e.g. 30, the horizon DFM-KM MPC and the policies unroll")
+    p.add_argument("--prior", default=None, choices=("last", "constant-velocity"), help="what each "
+                   "step's prediction corrects (dfm-km): the last frame (default, the paper's) or the "
+                   "constant-velocity extrapolation of the other cars (beyond the paper; "
+                   "ForwardModelConfig.prior; corrected in logit space)")
     p.add_argument("--vehicle-weight", type=float, default=None, help="weight of the vehicle channel in the "
                    "image loss (default 1: the plain pixel mean)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
@@ -73,6 +77,13 @@ def main(argv=None) -> int:
         tensorboard = TensorBoardLogs(args.out, args.tensorboard)  # fails here if not installed
         mcfg = model_config(args.preset, args.model)
         tcfg = train_config(args.preset)
+        if args.prior is not None:
+            try:
+                # A prior is corrected in logit space, so that a zero correction gives it back.
+                residual = "logit" if args.prior != "last" else mcfg.image_residual
+                mcfg = dataclasses.replace(mcfg, prior=args.prior, image_residual=residual)
+            except ValueError as exc:
+                raise InputError(f"--prior: {exc}") from exc
         if args.steps is not None:
             if args.steps < 1:
                 raise InputError(f"--steps: must be >= 1, got {args.steps}")

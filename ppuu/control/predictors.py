@@ -148,14 +148,20 @@ class LearnedDfmKmPredictor:
 
     needs_oracle = False
 
-    def __init__(self, model: ForwardModel, label: str = "dfm-km", static_map=None) -> None:
+    def __init__(self, model: ForwardModel, label: str = "dfm-km", static_map=None,
+                 prior_map: StaticMap | None = None) -> None:
         if model.config.variant != "dfm-km":
             raise ValueError(f"{label}: the predictor needs a dfm-km forward model, got "
                              f"{model.config.variant}")
+        if model.config.uses_priors and prior_map is None:
+            raise ValueError(f"{label}: a model with prior {model.config.prior!r} needs the road's static "
+                             f"map (its prior frames are rendered on it)")
         self.model = model.eval()
         self.label = label
         self.static_map = static_map
         """With a StaticMap, the lane and off-road channels are rendered from it (MAP_PREFIX)."""
+        self.prior = ConstantVelocityPredictor(prior_map) if model.config.uses_priors else None
+        """A model with prior 'constant-velocity' corrects that predictor's frames."""
 
     def predict(self, obs: Observation, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (reference states (n, T, 5) float64, frames (n, T, 3, 117, 24) float32 in [0, 1])."""
@@ -167,8 +173,13 @@ class LearnedDfmKmPredictor:
         ref = reference_trajectory(state, horizon)
         rasters = np.ascontiguousarray(obs.rasters[:, -n_cond:, :3])
         images = torch.from_numpy(rasters).to(torch.float32).div_(255.0)
+        priors = None
+        if self.prior is not None:
+            _, priors = self.prior.predict(obs, horizon)  # at the same reference poses
+            # In bytes, as the training data render them (`EpisodeDataset.constant_velocity`).
+            priors = torch.floor(priors.to(torch.float32) * 255.0 + 0.5).div_(255.0)
         with torch.inference_mode():  # no autograd bookkeeping at all (the frames are only read)
-            frames = self.model.unroll(images, horizon=horizon).images
+            frames = self.model.unroll(images, horizon=horizon, priors=priors).images
         if self.static_map is not None:
             n = ref.shape[0]
             heading = ref[..., 2:4]
@@ -253,11 +264,12 @@ def learned_predictor(spec: str, static_map=None) -> LearnedDfmKmPredictor:
         canonical(spec)
     model = _load(str(path), path.stat().st_mtime_ns)
     label = spec if is_learned(spec) else PREFIX + spec
+    if (spec.startswith(MAP_PREFIX) or model.config.uses_priors) and static_map is None:
+        raise ValueError(f"{spec}: needs the road's static map")
+    prior_map = static_map if model.config.uses_priors else None
     if spec.startswith(MAP_PREFIX):
-        if static_map is None:
-            raise ValueError(f"{spec}: needs the road's static map")
-        return LearnedDfmKmPredictor(model, label=label, static_map=static_map)
-    return LearnedDfmKmPredictor(model, label=label)
+        return LearnedDfmKmPredictor(model, label=label, static_map=static_map, prior_map=prior_map)
+    return LearnedDfmKmPredictor(model, label=label, prior_map=prior_map)
 
 
 class ZeroActionPredictor:

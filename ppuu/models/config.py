@@ -34,6 +34,7 @@ VARIANTS = ("cfm", "cfm-km", "dfm-km")
 
 FRAME_ENCODINGS = ("stacked", "per-frame")
 IMAGE_RESIDUALS = ("sigmoid", "logit")
+PRIORS = ("last", "constant-velocity")
 
 
 def config_from_dict(cls, d: dict, what: str):
@@ -74,6 +75,13 @@ class ForwardModelConfig:
     """Start the last layers of the state and conditioning MLPs at zero, so the untrained model ignores
     the ego input and learns to use it (a deviation, see the presets); the reference initialises them
     like every other layer."""
+    prior: str = "last"
+    """The frame each step's decoder output is added to (through `image_residual`): 'last', the window's
+    last frame (the reference); 'constant-velocity' (DFM-KM only, beyond the paper), the constant-velocity
+    extrapolation of the other vehicles rendered at the step's reference pose, given to `unroll` as
+    `priors`.  With 'logit' and a zero decoder output the model then predicts constant velocity, which
+    at this training scale no learned model beats (docs/world-models.md): the network learns a correction
+    to it.  Its decoder's last layer starts at zero, so the untrained model is constant velocity."""
     channels: int = 3
     """Image channels the model predicts: lanes, vehicles, off-road."""
     rows: int = 117
@@ -95,6 +103,14 @@ class ForwardModelConfig:
         if self.image_residual not in IMAGE_RESIDUALS:
             raise ValueError(f"ForwardModelConfig.image_residual: one of {', '.join(IMAGE_RESIDUALS)}, "
                              f"got {self.image_residual!r}")
+        if self.prior not in PRIORS:
+            raise ValueError(f"ForwardModelConfig.prior: one of {', '.join(PRIORS)}, got {self.prior!r}")
+        if self.prior != "last" and self.variant != "dfm-km":
+            raise ValueError(f"ForwardModelConfig.prior {self.prior!r}: dfm-km only (its frames follow the "
+                             f"reference poses, where the extrapolation is rendered), not {self.variant}")
+        if self.prior != "last" and self.image_residual != "logit":
+            raise ValueError(f"ForwardModelConfig.prior {self.prior!r} needs image_residual 'logit' (a zero "
+                             f"correction must give the prior back), got {self.image_residual!r}")
         if self.nfeature < 4 or self.nfeature % 4:
             raise ValueError(f"ForwardModelConfig.nfeature must be a multiple of 4 and >= 4, "
                              f"got {self.nfeature}")
@@ -126,8 +142,16 @@ class ForwardModelConfig:
     def per_frame_channels(self) -> int:
         return self.frame_features or self.nfeature // 2
 
+    @property
+    def uses_priors(self) -> bool:
+        """Whether `unroll` needs prior frames (prior 'constant-velocity')."""
+        return self.prior != "last"
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["prior"] == "last":  # the default, left out as checkpoints and runs from before it have it
+            del d["prior"]
+        return d
 
     @staticmethod
     def from_dict(d: dict) -> ForwardModelConfig:

@@ -138,6 +138,10 @@ class ForwardModel(NormalisedModule):
         self.z_expander = nn.Linear(c.nz, self.hidden)
         self.unet = UNet(nf, c.dropout)
         self.decoder = ImageDecoder(nf, c.channels, c.dropout, c.rows)
+        if c.uses_priors:
+            # A zero correction: the untrained model predicts its prior frames (constant velocity).
+            nn.init.zeros_(self.decoder.net[-1].weight)
+            nn.init.zeros_(self.decoder.net[-1].bias)
         if c.predicts_states:
             self.state_head = StateHead(nf, c.state_dim, c.dropout)
         # Posterior q(z | h_x, next frame), training only.
@@ -201,8 +205,24 @@ class ForwardModel(NormalisedModule):
                              f"({b}, {c.condition_dim}); got {got}")
         return self.normalise_actions(condition) if c.variant == "cfm" else self.normalise_states(condition)
 
+    def _check_prior(self, prior: torch.Tensor | None, b: int, steps: int | None = None) -> None:
+        """Refuse prior frames (one step's (B, 3, 117, 24), or an unroll's (B, T, 3, 117, 24)) that the
+        model does not take, or their absence where it needs them."""
+        c = self.config
+        if not c.uses_priors:
+            if prior is not None:
+                raise ValueError(f"{c.variant} (prior 'last') takes no prior frames")
+            return
+        want = (b, c.channels, c.rows, c.cols) if steps is None else (b, steps, c.channels, c.rows, c.cols)
+        if prior is None or tuple(prior.shape) != want:
+            got = None if prior is None else tuple(prior.shape)
+            raise ValueError(f"{c.variant} with prior {c.prior!r}: prior frames {want} in [0, 1] are "
+                             f"required (the constant-velocity extrapolation at the reference poses), "
+                             f"got {got}")
+
     def step(self, window: Window, condition: torch.Tensor | None = None, z: torch.Tensor | None = None, *,
-             target: torch.Tensor | None = None, generator: torch.Generator | None = None) -> StepOutput:
+             target: torch.Tensor | None = None, generator: torch.Generator | None = None,
+             prior_frame: torch.Tensor | None = None) -> StepOutput:
         """Predict one step from `window`.
 
         condition: CFM the raw action (B, 2); CFM-KM the raw KM next state (B, 5), i.e.
@@ -210,9 +230,12 @@ class ForwardModel(NormalisedModule):
         z: (B, nz) latent, None for zeros.  Ignored when `target` (B, 3, 117, 24), the true next frame, is
         given: then z comes from the posterior (reparameterised), replaced by a prior sample with
         probability config.z_dropout per sample, and the KL is returned (training).
+        prior_frame: (B, 3, 117, 24) the frame the prediction is a correction of, for config.prior
+        'constant-velocity' (required there, refused otherwise); else the window's last frame.
         """
         c = self.config
         b = window.images.shape[0]
+        self._check_prior(prior_frame, b)
         cond = self._condition(condition, b)
         h = self._encode(window, cond)
         kl = None
@@ -236,7 +259,7 @@ class ForwardModel(NormalisedModule):
             # z = 0 still passes the expander's bias, exactly as an explicit zero vector would.
             h = h + self.z_expander.bias.view(1, -1).expand(b, -1).view_as(h)
         h = h + self.unet(h)
-        last = window.last_image
+        last = window.last_image if prior_frame is None else prior_frame
         if c.image_residual == "logit":
             # eps keeps the logit of exact 0 / 1 pixels finite (+-6.9: sigmoid gives 1e-3 / 1 - 1e-3).
             last = torch.logit(last, eps=LOGIT_EPS)
@@ -262,7 +285,8 @@ class ForwardModel(NormalisedModule):
     def unroll(self, context_images: torch.Tensor, context_states: torch.Tensor | None = None, *,
                actions: torch.Tensor | None = None, km_states: torch.Tensor | None = None,
                horizon: int | None = None, z: str | torch.Tensor = "zero",
-               targets: torch.Tensor | None = None, generator: torch.Generator | None = None) -> Rollout:
+               targets: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               priors: torch.Tensor | None = None) -> Rollout:
         """Autoregressive prediction of T steps.
 
         context_images (B, n_cond, 3, 117, 24) in [0, 1]; context_states (B, n_cond, 5) raw (CFM, CFM-KM).
@@ -270,6 +294,7 @@ class ForwardModel(NormalisedModule):
         the KM states are rolled out (differentiably) from the last context state.  DFM-KM: horizon T.
         z: 'zero', 'prior' (N(0, I) samples from `generator`) or a (B, T, nz) tensor.
         targets (B, T, 3, 117, 24): the true frames, for training with the posterior (z is then ignored).
+        priors (B, T, 3, 117, 24): the frames the steps correct, for config.prior 'constant-velocity'.
         """
         c = self.config
         window = self.window(context_images, context_states)
@@ -298,13 +323,15 @@ class ForwardModel(NormalisedModule):
             raise ValueError(f"horizon {horizon} disagrees with the {T} steps of the conditions")
         if targets is not None and (targets.shape[0] != b or targets.shape[1] != T):
             raise ValueError(f"targets: expected ({b}, {T}, 3, 117, 24), got {tuple(targets.shape)}")
+        self._check_prior(priors, b, T)
         zs = self._latents(z, b, T, window.images, generator) if targets is None else None
         if targets is None and not torch.is_grad_enabled() and not any(m.training for m in self.modules()):
-            return self._unroll_inference(window, conds, zs, T)
+            return self._unroll_inference(window, conds, zs, T, priors)
         images, states, kls = [], [], []
         for t in range(T):
             out = self.step(window, None if conds is None else conds[:, t], None if zs is None else zs[:, t],
-                            target=None if targets is None else targets[:, t], generator=generator)
+                            target=None if targets is None else targets[:, t], generator=generator,
+                            prior_frame=None if priors is None else priors[:, t])
             window = out.window
             images.append(out.image)
             if out.state is not None:
@@ -315,7 +342,7 @@ class ForwardModel(NormalisedModule):
                        torch.stack(kls, 1) if kls else None)
 
     def _unroll_inference(self, window: Window, conds: torch.Tensor | None, zs: torch.Tensor | None,
-                          T: int) -> Rollout:
+                          T: int, priors: torch.Tensor | None = None) -> Rollout:
         """`unroll`'s loop for inference (no autograd, every module in eval mode): the same operations on
         the same operands as T calls of `step`, so the same bits, without their bookkeeping.
 
@@ -360,6 +387,8 @@ class ForwardModel(NormalisedModule):
                 h = h + run(cond_mlp, cond).view(shape)
             h = h + (z_bias if zs is None else self.z_expander(zs[:, t]).view_as(h))
             h = h + self.unet(h)
+            if priors is not None:
+                last = priors[:, t]
             base = torch.logit(last, eps=LOGIT_EPS) if c.image_residual == "logit" else last
             image = torch.sigmoid(run(dec, h)[:, :, : self.decoder.rows] + base)
             images.append(image)

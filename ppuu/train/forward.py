@@ -58,11 +58,13 @@ class BatchSource(Protocol):
     normaliser: Normaliser
     description: dict
 
-    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int,
+                      priors: bool = False) -> Iterator[Batch]:
         """The batches of training steps start_step, start_step + 1, ...: batch k is a deterministic
-        function of the source's seed and k alone (so a resumed run sees the batches it would have)."""
+        function of the source's seed and k alone (so a resumed run sees the batches it would have).
+        priors: with the constant-velocity prediction of the targets (`Batch.prior_images`)."""
 
-    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+    def val_batch(self, n: int, n_cond: int, n_pred: int, priors: bool = False) -> Batch:
         """The fixed validation batch (the same on every call)."""
 
 
@@ -87,13 +89,16 @@ class SyntheticSource:
         g = torch.Generator().manual_seed(step_seed(self.seed, 0 if self.overfit else step))
         return synthetic_batch(batch_size, n_cond, n_pred, g, self.target_frames)
 
-    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int,
+                      priors: bool = False) -> Iterator[Batch]:
+        _no_synthetic_priors(priors)
         step = start_step
         while True:
             yield self.train_batch(step, batch_size, n_cond, n_pred)
             step += 1
 
-    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+    def val_batch(self, n: int, n_cond: int, n_pred: int, priors: bool = False) -> Batch:
+        _no_synthetic_priors(priors)
         g = torch.Generator().manual_seed(step_seed(self.seed, 0) if self.overfit else self.seed + 999_983)
         return synthetic_batch(n, n_cond, n_pred, g, self.target_frames)
 
@@ -130,17 +135,18 @@ class DatasetSource:
         if weighting != "episode":
             self.description["weighting"] = weighting
 
-    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int) -> Iterator[Batch]:
+    def train_batches(self, start_step: int, batch_size: int, n_cond: int, n_pred: int,
+                      priors: bool = False) -> Iterator[Batch]:
         loader = self.dataset.loader("train", batch_size, n_cond, n_pred, target_frames=self.target_frames,
                                      images=self.images, seed_of_step=lambda k: step_seed(self.seed, k),
                                      start_step=start_step, max_drift=self.max_drift,
-                                     weighting=self.weighting)
+                                     weighting=self.weighting, priors=priors)
         with loader:
             yield from loader
 
-    def val_batch(self, n: int, n_cond: int, n_pred: int) -> Batch:
+    def val_batch(self, n: int, n_cond: int, n_pred: int, priors: bool = False) -> Batch:
         return self.dataset.fixed_batch("val", n, self.val_seed, n_cond, n_pred, self.target_frames,
-                                        self.images)
+                                        self.images, priors=priors)
 
 
 def open_dataset_source(root: str | os.PathLike, target_frames: str, seed: int,
@@ -162,7 +168,17 @@ def _conditions(model: ForwardModel, batch: Batch, horizon: int) -> dict:
     if v == "cfm-km":
         # The logged target states are the KM's states of the logged actions (Batch contract).
         return {"km_states": batch.target_states[:, :horizon]}
+    if model.config.uses_priors:
+        if batch.prior_images is None:
+            raise ValueError(f"dfm-km with prior {model.config.prior!r}: the batch has no prior_images")
+        return {"horizon": horizon, "priors": batch.prior_images[:, :horizon]}
     return {"horizon": horizon}
+
+
+def _no_synthetic_priors(priors: bool) -> None:
+    if priors:
+        raise FlagError("synthetic scenes have no constant-velocity prior frames: train a model with "
+                        "prior 'constant-velocity' on --data")
 
 
 def losses(model: ForwardModel, batch: Batch, latent: bool, beta: float,
@@ -209,7 +225,7 @@ def evaluate(model: ForwardModel, batch: Batch, horizon: int | None = None, chun
     n = len(batch)
     device = next(model.parameters()).device
     for i in range(0, n, chunk):
-        sub = Batch(**{k: v[i:i + chunk] for k, v in batch.__dict__.items()}).to(device)
+        sub = batch.subset(slice(i, i + chunk)).to(device)
         r = model.unroll(sub.context_images, sub.context_states, **_conditions(model, sub, T))
         tgt = sub.target_images[:, :T]
         err = (r.images - tgt) ** 2
@@ -218,6 +234,11 @@ def evaluate(model: ForwardModel, batch: Batch, horizon: int | None = None, chun
         last = sub.context_images[:, -1:, CH_VEHICLES]
         copy_err = (last - tgt[:, :, CH_VEHICLES]) ** 2
         sums["copy_last_vehicle_mse"] += copy_err.mean((2, 3)).sum(0).double().cpu()
+        if sub.prior_images is not None:  # the prior alone (constant velocity) as the prediction
+            if "prior_vehicle_mse" not in sums:
+                sums["prior_vehicle_mse"] = torch.zeros(T, dtype=torch.float64)
+            prior_err = (sub.prior_images[:, :T, CH_VEHICLES] - tgt[:, :, CH_VEHICLES]) ** 2
+            sums["prior_vehicle_mse"] += prior_err.mean((2, 3)).sum(0).double().cpu()
         if "position_error_m" in sums:
             d = torch.linalg.vector_norm(r.states[..., :2] - sub.target_states[:, :T, :2], dim=-1)
             sums["position_error_m"] += d.sum(0).double().cpu()
@@ -239,7 +260,7 @@ def strip_image(model: ForwardModel, batch: Batch, steps=(0, 4, 9, 19, 29), samp
     T = batch.target_images.shape[1]
     steps = [s for s in steps if s < T]
     k = min(samples, len(batch))
-    sub = Batch(**{n: v[:k] for n, v in batch.__dict__.items()}).to(next(model.parameters()).device)
+    sub = batch.subset(slice(0, k)).to(next(model.parameters()).device)
     was_training = model.training
     model.eval()
     with torch.no_grad():
@@ -368,7 +389,8 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
     budget = None if minutes is None else minutes * 60.0
     switch_time = None if budget is None else budget * (1.0 - train_cfg.minutes_latent_fraction)
     total = train_cfg.total_steps
-    val_batch = source.val_batch(train_cfg.val_samples, model_cfg.n_cond, train_cfg.val_pred)
+    priors = model_cfg.uses_priors
+    val_batch = source.val_batch(train_cfg.val_samples, model_cfg.n_cond, train_cfg.val_pred, priors)
     val_header = None
 
     def validate_and_save(final: bool) -> dict:
@@ -378,11 +400,15 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         if val_header is None:
             val_header = ["step", "phase", "image_mse", "vehicle_mse", "copy_last_vehicle_mse",
                           "position_error_m"] + [f"vehicle_mse_t{t + 1}" for t in range(len(per))]
-        csv_append(out / "val.csv", val_header,
-                    [step, "latent" if latent_start is not None else "deterministic",
-                     f"{metrics['image_mse_mean']:.6g}", f"{metrics['vehicle_mse_mean']:.6g}",
-                     f"{metrics['copy_last_vehicle_mse_mean']:.6g}",
-                     f"{metrics.get('position_error_m_mean', float('nan')):.6g}"] + [f"{v:.6g}" for v in per])
+            if priors:  # the constant-velocity baseline of the same batch
+                val_header += ["prior_vehicle_mse"]
+        row = [step, "latent" if latent_start is not None else "deterministic",
+               f"{metrics['image_mse_mean']:.6g}", f"{metrics['vehicle_mse_mean']:.6g}",
+               f"{metrics['copy_last_vehicle_mse_mean']:.6g}",
+               f"{metrics.get('position_error_m_mean', float('nan')):.6g}"] + [f"{v:.6g}" for v in per]
+        if priors:
+            row.append(f"{metrics['prior_vehicle_mse_mean']:.6g}")
+        csv_append(out / "val.csv", val_header, row)
         info = {**(provenance or {}), "run": run_info, "steps": step, "latent_start_step": latent_start,
                 "training_seconds": round(elapsed, 1), "device": str(device), "val": metrics}
         save_forward_model(out / "last", model, provenance=info)
@@ -397,7 +423,7 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
 
     bar = tqdm(total=total, initial=step, disable=not progress, mininterval=5.0, desc=model_cfg.variant)
     model.train()
-    batches = source.train_batches(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred)
+    batches = source.train_batches(step, train_cfg.batch_size, model_cfg.n_cond, train_cfg.n_pred, priors)
     first_step, reason = step, None
     while step < total:
         reason = stop_reason(step, first_step, stop_after, elapsed, budget)

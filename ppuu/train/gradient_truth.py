@@ -195,7 +195,7 @@ def truth_cost(probe: Probe, actions_n: torch.Tensor, kind: str, km_config: KmCo
 
 def subset(probe: Probe, idx: torch.Tensor) -> Probe:
     """The probe's samples idx (a 1-d long tensor), in that order."""
-    b = Batch(**{k: v[idx] for k, v in probe.batch.__dict__.items()})
+    b = probe.batch.subset(idx)
     return Probe(b, probe.scenes.subset(idx.numpy()), probe.actions_n[idx], probe.source)
 
 

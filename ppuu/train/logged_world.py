@@ -105,8 +105,7 @@ class LoggedBatch:
         return LoggedBatch(self.batch.to(device), self.scenes)
 
     def subset(self, part: slice) -> LoggedBatch:
-        return LoggedBatch(Batch(**{k: v[part] for k, v in self.batch.__dict__.items()}),
-                           self.scenes.subset(part))
+        return LoggedBatch(self.batch.subset(part), self.scenes.subset(part))
 
 
 def frame_uniform_index(dataset: EpisodeDataset, split: str, batch_size: int, generator: torch.Generator,

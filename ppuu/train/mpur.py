@@ -285,7 +285,7 @@ def evaluate_policy(method: str, policy: PolicyNet, fm: ForwardModel, batch, cfg
         if getattr(batch, "scenes", None) is not None:
             sub, scenes = split_item(batch.subset(part))
         else:
-            sub, scenes = Batch(**{k: v[part] for k, v in batch.__dict__.items()}), None
+            sub, scenes = batch.subset(part), None
         u = policy_unroll(method, policy, fm, sub, cfg.n_pred, None, scenes, cfg.world)
         terms = method_cost(method, u, sub, cfg)
         if cfg.anchor_weight > 0:

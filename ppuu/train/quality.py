@@ -16,6 +16,7 @@ metric can be reproduced without the dataset.
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,8 +59,10 @@ def quality_table(dataset_root: str | os.PathLike, models: dict[str, ForwardMode
             sub = SampleIndex(index.episodes[sl], index.starts[sl], index.n_cond, index.n_pred)
             batch = ds.batch(sub, target_frames=mode)
             tgt = batch.target_images
+            cv = ds.constant_velocity(sub, target_frames=mode)
             preds = {"truth": tgt, "copy-last-frame": batch.context_images[:, -1:].expand_as(tgt),
-                     "constant-velocity": ds.constant_velocity(sub, target_frames=mode)}
+                     "constant-velocity": cv}
+            batch = replace(batch, prior_images=cv)  # what a model with prior 'constant-velocity' corrects
             for k in names[3:]:
                 m = models[k].eval()
                 r = m.unroll(batch.context_images, batch.context_states, **_conditions(m, batch, horizon))

@@ -87,7 +87,8 @@ def test_loader_is_deterministic_and_stops(ds):
     assert len(a) == 3
     for x, y in zip(a, b, strict=True):
         for name in x.__dict__:
-            assert torch.equal(getattr(x, name), getattr(y, name))
+            u, v = getattr(x, name), getattr(y, name)
+            assert (u is None and v is None) if name == "prior_images" else torch.equal(u, v)
     assert not torch.equal(a[0].context_states, c[0].context_states)
     # Per-step seeds: batch k is a function of k alone (resume after a kill).
     seed_of = lambda k: 1000 + 7 * k  # noqa: E731

@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     from cosim.errors import EXIT_BAD_INPUT, InputError
     from ppuu.checkpoints import CheckpointError, read_meta
     from ppuu.models import ASSETS, load_forward_model, save_forward_model
-    from ppuu.train.quality import fixed_batch_metrics
+    from ppuu.train.quality import fixed_batch_metrics, priors_path
 
     torch.set_num_threads(1)
     try:
@@ -45,6 +45,10 @@ def main(argv=None) -> int:
             raise InputError(f"--name {args.name!r}: a plain file name")
         model = load_forward_model(Path(args.run) / "model")
         meta = read_meta(Path(args.run) / "model")
+        if model.config.uses_priors and not priors_path(batch).is_file():
+            raise InputError(f"--batch {args.batch}: a model with prior {model.config.prior!r} needs its "
+                             f"constant-velocity frames, {priors_path(batch).name} (ppuu.train.quality."
+                             f"write_fixed_priors)")
     except (InputError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -52,9 +56,14 @@ def main(argv=None) -> int:
     provenance = dict(meta["provenance"])
     digest = hashlib.sha256(batch.read_bytes()).hexdigest()
     provenance["shipped_batch"] = {"file": args.batch, "sha256": digest, "metrics": metrics}
+    if model.config.uses_priors:
+        pp = priors_path(batch)
+        provenance["shipped_batch"]["priors_sha256"] = hashlib.sha256(pp.read_bytes()).hexdigest()
     path = save_forward_model(ASSETS / args.name, model, provenance=provenance)
+    cv = (f", constant velocity {metrics['prior_vehicle_mse_mean']:.6f}"
+          if "prior_vehicle_mse_mean" in metrics else "")
     print(f"{path}: fixed-batch vehicle MSE {metrics['vehicle_mse_mean']:.6f} (copy-last "
-          f"{metrics['copy_last_vehicle_mse_mean']:.6f}) over {metrics['horizon']} steps, "
+          f"{metrics['copy_last_vehicle_mse_mean']:.6f}{cv}) over {metrics['horizon']} steps, "
           f"{metrics['samples']} samples")
     return 0
 

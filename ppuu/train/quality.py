@@ -110,18 +110,49 @@ def write_fixed_batch(dataset_root: str | os.PathLike, path: str | os.PathLike, 
     return path
 
 
+def priors_path(path: str | os.PathLike) -> Path:
+    """Where the constant-velocity frames of a fixed-batch .npz are kept: BATCH-priors.npz beside it
+    (a file of its own, so that the batch file and the metrics recorded against its hash stay as they
+    were)."""
+    path = Path(path)
+    return path.with_name(path.stem + "-priors.npz")
+
+
+def write_fixed_priors(dataset_root: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """The constant-velocity prediction (`EpisodeDataset.constant_velocity`, both target modes, uint8) of
+    the samples of the fixed-batch .npz `path`, written to `priors_path(path)`: what a forward model with
+    prior 'constant-velocity' corrects."""
+    from ppuu.dataset import open_dataset
+    from ppuu.dataset_store import SampleIndex
+
+    ds = open_dataset(dataset_root)
+    with np.load(path, allow_pickle=False) as z:
+        episodes, starts, T = z["episodes"], z["starts"], z["actions"].shape[1]
+    index = SampleIndex(episodes, starts, 20, T)
+    arrays = {f"prior_images_{mode}": (ds.constant_velocity(index, mode) * 255.0 + 0.5).clamp(0, 255)
+              .to(torch.uint8).numpy() for mode in ("actual", "reference")}
+    out = priors_path(path)
+    np.savez_compressed(out, **arrays)
+    return out
+
+
 def read_fixed_batch(path: str | os.PathLike, target_frames: str) -> Batch:
-    """The Batch of a fixed-batch .npz with the targets of `target_frames` ('actual' or 'reference')."""
+    """The Batch of a fixed-batch .npz with the targets of `target_frames` ('actual' or 'reference');
+    with its constant-velocity frames (`prior_images`) where `priors_path(path)` exists."""
     if target_frames not in ("actual", "reference"):
         raise ValueError(f"target_frames: 'actual' or 'reference', got {target_frames!r}")
     with np.load(path, allow_pickle=False) as z:
         a = {k: torch.from_numpy(z[k].copy()) for k in FIXED_BATCH_FIELDS}
     img = lambda t: t.to(torch.float32) / 255.0  # noqa: E731
+    priors = None
+    if priors_path(path).is_file():
+        with np.load(priors_path(path), allow_pickle=False) as z:
+            priors = img(torch.from_numpy(z[f"prior_images_{target_frames}"].copy()))
     b, T = a["actions"].shape[:2]
     return Batch(context_images=img(a["context_images"]), context_states=a["context_states"],
                  actions=a["actions"], target_images=img(a[f"target_images_{target_frames}"]),
                  target_states=a["target_states"], ego_images=torch.zeros(b, 1, 117, 24),
-                 car_sizes=a["car_sizes"], target_costs=torch.zeros(b, T, 3))
+                 car_sizes=a["car_sizes"], target_costs=torch.zeros(b, T, 3), prior_images=priors)
 
 
 def fixed_batch_metrics(model: ForwardModel, path: str | os.PathLike) -> dict:

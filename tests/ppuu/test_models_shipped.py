@@ -12,15 +12,16 @@ import pytest
 import torch
 
 from ppuu.models import ASSETS, VARIANTS, load_forward_model
-from ppuu.train.quality import fixed_batch_metrics
+from ppuu.train.quality import fixed_batch_metrics, priors_path
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = sorted(ASSETS.glob("*.json"))
 
 
-def test_one_shipped_model_per_variant():
-    variants = sorted(json.loads(p.read_text())["config"]["variant"] for p in SHIPPED)
-    assert variants == sorted(VARIANTS)
+def test_one_shipped_model_per_variant_and_prior():
+    kinds = sorted((json.loads(p.read_text())["config"]["variant"],
+                    json.loads(p.read_text())["config"].get("prior", "last")) for p in SHIPPED)
+    assert sorted({v for v, _ in kinds}) == sorted(VARIANTS) and len(set(kinds)) == len(kinds)
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
@@ -33,6 +34,8 @@ def test_shipped_checkpoint_reproduces_its_recorded_metric(path):
     shipped = prov["shipped_batch"]
     batch = ROOT / shipped["file"]
     assert hashlib.sha256(batch.read_bytes()).hexdigest() == shipped["sha256"]
+    if meta["config"].get("prior", "last") != "last":  # its constant-velocity frames, checked too
+        assert hashlib.sha256(priors_path(batch).read_bytes()).hexdigest() == shipped["priors_sha256"]
     model = load_forward_model(path)
     got = fixed_batch_metrics(model, batch)
     want = shipped["metrics"]

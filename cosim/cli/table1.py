@@ -10,7 +10,8 @@ Egos: --episodes per slot from the learning dataset's test split (cosim/data/tes
 `evaluate.py --egos test`), on the recordings the dataset was built from.  Ego methods (--methods):
 cfm-pl, cfm-km-pl, dfm-km-pl (the shipped policies, seeds s1..s3; dfm-km-pl:logged: trained against the
 logged world), dfm-km-mpc (constant-velocity
-predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu), expert (replay only),
+predictor), dfm-km-mpc:dfm-km (the learned DFM-KM predictor, dfm-km@dfm-km-cpu; dfm-km-mpc:dfm-km-cv: the
+learned correction of constant velocity, dfm-km@dfm-km-cv-cpu, beyond the paper), expert (replay only),
 idm; cfm-km-mpc only when asked (about 1 s per step).  Traffic (--traffic): replay, sumo, cfm-km-pl,
 cfm-pl (every other car driven by the shipped policy; cfm-km-pl:warped: by the warped-log CFM-KM PL),
 dfm-km-mpc (every other car planned by DFM-KM MPC, constant-velocity predictor, in one batched
@@ -50,6 +51,8 @@ from ppuu.control.catalog import CATALOG, names, plugin_entry_points
 POLICIES = names("policy")
 """Learned ego methods (the catalog's policies), shipped seeds s1..s3 (ppuu/assets/policy/METHOD-cpu-sS)."""
 LEARNED_PREDICTOR = "dfm-km@dfm-km-cpu"
+CV_PRIOR_PREDICTOR = "dfm-km@dfm-km-cv-cpu"
+"""The learned DFM-KM that corrects constant velocity (ForwardModelConfig.prior; beyond the paper)."""
 METHODS = {
     # option name: (table label, controller, predictor)
     **{m: (m, m, "") for m in POLICIES},
@@ -58,6 +61,7 @@ METHODS = {
     "cfm-km-mpc": ("cfm-km-mpc", "cfm-km-mpc", ""),
     "dfm-km-mpc": ("dfm-km-mpc (cv)", "dfm-km-mpc", "constant-velocity"),
     "dfm-km-mpc:dfm-km": ("dfm-km-mpc (dfm-km)", "dfm-km-mpc", LEARNED_PREDICTOR),
+    "dfm-km-mpc:dfm-km-cv": ("dfm-km-mpc (dfm-km, cv prior)", "dfm-km-mpc", CV_PRIOR_PREDICTOR),
     "expert": ("expert", "expert", ""),
     "idm": ("idm", "idm", ""),
 }

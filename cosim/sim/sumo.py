@@ -373,7 +373,7 @@ class SumoSession:
             sizes = {}
         size = np.array([sizes[v] if v in sizes else (calls.length(v), calls.width(v)) for v in ids],
                         dtype=np.float64).reshape(n, 2)
-        lanes = tuple(calls.lane_id(v) for v in ids)
+        lanes = tuple([calls.lane_id(v) for v in ids])
         return VehicleStates(ids, front, heading_from_angle(angle), speed, accel, size[:, 0].copy(),
                              size[:, 1].copy(), lanes)
 

@@ -90,6 +90,12 @@ def test_episode_keys_name_the_ego_and_traffic_policy_seeds(ego_list, slot_dir, 
         if traffic == "cfm-pl":
             assert t.key.traffic.startswith(f"cfm-pl@cfm-pl-cpu-s{seed}#")
         assert t.key.data_hash == world.identity(SLOT)["data_hash"]
+    # The warped-log column: every other car is the warped-log CFM-KM PL of the run's seed.
+    warped = table1.grid(["idm"], ["cfm-km-pl:warped"], [1, 3], egos, 1500, {})
+    tasks, cells = table1.build_tasks(warped, str(slot_dir))
+    assert sorted(t.key.traffic.split("#")[0] for t in tasks) == [
+        "cfm-km-pl@cfm-km-pl-warped-cpu-s1", "cfm-km-pl@cfm-km-pl-warped-cpu-s3"]
+    assert {cells[t.key.id()][1] for t in tasks} == {"cfm-km-pl:warped"}
 
 
 def test_a_rerun_runs_nothing_new_and_the_table_counts_only_the_grid(ego_list, slot_dir, tmp_path, capsys):

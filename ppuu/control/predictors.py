@@ -179,7 +179,8 @@ class LearnedDfmKmPredictor:
             # In bytes, as the training data render them (`EpisodeDataset.constant_velocity`).
             priors = torch.floor(priors.to(torch.float32) * 255.0 + 0.5).div_(255.0)
         with torch.inference_mode():  # no autograd bookkeeping at all (the frames are only read)
-            frames = self.model.unroll(images, horizon=horizon, priors=priors).images
+            extra = {} if priors is None else {"priors": priors}
+            frames = self.model.unroll(images, horizon=horizon, **extra).images
         if self.static_map is not None:
             n = ref.shape[0]
             heading = ref[..., 2:4]

@@ -49,6 +49,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads on CPU (default 1)")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if --out holds a run")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT", help="start from this forward model (a path "
+                   "or a shipped name; same preset, variant and prior): a new leg of a finished run")
     p.add_argument("--stop-after", type=int, default=None, help="end after this many steps of this "
                    "invocation (resumable)")
     p.add_argument("--tensorboard", default=None, metavar="DIR", help="also write log.csv / val.csv as "
@@ -128,9 +130,17 @@ def main(argv=None) -> int:
                       "preset": args.preset, "seed": args.seed, "threads": args.threads,
                       "code_version": code_version(), "parameters": counts}
         with tensorboard:
+            init = None
+            if args.init is not None:
+                from ppuu.control.policy import resolve_fm
+
+                try:
+                    init = resolve_fm(args.init)
+                except CheckpointError as exc:
+                    raise InputError(f"--init {args.init}: not a checkpoint path ({exc})") from exc
             res = train_forward_model(mcfg, tcfg, source, args.out, seed=args.seed, minutes=args.minutes,
                                       device=device, resume=not args.no_resume, progress=not args.quiet,
-                                      provenance=provenance, stop_after=args.stop_after)
+                                      provenance=provenance, stop_after=args.stop_after, init=init)
     except (InputError, CheckpointError, FlagError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -353,11 +353,15 @@ LOG_HEADER = ["step", "phase", "loss", "image_mse", "state_mse", "kl", "grad_nor
 def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, source: BatchSource,
                         out_dir: str | os.PathLike, *, seed: int = 0, minutes: float | None = None,
                         device: str = "cpu", resume: bool = True, progress: bool = True,
-                        provenance: dict | None = None, stop_after: int | None = None) -> TrainResult:
+                        provenance: dict | None = None, stop_after: int | None = None,
+                        init: str | os.PathLike | None = None) -> TrainResult:
     """Train one forward model into `out_dir` (module docstring); resumes from out_dir's last checkpoint.
 
     stop_after: end this invocation after that many steps, as a kill would but at a checkpoint (the run
-    resumes from there); it is not part of the run's settings.  Returns what the run ended with.
+    resumes from there); it is not part of the run's settings.  init: a forward-model checkpoint of the
+    same architecture to start from (its weights, a fresh optimiser, step 0: a new leg that continues a
+    finished run with a new budget); its path and weights' hash are part of the run's settings.
+    Returns what the run ended with.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -366,9 +370,21 @@ def train_forward_model(model_cfg: ForwardModelConfig, train_cfg: TrainConfig, s
         del train_dict["vehicle_weight"]
     run_info = {"model": model_cfg.to_dict(), "train": train_dict, "seed": seed, "minutes": minutes,
                 "data": source.description}
+    start = None
+    if init is not None:
+        init_path = checkpoints.paths(init)[0]
+        start = load_forward_model(init_path, device=device)
+        if start.config.to_dict() != model_cfg.to_dict():
+            raise checkpoints.CheckpointError(
+                f"{checkpoints.paths(init)[1]}: --init holds another architecture than this run's "
+                f"({start.config.variant}, {start.config.to_dict()} vs {model_cfg.to_dict()})")
+        run_info["init"] = {"path": str(Path(init_path).resolve()),
+                            "weights_sha256": checkpoints.read_meta(init_path)["weights_sha256"]}
     state_path = out / "train_state"
     torch.manual_seed(step_seed(seed, -1))
     model = ForwardModel(model_cfg, source.normaliser).to(device)
+    if start is not None:
+        model.load_state_dict(start.state_dict())  # the weights and the normaliser it was trained with
     opt = torch.optim.Adam(model.parameters(), lr=train_cfg.lr)
     step, latent_start, elapsed, last_val = 0, None, 0.0, None
     if resume and checkpoints.paths(state_path)[1].exists():

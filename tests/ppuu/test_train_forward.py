@@ -139,3 +139,27 @@ def test_deterministic_only_n_pred_and_vehicle_weight_flags(tmp_path, capsys):
     assert "--vehicle-weight" in capsys.readouterr().err
     assert main(args[:-4] + ["--n-pred", "0"]) == 2
     assert "--n-pred" in capsys.readouterr().err
+
+
+def test_init_starts_a_new_leg_from_a_finished_run(tmp_path, capsys):
+    torch.set_num_threads(1)
+    main = _script().main
+    base = ["--model", "dfm-km", "--preset", "tiny", "--synthetic", "--quiet"]
+    first = tmp_path / "leg1"
+    assert main(base + ["--out", str(first), "--steps", "4"]) == 0
+    second = tmp_path / "leg2"
+    assert main(base + ["--out", str(second), "--steps", "4", "--init", str(first / "model"),
+                        "--stop-after", "0"]) == 0
+    a, b = load_file(str(first / "model.safetensors")), load_file(str(second / "last.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # starts where leg 1 ended
+    meta = json.loads((second / "last.json").read_text())
+    assert meta["provenance"]["run"]["init"]["weights_sha256"] == json.loads(
+        (first / "model.json").read_text())["weights_sha256"]
+    assert main(base + ["--out", str(second), "--steps", "4", "--init", str(first / "model")]) == 0
+    assert json.loads((second / "model.json").read_text())["provenance"]["steps"] == 4
+    # Another architecture is refused with one line naming the file; so is a missing checkpoint.
+    cfm = ["--model", "cfm", "--preset", "tiny", "--synthetic", "--quiet", "--steps", "2"]
+    assert main(cfm + ["--out", str(tmp_path / "x"), "--init", str(first / "model")]) == 2
+    assert "another architecture" in capsys.readouterr().err
+    assert main(cfm + ["--out", str(tmp_path / "y"), "--init", str(tmp_path / "none")]) == 2
+    assert "--init" in capsys.readouterr().err

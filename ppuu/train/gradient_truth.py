@@ -244,6 +244,8 @@ def finite_difference_check(probe: Probe, kind: str, eps: float | None = None,
     eps = FD_EPS[kind] if eps is None else eps
     g = action_gradient(lambda x: truth_cost(probe, x, kind, km_config), probe.actions_n)
     keep = g.flatten(1).norm(dim=1) > MIN_TRUTH_NORM
+    if not bool(keep.any()):  # nothing to check: no sample's truth gradient is non-zero
+        return {"kind": kind, "eps": eps, "nonzero": 0, "directions": {}, "cosine": math.nan}
     if samples is not None:
         idx = torch.nonzero(keep).flatten()[:samples]
         probe, g = subset(probe, idx), g[idx]

@@ -164,6 +164,12 @@ def test_the_truth_gradient_matches_finite_differences_of_re_rendered_frames(pro
     assert all(n > 0 for n in fd["directions"]["gradient"]["numeric"])
 
 
+def test_the_check_reports_nothing_to_check_where_no_truth_gradient_is_non_zero(probe, monkeypatch):
+    monkeypatch.setattr(gt, "MIN_TRUTH_NORM", float("inf"))  # every sample's gradient counts as zero
+    fd = gt.finite_difference_check(probe, "km", samples=6)
+    assert fd["nonzero"] == 0 and fd["directions"] == {} and math.isnan(fd["cosine"])
+
+
 def test_every_world_a_policy_trains_through_passes_or_is_labelled_lane_keeping_only(table):
     assert list(table["worlds"]) == list(wg.WORLDS)
     assert table["truth"]["ppuu"]["nonzero"] >= 4 and table["truth"]["km"]["nonzero"] >= 12

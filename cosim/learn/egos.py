@@ -276,7 +276,8 @@ def write_test_egos(dataset: str | Path | None, out: str | Path = DEFAULT_PATH,
         settings = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(recompute).items()}
         prov = {"manifest_sha256": None, "code_version": code_version(), "recomputed": settings,
                 "note": "episodes and split recomputed from the recordings (cosim.learn.egos."
-                        "recomputed_split: dataset_build.slot_episodes + split_codes, what `make_dataset.py "
+                        "recomputed_split: log_episodes.slot_episodes + dataset_build.split_codes, what "
+                        "`make_dataset.py "
                         "episodes` with these settings writes), not read from a dataset directory"}
     prov.update(episodes=int(len(table)), test_episodes=int(len(test)))
     doc = {

@@ -267,10 +267,9 @@ def learned_predictor(spec: str, static_map=None) -> LearnedDfmKmPredictor:
     label = spec if is_learned(spec) else PREFIX + spec
     if (spec.startswith(MAP_PREFIX) or model.config.uses_priors) and static_map is None:
         raise ValueError(f"{spec}: needs the road's static map")
-    prior_map = static_map if model.config.uses_priors else None
-    if spec.startswith(MAP_PREFIX):
-        return LearnedDfmKmPredictor(model, label=label, static_map=static_map, prior_map=prior_map)
-    return LearnedDfmKmPredictor(model, label=label, prior_map=prior_map)
+    return LearnedDfmKmPredictor(model, label=label,
+                                 static_map=static_map if spec.startswith(MAP_PREFIX) else None,
+                                 prior_map=static_map if model.config.uses_priors else None)
 
 
 class ZeroActionPredictor:

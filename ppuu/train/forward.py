@@ -222,6 +222,8 @@ def evaluate(model: ForwardModel, batch: Batch, horizon: int | None = None, chun
     sums = {k: torch.zeros(T, dtype=torch.float64) for k in names}
     if model.config.predicts_states:
         sums["position_error_m"] = torch.zeros(T, dtype=torch.float64)
+    if batch.prior_images is not None:  # the prior alone (constant velocity) as the prediction
+        sums["prior_vehicle_mse"] = torch.zeros(T, dtype=torch.float64)
     n = len(batch)
     device = next(model.parameters()).device
     for i in range(0, n, chunk):
@@ -234,9 +236,7 @@ def evaluate(model: ForwardModel, batch: Batch, horizon: int | None = None, chun
         last = sub.context_images[:, -1:, CH_VEHICLES]
         copy_err = (last - tgt[:, :, CH_VEHICLES]) ** 2
         sums["copy_last_vehicle_mse"] += copy_err.mean((2, 3)).sum(0).double().cpu()
-        if sub.prior_images is not None:  # the prior alone (constant velocity) as the prediction
-            if "prior_vehicle_mse" not in sums:
-                sums["prior_vehicle_mse"] = torch.zeros(T, dtype=torch.float64)
+        if "prior_vehicle_mse" in sums:
             prior_err = (sub.prior_images[:, :T, CH_VEHICLES] - tgt[:, :, CH_VEHICLES]) ** 2
             sums["prior_vehicle_mse"] += prior_err.mean((2, 3)).sum(0).double().cpu()
         if "position_error_m" in sums:

@@ -32,8 +32,8 @@ class SumoProvider:
         self.log = log
         self.vehicle_ids = np.unique(np.asarray(list(vehicle_ids), dtype=np.int64))
         self._rows = log.view(self.vehicle_ids)
-        self._entered: set[int] = set()
-        # The entered vehicles as (vehicle id, SUMO id), sorted by vehicle id: the order of `driving`.
+        # The entered vehicles as (vehicle id, SUMO id), sorted by vehicle id: the order of `driving`;
+        # and the same as a flag per vehicle id, for the per-frame test.
         self._order: list[tuple[int, str]] = []
         self._entered_flag = np.zeros(int(self.vehicle_ids.max()) + 1 if len(self.vehicle_ids) else 0, bool)
         # (length, width) [m] each vehicle was given at insertion, which SUMO reports back unchanged.
@@ -66,9 +66,8 @@ class SumoProvider:
         new = rows.first | ~self._entered_flag[rows.vehicle_id]
         for i in np.flatnonzero(new):
             vid = int(rows.vehicle_id[i])
-            if vid in self._entered:
+            if self._entered_flag[vid]:
                 continue
-            self._entered.add(vid)
             self._entered_flag[vid] = True
             track = self.log.track(vid)
             sid = sumo_id(vid)
@@ -88,7 +87,7 @@ class SumoProvider:
     @property
     def entered(self) -> int:
         """Vehicles this provider has driven so far."""
-        return len(self._entered)
+        return len(self._order)
 
     @property
     def _alive(self) -> set[str]:
@@ -104,7 +103,6 @@ class SumoProvider:
         return states
 
     def close(self) -> None:
-        self._entered = set()
         self._order = []
         self._entered_flag[:] = False
         self._sizes = {}

@@ -294,6 +294,7 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
         # ProcessPoolExecutor has no public way to stop running work before Python 3.14
         # (terminate_workers); its process table is the one handle on the workers.
         procs = list((getattr(pool, "_processes", None) or {}).values())
+        manager = getattr(pool, "_executor_manager_thread", None)  # shutdown() forgets it
         for p in procs:
             p.terminate()
         pool.shutdown(wait=False, cancel_futures=True)
@@ -302,6 +303,11 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
             if p.is_alive():
                 p.kill()
                 p.join(timeout=5)
+        # Let the executor's manager thread see its dead workers and close its wake-up pipe now: left to
+        # run into interpreter exit, that close races the exit hook's write to the same pipe (CPython
+        # 3.11's concurrent.futures; 'OSError: Bad file descriptor' printed after the one line).
+        if manager is not None:
+            manager.join(timeout=5)
     finally:
         if main:
             signal.signal(signal.SIGINT, before)
